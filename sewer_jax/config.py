@@ -1,0 +1,340 @@
+"""Typed, frozen configuration: one dataclass per stage section, one root :class:`Config`.
+
+Values come from the defaults, then a YAML file (``configs/default.yaml`` documents every key),
+then ``--set section.key=value`` overrides. Types and constraints are declared once, on the
+dataclass fields (annotations plus :func:`option` metadata); validation is generic, so adding
+a stage is adding a :class:`Section` subclass and a field of :class:`Config` — nothing else.
+
+Every problem is a :class:`ConfigError` naming the file (or ``--set``) and ``section.key``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import math
+import re
+import types
+import typing
+from os import PathLike
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence, Union
+
+import yaml
+
+from sewer_jax.errors import ConfigError
+
+OVERRIDE_SOURCE = "--set"
+
+
+# ---------------------------------------------------------------------- declaring options
+def option(default: Any, doc: str, *, gt: float | None = None, ge: float | None = None,
+           lt: float | None = None, le: float | None = None) -> Any:
+    """A config field: its default, a one-line doc (with units) and optional numeric bounds.
+
+    Bounds apply to numbers and to each number of a tuple; ``None`` values are not checked.
+    """
+    bounds = {name: v for name, v in (("gt", gt), ("ge", ge), ("lt", lt), ("le", le))
+              if v is not None}
+    return dataclasses.field(default=default, metadata={"doc": doc, "bounds": bounds})
+
+
+_BOUND_CHECKS = {"gt": (lambda v, b: v > b, ">"), "ge": (lambda v, b: v >= b, ">="),
+                 "lt": (lambda v, b: v < b, "<"), "le": (lambda v, b: v <= b, "<=")}
+
+
+class _Invalid(Exception):
+    """A value does not fit a field; the message is completed with the key by the caller."""
+
+
+def _describe(tp: Any) -> str:
+    """A readable name for an annotation: ``int``, ``tuple[float, float]``, ``one of 'a', 'b'``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (Union, types.UnionType):
+        return " or ".join("null" if a is type(None) else _describe(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_describe(args[0])}"
+        return f"a list of {len(args)} ({', '.join(_describe(a) for a in args)})"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any) -> Any:
+    """``value`` checked against annotation ``tp`` and normalised (int → float, list → tuple)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        if any(value == a and type(value) is type(a) for a in args):
+            return value
+    elif origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arm in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(value, arm)
+            except _Invalid:
+                pass
+    elif origin is tuple:
+        if isinstance(value, (list, tuple)):
+            arms = [args[0]] * len(value) if args[1:] == (Ellipsis,) else list(args)
+            if len(arms) == len(value):
+                try:
+                    return tuple(_coerce(v, a) for v, a in zip(value, arms))
+                except _Invalid:
+                    pass  # report the whole value against the whole type
+    elif tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) \
+                and math.isfinite(value):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    else:
+        raise TypeError(f"config fields cannot have type {tp!r}")
+    raise _Invalid(f"expected {_describe(tp)}, got {type(value).__name__} {value!r}")
+
+
+def _check_bounds(value: Any, bounds: Mapping[str, float]) -> None:
+    numbers = value if isinstance(value, tuple) else (value,)
+    for number in numbers:
+        if isinstance(number, bool) or not isinstance(number, (int, float)):
+            continue
+        for name, bound in bounds.items():
+            check, symbol = _BOUND_CHECKS[name]
+            if not check(number, bound):
+                raise _Invalid(f"must be {symbol} {bound!r}, got {value!r}")
+
+
+@functools.cache
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+class Section:
+    """Base of every config section: validates and normalises its fields on construction.
+
+    A bad value raises :class:`ConfigError` with ``key`` = the field name; :func:`load_config`
+    prefixes the section and adds the file.
+    """
+
+    def __post_init__(self) -> None:
+        types_ = _field_types(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            try:
+                value = _coerce(getattr(self, f.name), types_[f.name])
+                _check_bounds(value, f.metadata.get("bounds", {}))
+            except _Invalid as err:
+                raise ConfigError(str(err), key=f.name) from None
+            object.__setattr__(self, f.name, value)
+
+
+# ---------------------------------------------------------------------- the sections
+@dataclasses.dataclass(frozen=True)
+class UnrollConfig(Section):
+    """Unrolling fisheye frames onto the pipe wall (SPEC §2)."""
+
+    cols: int = option(1200, "columns around the circumference (pixels are square: "
+                             "mm_per_px = pi * diameter_mm / cols)", gt=0)
+    lookahead_m: float = option(0.05, "metres ahead of the camera where each frame's band of "
+                                      "the plain mosaic starts (where the wall is sharpest)",
+                                ge=0)
+    theta0_deg: float = option(0.0, "clock angle of column 0 in degrees (0 = crown, clockwise "
+                                    "looking along the pipe)")
+    batch_frames: int = option(8, "frames unrolled per jitted vmap batch (memory vs speed)",
+                               gt=0)
+    interpolation_margin_px: float = option(1.0, "pixels at the edge of the image circle "
+                                                 "treated as invalid (bilinear interpolation "
+                                                 "needs a neighbour)", ge=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class StitchConfig(Section):
+    """Stitching frames into the pipe mosaic (SPEC §4)."""
+
+    section_m: float = option(25.0, "mosaics longer than this many metres are written in "
+                                    "sections (mosaic-000.png, ...)", gt=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The whole configuration: one field per stage section."""
+
+    unroll: UnrollConfig = dataclasses.field(default_factory=UnrollConfig)
+    stitch: StitchConfig = dataclasses.field(default_factory=StitchConfig)
+
+
+def _sections() -> dict[str, type]:
+    types_ = _field_types(Config)
+    return {f.name: types_[f.name] for f in dataclasses.fields(Config)}
+
+
+# ---------------------------------------------------------------------- loading
+def _unknown(kind: str, name: str, known: Sequence[str]) -> str:
+    message = f"unknown {kind} {name!r}; known: {', '.join(sorted(known))}"
+    close = difflib.get_close_matches(name, known, n=1)
+    return message + (f" (did you mean {close[0]!r}?)" if close else "")
+
+
+class _Values:
+    """Raw values per section, remembering where each came from (for error messages)."""
+
+    def __init__(self) -> None:
+        self.sections = _sections()
+        self.values: dict[str, dict[str, Any]] = {name: {} for name in self.sections}
+        self.sources: dict[tuple[str, str], str] = {}
+
+    def check_section(self, section: str, source: str) -> None:
+        if section not in self.sections:
+            raise ConfigError(_unknown("section", section, list(self.sections)), file=source,
+                              key=section)
+
+    def set(self, section: str, key: str, value: Any, source: str) -> None:
+        self.check_section(section, source)
+        known = [f.name for f in dataclasses.fields(self.sections[section])]
+        if key not in known:
+            raise ConfigError(_unknown(f"key in section {section!r}:", key, known),
+                              file=source, key=f"{section}.{key}")
+        self.values[section][key] = value
+        self.sources[(section, key)] = source
+
+    def build(self) -> Config:
+        built = {}
+        for name, cls in self.sections.items():
+            try:
+                built[name] = cls(**self.values[name])
+            except ConfigError as err:
+                raise ConfigError(err.message, file=self.sources.get((name, err.key)),
+                                  key=f"{name}.{err.key}") from None
+        return Config(**built)
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 reads ``1e-3`` (no dot) as a string; this loader reads it as a float."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
+
+
+def _parse_yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+
+
+def _read_yaml(path: Path) -> Mapping[str, Any]:
+    source = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("config file not found", file=source) from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read config file: {err}", file=source) from None
+    try:
+        data = _parse_yaml(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(_yaml_problem(err), file=source) from None
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"expected a mapping of sections at the top level, got "
+                          f"{type(data).__name__}", file=source)
+    return data
+
+
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None) or str(err)
+    if mark is None:
+        return f"invalid YAML: {problem}"
+    return f"invalid YAML at line {mark.line + 1}, column {mark.column + 1}: {problem}"
+
+
+def _apply_file(values: _Values, path: Path) -> None:
+    source = str(path)
+    for section, block in _read_yaml(path).items():
+        if block is None:  # "unroll:" with nothing under it
+            block = {}
+        values.check_section(str(section), source)
+        if not isinstance(block, Mapping):
+            raise ConfigError(f"expected a mapping of keys, got {type(block).__name__} "
+                              f"{block!r}", file=source, key=str(section))
+        for key, value in block.items():
+            values.set(str(section), str(key), value, source)
+
+
+def _apply_override(values: _Values, override: str) -> None:
+    name, sep, text = override.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not section or not key:
+        raise ConfigError(f"expected section.key=value, got {override!r}",
+                          file=OVERRIDE_SOURCE)
+    try:
+        value = _parse_yaml(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(_yaml_problem(err), file=OVERRIDE_SOURCE, key=name.strip()) from None
+    values.set(section, key.strip(), value, OVERRIDE_SOURCE)
+
+
+def load_config(path: str | PathLike | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Defaults, then the YAML file at ``path`` (if any), then ``section.key=value`` overrides.
+
+    Override values are parsed as YAML (``unroll.cols=600`` is an int). A section or key may
+    be omitted anywhere; an empty file is the defaults.
+    """
+    values = _Values()
+    if path is not None:
+        _apply_file(values, Path(path))
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    for override in overrides:
+        _apply_override(values, override)
+    return values.build()
+
+
+# ---------------------------------------------------------------------- recording
+def _plain(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """``{section: {key: value}}`` with plain YAML/JSON types (tuples become lists)."""
+    return {f.name: {g.name: _plain(getattr(getattr(cfg, f.name), g.name))
+                     for g in dataclasses.fields(getattr(cfg, f.name))}
+            for f in dataclasses.fields(cfg)}
+
+
+def _yaml_scalar(value: Any) -> str:
+    """``value`` as one line of flow-style YAML (dumped inside a list, then unwrapped)."""
+    text = yaml.safe_dump([value], default_flow_style=True, width=1 << 30).strip()
+    return text[1:-1]
+
+
+def _first_line(text: str | None) -> str:
+    return (text or "").strip().splitlines()[0] if (text or "").strip() else ""
+
+
+def dump_config_yaml(cfg: Config, *, comments: bool = True) -> str:
+    """The configuration as YAML that :func:`load_config` reads back to ``cfg``.
+
+    With ``comments``, each section and key is preceded by its one-line doc.
+    """
+    lines: list[str] = []
+    for f in dataclasses.fields(cfg):
+        section = getattr(cfg, f.name)
+        if comments:
+            lines.append(f"# {_first_line(type(section).__doc__)}")
+        lines.append(f"{f.name}:")
+        for g in dataclasses.fields(section):
+            if comments and g.metadata.get("doc"):
+                lines.append(f"  # {g.metadata['doc']}")
+            lines.append(f"  {g.name}: {_yaml_scalar(_plain(getattr(section, g.name)))}")
+        lines.append("")
+    return "\n".join(lines)

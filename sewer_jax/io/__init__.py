@@ -1,0 +1,35 @@
+"""Files at the edges of the pipeline: inspection folders, frames, poses, images and mosaics.
+
+Everything here turns user files into plain values (NumPy arrays, geometry dataclasses) and
+back; the numerical stages never touch the disk. Malformed input raises
+:class:`sewer_jax.errors.InputError` naming the file and the key; every write is atomic.
+"""
+
+from sewer_jax.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from sewer_jax.io.frames import FrameSource, PatternFrames, VideoFrames
+from sewer_jax.io.images import (
+    encode_image,
+    read_image,
+    read_mosaic,
+    read_sidecar,
+    rows_per_section,
+    sidecar_path,
+    write_image,
+    write_mosaic,
+)
+from sewer_jax.io.inspection import (
+    FORMAT,
+    INSPECTION_JSON,
+    Inspection,
+    load_inspection,
+    write_inspection_json,
+)
+from sewer_jax.io.poses import POSES_HEADER, read_poses_csv, write_poses_csv
+
+__all__ = [
+    "FORMAT", "INSPECTION_JSON", "POSES_HEADER", "FrameSource", "Inspection", "PatternFrames",
+    "VideoFrames", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
+    "encode_image", "load_inspection", "read_image", "read_mosaic", "read_poses_csv",
+    "read_sidecar", "rows_per_section", "sidecar_path", "write_image", "write_inspection_json",
+    "write_mosaic", "write_poses_csv",
+]

@@ -1,0 +1,82 @@
+"""Atomic file writes (SPEC §4): an interrupted run never leaves a truncated, finished-looking file.
+
+Data goes to a hidden temporary file in the target's own folder (a rename is atomic only within
+one file system), is flushed and fsync'ed, and is then renamed over the target with
+:func:`os.replace`. On any failure the temporary file is removed and the old target, if any,
+is left untouched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+
+def _current_umask() -> int:
+    # os.umask can only be read by setting it; do it once, at import, before threads exist.
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# NamedTemporaryFile creates files with mode 0600; finished files get the usual 0666 & ~umask.
+_FILE_MODE = 0o666 & ~_current_umask()
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make the rename itself durable (best effort: not every platform can open folders)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically, creating missing parent folders; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tempfile.NamedTemporaryFile(dir=path.parent, delete=False, prefix=f".{path.name}.",
+                                      suffix=".tmp")
+    try:
+        with tmp:
+            tmp.write(data)
+            tmp.flush()
+            os.fsync(tmp.fileno())
+        os.chmod(tmp.name, _FILE_MODE)
+        os.replace(tmp.name, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp.name)
+        raise
+    _fsync_folder(path.parent)
+    return path
+
+
+def atomic_write_text(path: str | PathLike, text: str) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _json_default(obj: Any) -> Any:
+    """Serialise NumPy/JAX scalars and arrays and paths, which sidecars often carry."""
+    if isinstance(obj, PathLike):
+        return os.fspath(obj)
+    if hasattr(obj, "tolist"):  # numpy / jax scalars and arrays
+        return obj.tolist()
+    raise TypeError(f"cannot write {type(obj).__name__} as JSON")
+
+
+def atomic_write_json(path: str | PathLike, obj: Any) -> Path:
+    """Write ``obj`` as JSON (indent 2, trailing newline) atomically.
+
+    NaN and infinity raise ValueError: they are not JSON and other tools would reject the file.
+    """
+    text = json.dumps(obj, indent=2, allow_nan=False, default=_json_default)
+    return atomic_write_text(path, text + "\n")

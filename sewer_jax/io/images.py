@@ -1,0 +1,266 @@
+"""Images and mosaics on disk (SPEC §2, §4).
+
+Inside the project every image is a NumPy ``uint8`` array, RGB ``H×W×3`` or single-channel
+``H×W``; OpenCV's BGR order exists only in this module. Every write is atomic, and a JSON
+sidecar (same stem) is written *after* its image, so a sidecar marks a finished image.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from os import PathLike
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from sewer_jax.errors import InputError
+from sewer_jax.geometry.cylinder import WallGrid
+from sewer_jax.io._common import read_bytes, read_json_object, require_int, require_number
+from sewer_jax.io.atomic import atomic_write_bytes, atomic_write_json
+
+_FORMATS = {".png": ".png", ".jpg": ".jpg", ".jpeg": ".jpg"}
+# Keys the mosaic writer owns; ``extra`` must not silently override them.
+_RESERVED_SIDECAR_KEYS = frozenset(
+    {"mm_per_px", "z0_m", "theta0_deg", "rows", "cols", "diameter_mm", "sections", "section",
+     "row0"})
+
+
+# ---------------------------------------------------------------------- single images
+def sidecar_path(image_path: str | PathLike) -> Path:
+    """``wall.png`` → ``wall.json``."""
+    return Path(image_path).with_suffix(".json")
+
+
+def _check_array(array: np.ndarray, ext: str) -> None:
+    """Raise ValueError unless ``array`` can be written as ``ext`` (``.png`` or ``.jpg``)."""
+    allowed = (np.uint8, np.uint16) if ext == ".png" else (np.uint8,)
+    if array.dtype not in allowed:
+        names = " or ".join(np.dtype(d).name for d in allowed)
+        raise ValueError(f"{ext} images must be {names}, got {array.dtype}")
+    channels_ok = array.ndim == 2 or (array.ndim == 3 and array.shape[2] in (1, 3))
+    if not channels_ok:
+        raise ValueError(f"expected an image of shape HxW, HxWx1 or HxWx3, got {array.shape}")
+    if array.size == 0:
+        raise ValueError(f"cannot write an empty image of shape {array.shape}")
+
+
+def _format_of(suffix: str) -> str:
+    ext = _FORMATS.get(suffix.lower())
+    if ext is None:
+        raise ValueError(f"cannot write {suffix!r} images; use one of {', '.join(_FORMATS)}")
+    return ext
+
+
+def encode_image(array: np.ndarray, suffix: str, *, quality: int = 95) -> bytes:
+    """Encode an RGB or grey ``uint8`` (``uint16`` for PNG) array as PNG or JPEG bytes."""
+    array = np.asarray(array)
+    ext = _format_of(suffix)
+    _check_array(array, ext)
+    if array.ndim == 3:  # HxWx1 → grey; RGB → OpenCV's BGR
+        array = array[..., 0] if array.shape[2] == 1 else array[..., ::-1]
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if ext == ".jpg" else []
+    ok, buffer = cv2.imencode(ext, np.ascontiguousarray(array), params)
+    if not ok:  # pragma: no cover - OpenCV refuses only inputs rejected above
+        raise ValueError(f"OpenCV could not encode a {array.shape} {array.dtype} image as {ext}")
+    return buffer.tobytes()
+
+
+def write_image(path: str | PathLike, array: np.ndarray, sidecar: Mapping[str, Any] | None = None,
+                *, quality: int = 95) -> Path:
+    """Write an image (format from the extension: png, jpg) atomically; returns its path.
+
+    With ``sidecar``, ``<stem>.json`` is written after the image. A stale sidecar from an
+    earlier run is removed first, so an interruption never pairs an old sidecar with a new
+    image. ``quality`` is the JPEG quality (ignored for PNG). Bad dtype/shape → ValueError.
+    """
+    path = Path(path)
+    data = encode_image(array, path.suffix, quality=quality)
+    if sidecar is not None:
+        sidecar_path(path).unlink(missing_ok=True)
+    atomic_write_bytes(path, data)
+    if sidecar is not None:
+        atomic_write_json(sidecar_path(path), dict(sidecar))
+    return path
+
+
+def read_image(path: str | PathLike, *, grayscale: bool = False, unchanged: bool = False
+               ) -> np.ndarray:
+    """Read an image as ``uint8`` RGB ``H×W×3``; any failure is an InputError naming the file.
+
+    ``grayscale=True`` gives ``H×W``; ``unchanged=True`` keeps what is stored (channels and
+    bit depth, e.g. a single-channel label map; colour is still returned as RGB/RGBA).
+    """
+    if grayscale and unchanged:
+        raise ValueError("grayscale and unchanged are mutually exclusive")
+    path = Path(path)
+    data = read_bytes(path)
+    flag = (cv2.IMREAD_GRAYSCALE if grayscale else
+            cv2.IMREAD_UNCHANGED if unchanged else cv2.IMREAD_COLOR)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    except cv2.error:
+        image = None
+    if image is None:
+        raise InputError("cannot decode image (corrupt or unsupported format)", file=path)
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA)
+    return image
+
+
+def read_sidecar(image_path: str | PathLike) -> dict[str, Any]:
+    """The JSON sidecar of an image (``<stem>.json``); InputError naming it if missing/invalid."""
+    return read_json_object(sidecar_path(image_path))
+
+
+# ---------------------------------------------------------------------- mosaics
+def rows_per_section(grid: WallGrid, section_m: float) -> int:
+    """Rows of one mosaic section ``section_m`` long (``stitch.section_m``, SPEC §4)."""
+    if not section_m > 0:
+        raise ValueError(f"section_m must be positive, got {section_m!r}")
+    return max(1, round(section_m / grid.m_per_px))
+
+
+def _section_name(stem: str, index: int, suffix: str = ".png") -> str:
+    return f"{stem}-{index:03d}{suffix}"
+
+
+def _remove_stale(out_dir: Path, stem: str, *, keep_single: bool, keep_sections: int) -> None:
+    """Remove files of ``stem`` that the new layout will not write, so layouts never mix.
+
+    The index ``stem.json`` goes first: while the new files are written, no index points to a
+    half-replaced set.
+    """
+    (out_dir / f"{stem}.json").unlink(missing_ok=True)
+    if not keep_single:
+        (out_dir / f"{stem}.png").unlink(missing_ok=True)
+    pattern = re.compile(rf"{re.escape(stem)}-(\d{{3,}})\.(png|json)")
+    for path in out_dir.glob(f"{stem}-*"):
+        match = pattern.fullmatch(path.name)
+        if match and int(match.group(1)) >= keep_sections:
+            path.unlink(missing_ok=True)
+
+
+def _section_grid(grid: WallGrid, row0: int, rows: int) -> WallGrid:
+    return WallGrid(rows=rows, cols=grid.cols, mm_per_px=grid.mm_per_px,
+                    z0_m=float(grid.z0_m) + row0 * grid.m_per_px, theta0_deg=grid.theta0_deg)
+
+
+def write_mosaic(out_dir: str | PathLike, array: np.ndarray, grid: WallGrid, diameter_mm: float,
+                 *, stem: str = "mosaic", section_rows: int | None = None,
+                 extra: Mapping[str, Any] | None = None) -> list[Path]:
+    """Write a mosaic (or a label map / overlay on the same grid) in the SPEC §4 layout.
+
+    One ``stem.png`` + ``stem.json`` when the mosaic has at most ``section_rows`` rows (or
+    ``section_rows`` is None); otherwise ``stem-000.png``, ``stem-001.png``, … each with its
+    own sidecar (its ``z0_m``, ``rows`` and ``row0``, its first row in the whole mosaic), and
+    ``stem.json`` lists them under ``"sections"``. Files of the other layout with the same stem
+    are removed first, and the ``stem.json`` index is written last. Returns every file
+    written, in order (the index last).
+    """
+    out_dir = Path(out_dir)
+    array = np.asarray(array)
+    _check_array(array, ".png")  # before any old file is removed
+    if array.shape[:2] != (grid.rows, grid.cols):
+        raise ValueError(f"array of shape {array.shape} does not match the grid "
+                         f"({grid.rows} rows x {grid.cols} cols)")
+    extra = dict(extra or {})
+    if clash := _RESERVED_SIDECAR_KEYS & extra.keys():
+        raise ValueError(f"extra must not set {', '.join(sorted(clash))}")
+    if section_rows is not None and (isinstance(section_rows, bool) or section_rows <= 0):
+        raise ValueError(f"section_rows must be a positive int, got {section_rows!r}")
+    index = grid.to_sidecar(diameter_mm, **extra)
+    single = out_dir / f"{stem}.png"
+    if section_rows is None or grid.rows <= section_rows:
+        _remove_stale(out_dir, stem, keep_single=True, keep_sections=0)
+        return [write_image(single, array, sidecar=index), sidecar_path(single)]
+
+    count = math.ceil(grid.rows / section_rows)
+    _remove_stale(out_dir, stem, keep_single=False, keep_sections=count)
+    written: list[Path] = []
+    sections = []
+    for k in range(count):
+        row0 = k * section_rows
+        part = _section_grid(grid, row0, min(section_rows, grid.rows - row0))
+        image = out_dir / _section_name(stem, k)
+        meta = part.to_sidecar(diameter_mm, **extra, section=k, row0=row0)
+        written += [write_image(image, array[row0:row0 + part.rows], sidecar=meta),
+                    sidecar_path(image)]
+        sections.append({"file": image.name, "z0_m": float(part.z0_m), "rows": part.rows})
+    written.append(atomic_write_json(sidecar_path(single), {**index, "sections": sections}))
+    return written
+
+
+def _index_path(path_or_dir: str | PathLike, stem: str) -> Path:
+    """A folder → ``folder/stem.json``; ``mosaic.png`` or ``mosaic.json`` → ``mosaic.json``."""
+    path = Path(path_or_dir)
+    if path.is_dir():
+        return path / f"{stem}.json"
+    if path.exists() or path.suffix:
+        return sidecar_path(path)
+    raise InputError("folder not found", file=path)
+
+
+def _check_shape(image: np.ndarray, grid: WallGrid, *, file: Path, meta_file: Path) -> None:
+    for key, actual, expected in (("rows", image.shape[0], grid.rows),
+                                  ("cols", image.shape[1], grid.cols)):
+        if actual != expected:
+            raise InputError(f"image has {actual} {key} but {meta_file.name} says {expected}",
+                             file=file, key=key)
+
+
+def _read_sections(index_file: Path, meta: Mapping[str, Any], grid: WallGrid, *,
+                   unchanged: bool) -> np.ndarray:
+    sections = meta["sections"]
+    if not isinstance(sections, list) or not sections:
+        raise InputError("expected a non-empty list of sections", file=index_file,
+                         key="sections")
+    parts = []
+    row0 = 0
+    for k, entry in enumerate(sections):
+        key = f"sections[{k}]"
+        if not isinstance(entry, Mapping) or not isinstance(entry.get("file"), str):
+            raise InputError('expected an object with a "file" name', file=index_file, key=key)
+        image_file = index_file.parent / entry["file"]
+        rows = require_int(entry, "rows", file=index_file, prefix=key, positive=False)
+        z0_m = require_number(entry, "z0_m", file=index_file, prefix=key, positive=False)
+        part_grid = WallGrid(rows=rows, cols=grid.cols, mm_per_px=grid.mm_per_px, z0_m=z0_m,
+                             theta0_deg=grid.theta0_deg)
+        expected_z0 = float(grid.z0_m) + row0 * grid.m_per_px
+        if not math.isclose(part_grid.z0_m, expected_z0, rel_tol=0.0, abs_tol=1e-6):
+            raise InputError(f"section starts at z0_m={part_grid.z0_m!r}, but the sections "
+                             f"before it end at {expected_z0!r}", file=index_file,
+                             key=f"{key}.z0_m")
+        part = read_image(image_file, unchanged=unchanged)
+        _check_shape(part, part_grid, file=image_file, meta_file=index_file)
+        parts.append(part)
+        row0 += part_grid.rows
+    if row0 != grid.rows:
+        raise InputError(f"sections have {row0} rows in all, but rows is {grid.rows}",
+                         file=index_file, key="rows")
+    return np.concatenate(parts, axis=0)
+
+
+def read_mosaic(path_or_dir: str | PathLike, stem: str = "mosaic", *, unchanged: bool = False
+                ) -> tuple[np.ndarray, WallGrid, dict[str, Any]]:
+    """Read a mosaic written by :func:`write_mosaic` (either layout) → ``(array, grid, meta)``.
+
+    ``path_or_dir`` is the output folder (then ``stem`` picks the file), ``stem.png`` or
+    ``stem.json``. Sections are concatenated. ``unchanged=True`` keeps the stored channels
+    (use it for single-channel label maps); otherwise the result is RGB ``H×W×3``.
+    """
+    index_file = _index_path(path_or_dir, stem)
+    meta = read_json_object(index_file)
+    grid = WallGrid.from_sidecar(meta, file=index_file)
+    require_number(meta, "diameter_mm", file=index_file)
+    if "sections" in meta:
+        array = _read_sections(index_file, meta, grid, unchanged=unchanged)
+    else:
+        image_file = index_file.with_suffix(".png")
+        array = read_image(image_file, unchanged=unchanged)
+        _check_shape(array, grid, file=image_file, meta_file=index_file)
+    return array, grid, meta
