@@ -1,0 +1,170 @@
+"""The ``sewer-jax`` command line: a thin layer over :mod:`sewer_jax.pipeline`.
+
+Every user-fixable problem (bad inspection folder, poses file, config) is printed as one line
+``sewer-jax: error: <file>: <key>: <message>`` with exit code 2 — never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from sewer_jax import __version__
+
+EXIT_INPUT_ERROR = 2
+
+
+def _progress(label: str):
+    """A one-line progress counter on stderr (redrawn in place on a terminal)."""
+    started = time.perf_counter()
+    interactive = sys.stderr.isatty()
+
+    def report(done: int, total: int) -> None:
+        if interactive or done == total:
+            rate = done / max(time.perf_counter() - started, 1e-9)
+            end = "\n" if done == total else ""
+            print(f"\r  {label}: {done}/{total} frames ({rate:.1f}/s)", end=end, file=sys.stderr,
+                  flush=True)
+    return report
+
+
+def _int_at_least(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+    return parse
+
+
+def _add_config_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", type=Path,
+                        help="YAML configuration (see configs/default.yaml for every key)")
+    parser.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                        dest="overrides", help="override one config value (repeatable)")
+
+
+def _config(args):
+    from sewer_jax.config import load_config
+    return load_config(args.config, args.overrides)
+
+
+def cmd_unroll(args) -> int:
+    from sewer_jax import io
+    from sewer_jax.pipeline import resolve_poses, run_unroll
+
+    config = _config(args)
+    inspection = io.load_inspection(args.inspection)
+    poses, source = resolve_poses(inspection, args.poses)
+    result = run_unroll(inspection, poses, args.out, config, poses_source=source,
+                        progress=_progress("unroll"))
+    print(f"wrote {result.poses_csv}")
+    for path in result.mosaic_files:
+        print(f"wrote {path}")
+    print(f"mosaic {result.rows} x {result.cols} px from {inspection.frame_count} frames "
+          f"({source} poses) in {result.seconds:.1f} s")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from sewer_jax.demo import run_demo
+
+    config = _config(args)
+    result = run_demo(args.out, config, frames=args.frames, size=args.size,
+                      progress=_progress("unroll"))
+    print(f"mean absolute error against the true wall (grey levels): axis assumption "
+          f"{result.axis_error:.2f}, true poses {result.true_pose_error:.2f}")
+    print(f"inspection:  {result.inspection}")
+    print(f"comparison:  {result.comparison}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from sewer_jax import io
+
+    inspection = io.load_inspection(args.inspection)
+    camera = inspection.camera
+    print(f"inspection  {inspection.root}")
+    print(f"camera      {camera.model}, {camera.width}x{camera.height} px, circle "
+          f"{float(camera.circle_diameter_px):g} px, fov {float(camera.fov_deg):g} deg")
+    print(f"pipe        DN{inspection.diameter_mm:g}"
+          + (f", {inspection.material}" if inspection.material else ""))
+    print(f"frames      {inspection.frame_count} every {inspection.spacing_mm:g} mm "
+          f"(~{inspection.frame_count * inspection.spacing_mm / 1000:.2f} m)")
+    if inspection.truth_dir is not None:
+        print(f"truth       {inspection.truth_dir}")
+    return 0
+
+
+def cmd_config(args) -> int:
+    from sewer_jax.config import dump_config_yaml
+
+    print(dump_config_yaml(_config(args)), end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sewer-jax",
+        description="Unrolled, stitched pipe-wall images from sewer-robot fisheye frames.")
+    parser.add_argument("--version", action="version", version=f"sewer-jax {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    unroll = commands.add_parser(
+        "unroll", help="unroll an inspection into poses.csv and a mosaic",
+        description="Unroll every frame of INSPECTION onto the pipe wall and write poses.csv "
+                    "plus the plain mosaic (mosaic.png + mosaic.json; sections past "
+                    "stitch.section_m).")
+    unroll.add_argument("inspection", metavar="INSPECTION", type=Path,
+                        help="inspection folder (or its inspection.json)")
+    unroll.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
+    unroll.add_argument("--poses", metavar="axis|FILE", default="axis",
+                        help="'axis' (camera on the pipe axis, the commercial assumption) or a "
+                             "poses.csv, e.g. INSPECTION/truth/poses.csv (default: axis)")
+    _add_config_options(unroll)
+    unroll.set_defaults(run=cmd_unroll)
+
+    demo = commands.add_parser(
+        "demo", help="render the analytic test pipe and unroll it two ways",
+        description="Render the analytic test pipe, unroll it with the axis assumption and "
+                    "with its true poses, and write comparison.png beside the true wall.")
+    demo.add_argument("--out", metavar="DIR", type=Path, default=Path("demo-out"),
+                      help="output folder (default: demo-out)")
+    demo.add_argument("--frames", type=_int_at_least(2), default=40, help="frames to render (default: 40)")
+    demo.add_argument("--size", type=_int_at_least(64), default=1024, help="frame size in px (default: 1024)")
+    _add_config_options(demo)
+    demo.set_defaults(run=cmd_demo)
+
+    info = commands.add_parser("info", help="validate an inspection folder and summarise it")
+    info.add_argument("inspection", metavar="INSPECTION", type=Path)
+    _add_config_options(info)
+    info.set_defaults(run=cmd_info)
+
+    config = commands.add_parser("config", help="print the effective configuration as YAML")
+    _add_config_options(config)
+    config.set_defaults(run=cmd_config)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from sewer_jax.errors import SewerJaxError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except SewerJaxError as err:
+        print(f"sewer-jax: error: {err}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except KeyboardInterrupt:
+        print("sewer-jax: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""The ``sewer-jax`` command line, end to end on a tiny analytic inspection."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sewer_jax import __version__, io
+from sewer_jax.cli import main
+from sewer_jax.synth import write_analytic_inspection
+
+SMALL = ["--set", "unroll.cols=300"]
+
+
+@pytest.fixture(scope="module")
+def inspection(tmp_path_factory):
+    return write_analytic_inspection(tmp_path_factory.mktemp("pipe") / "inspection", frames=6,
+                                     size=160)
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and __version__ in capsys.readouterr().out
+    for command in ("unroll", "demo", "info", "config"):
+        with pytest.raises(SystemExit) as exit_:
+            main([command, "--help"])
+        assert exit_.value.code == 0
+        assert "--config" in capsys.readouterr().out
+
+
+def test_synthetic_inspection_is_spec_conformant(inspection):
+    meta = json.loads((inspection / "inspection.json").read_text())
+    assert meta["format"] == "sewer-jax/inspection@1"
+    assert meta["frames"]["count"] == 6 and meta["frames"]["pattern"] == "frames/{index:05d}.jpg"
+    for name in ("poses.csv", "wall.png", "wall.json", "labels.png", "labels.json"):
+        assert (inspection / "truth" / name).is_file()
+    loaded = io.load_inspection(inspection)
+    assert loaded.frame_count == 6 and loaded.camera.width == 160
+
+
+def test_unroll_with_true_poses_writes_poses_and_mosaic(inspection, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, stdout, _ = run(capsys, "unroll", inspection, "--out", out, "--poses",
+                          inspection / "truth" / "poses.csv", *SMALL)
+    assert code == 0, stdout
+    truth = io.read_poses_csv(inspection / "truth" / "poses.csv")
+    written = io.read_poses_csv(out / "poses.csv")
+    np.testing.assert_allclose(written.t, truth.t)
+    np.testing.assert_allclose(written.R, truth.R, atol=1e-12)
+    mosaic, grid, meta = io.read_mosaic(out)
+    assert mosaic.shape == (grid.rows, 300, 3)
+    assert {"mm_per_px", "z0_m", "theta0_deg", "rows", "cols", "diameter_mm"} <= set(meta)
+    assert meta["diameter_mm"] == 300.0 and meta["cols"] == 300
+    assert grid.mm_per_px == pytest.approx(np.pi * 300.0 / 300)
+    assert "mosaic.png" in stdout
+
+
+def test_unroll_axis_default_and_sections(inspection, tmp_path, capsys):
+    out = tmp_path / "axis"
+    code, _, _ = run(capsys, "unroll", inspection, "--out", out, *SMALL,
+                     "--set", "stitch.section_m=0.1")
+    assert code == 0
+    poses = io.read_poses_csv(out / "poses.csv")
+    np.testing.assert_allclose(poses.t[:, :2], 0.0)
+    np.testing.assert_allclose(np.diff(poses.t[:, 2]), 0.05)
+    index = json.loads((out / "mosaic.json").read_text())
+    assert len(index["sections"]) >= 2 and not (out / "mosaic.png").exists()
+    assert (out / "mosaic-000.png").is_file()
+    whole, grid, _ = io.read_mosaic(out)
+    assert whole.shape[0] == grid.rows == sum(s["rows"] for s in index["sections"])
+
+
+def test_config_command_prints_effective_yaml(capsys):
+    code, out, _ = run(capsys, "config", "--set", "unroll.cols=600")
+    assert code == 0 and "cols: 600" in out
+
+
+def test_info_summarises(inspection, capsys):
+    code, out, _ = run(capsys, "info", inspection)
+    assert code == 0 and "DN300" in out and "6 every 50 mm" in out
+
+
+def one_line_error(code, err, *needles):
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 2
+    assert len(lines) == 1 and lines[0].startswith("sewer-jax: error: "), err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def test_bad_inspection_folders_give_one_clear_line(inspection, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(inspection, broken)
+    meta = json.loads((broken / "inspection.json").read_text())
+    meta["pipe"]["diameter_mm"] = -300
+    (broken / "inspection.json").write_text(json.dumps(meta))
+    code, _, err = run(capsys, "unroll", broken, "--out", tmp_path / "o")
+    one_line_error(code, err, "inspection.json", "pipe.diameter_mm")
+
+    meta["pipe"]["diameter_mm"] = 300
+    meta["format"] = "something-else"
+    (broken / "inspection.json").write_text(json.dumps(meta))
+    code, _, err = run(capsys, "info", broken)
+    one_line_error(code, err, "format")
+
+    meta["format"] = "sewer-jax/inspection@1"
+    (broken / "inspection.json").write_text(json.dumps(meta))
+    (broken / "frames" / "00003.jpg").unlink()
+    code, _, err = run(capsys, "unroll", broken, "--out", tmp_path / "o")
+    one_line_error(code, err, "00003.jpg")
+
+    code, _, err = run(capsys, "info", tmp_path / "does-not-exist")
+    one_line_error(code, err, "does-not-exist")
+
+
+def test_bad_poses_and_config_give_one_clear_line(inspection, tmp_path, capsys):
+    short = tmp_path / "short.csv"
+    lines = (inspection / "truth" / "poses.csv").read_text().splitlines()
+    short.write_text("\n".join(lines[:-1]) + "\n")
+    code, _, err = run(capsys, "unroll", inspection, "--out", tmp_path / "o", "--poses", short)
+    one_line_error(code, err, "short.csv")
+
+    outside = tmp_path / "outside.csv"
+    rows = [lines[0]] + [f"{k},0.2,0,{0.05 * k},1,0,0,0" for k in range(6)]
+    outside.write_text("\n".join(rows) + "\n")
+    code, _, err = run(capsys, "unroll", inspection, "--out", tmp_path / "o", "--poses", outside)
+    one_line_error(code, err, "outside.csv", "outside the 300 mm pipe")
+
+    code, _, err = run(capsys, "unroll", inspection, "--out", tmp_path / "o",
+                       "--set", "unroll.colz=3")
+    one_line_error(code, err, "unroll.colz")
+
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("unroll:\n  cols: many\n")
+    code, _, err = run(capsys, "config", "--config", bad_yaml)
+    one_line_error(code, err, "bad.yaml", "unroll.cols")
+
+
+def test_demo_renders_and_compares(tmp_path, capsys):
+    code, out, _ = run(capsys, "demo", "--out", tmp_path / "demo", "--frames", 6, "--size", 160,
+                       *SMALL)
+    assert code == 0
+    comparison = io.read_image(tmp_path / "demo" / "comparison.png")
+    assert comparison.ndim == 3 and comparison.shape[1] > 3 * 150
+    axis_error, true_error = map(float, re.findall(r"\d+\.\d+", out.split("assumption")[1])[:2])
+    assert true_error < axis_error / 3
+
+
+def test_console_script_entry_point_runs():
+    result = subprocess.run([sys.executable, "-m", "sewer_jax.cli", "--version"],
+                            capture_output=True, text=True, check=False)
+    assert result.returncode == 0 and "sewer-jax" in result.stdout
