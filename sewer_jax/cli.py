@@ -76,8 +76,7 @@ def cmd_demo(args) -> int:
     from sewer_jax.demo import run_demo
 
     config = _config(args)
-    result = run_demo(args.out, config, frames=args.frames, size=args.size,
-                      progress=_progress("unroll"))
+    result = run_demo(args.out, config, frames=args.frames, size=args.size, progress=_progress)
     print(f"mean absolute error against the true wall (grey levels): axis assumption "
           f"{result.axis_error:.2f}, true poses {result.true_pose_error:.2f}")
     print(f"inspection:  {result.inspection}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -49,7 +50,9 @@ def side_by_side(panels: list[tuple[str, np.ndarray]], scale: float = 0.5) -> np
 
 
 def run_demo(out: str | Path, config: Config, *, frames: int = 40, size: int = 1024,
-             progress: Progress | None = None, log=print) -> DemoResult:
+             progress: Callable[[str], Progress] | None = None, log=print) -> DemoResult:
+    """Render (once) and unroll the analytic pipe under ``out``; ``progress(label)`` makes a
+    progress callback per stage."""
     out = Path(out)
     inspection_dir = out / "inspection"
     if not (inspection_dir / "inspection.json").exists():
@@ -61,7 +64,8 @@ def run_demo(out: str | Path, config: Config, *, frames: int = 40, size: int = 1
         poses, description = resolve_poses(inspection, source)
         log(f"unrolling with {name} poses -> {out / name}")
         results[name] = run_unroll(inspection, poses, out / name, config,
-                                   poses_source=description, progress=progress)
+                                   poses_source=description,
+                                   progress=progress(f"unroll ({name})") if progress else None)
     axis_mosaic, axis_error = mosaic_error(out / "axis")
     true_mosaic, true_error = mosaic_error(out / "true-poses")
     _, grid, _ = io.read_mosaic(out / "true-poses")

@@ -56,17 +56,15 @@ def bilinear_sample(image: jax.Array, uv: jax.Array) -> jax.Array:
     (callers mask them).
     """
     height, width = image.shape[0], image.shape[1]
-    flat = image.reshape(height * width, -1).astype(jnp.float32)
+    flat = image.reshape(height * width, -1)  # gather in the stored dtype, convert 4 taps only
     u = jnp.clip(uv[..., 0].astype(jnp.float32), 0.0, width - 1.0)
     v = jnp.clip(uv[..., 1].astype(jnp.float32), 0.0, height - 1.0)
     u0 = jnp.minimum(jnp.floor(u), width - 2.0)
     v0 = jnp.minimum(jnp.floor(v), height - 2.0)
     du, dv = (u - u0)[..., None], (v - v0)[..., None]
     top_left = (v0 * width + u0).astype(jnp.int32)
-    p00 = flat[top_left]
-    p01 = flat[top_left + 1]
-    p10 = flat[top_left + width]
-    p11 = flat[top_left + width + 1]
+    p00, p01, p10, p11 = (flat[top_left + offset].astype(jnp.float32)
+                          for offset in (0, 1, width, width + 1))
     top = p00 + du * (p01 - p00)
     bottom = p10 + du * (p11 - p10)
     return top + dv * (bottom - top)
@@ -80,10 +78,11 @@ def wall_to_pixels(camera: FisheyeCamera, pose: Pose, grid: WallGrid, radius,
     ``margin_px`` inside the image circle and the sensor (so interpolation stays on valid
     pixels).
     """
-    theta = grid.theta()
-    z = grid.z()
-    p_world = wall_point(theta[None, :], z[:, None], radius)
-    p_cam = pose.apply_inverse(p_world)
+    # p_cam = Rᵀ(p − t) is separable: a term per column (x, y of the wall) plus one per row
+    # (its z), so the trigonometry and most arithmetic run on cols + rows values, not on all.
+    around = wall_point(grid.theta(), 0.0, radius) - pose.t  # [cols, 3]
+    along = grid.z()[:, None] * pose.R[2, :]  # [rows, 3]: (z e_z)ᵀ R = z · R[2, :]
+    p_cam = (around @ pose.R)[None, :, :] + along[:, None, :]
     uv = camera.project(p_cam)
     valid = camera.sees(p_cam) & camera.in_image(uv, margin_px)
     return uv, valid

@@ -64,7 +64,7 @@ def test_unroll_batch_matches_single_frames(rendered):
     batch_values, batch_mask = unroll_batch(np.stack([image, image]), CAMERA, poses, GRID, RADIUS)
     for k in range(2):
         values, mask = unroll(image, CAMERA, poses[k], GRID, RADIUS)
-        np.testing.assert_allclose(batch_values[k], values, atol=1e-4)
+        np.testing.assert_allclose(batch_values[k], values, rtol=1e-5, atol=1e-3)  # float32 op order
         np.testing.assert_array_equal(batch_mask[k], mask)
 
 

@@ -222,7 +222,9 @@ class FisheyeCamera:
         """Whether camera-frame points ``[..., 3]`` lie within the field of view (bool ``[...]``)."""
         p_cam = jnp.asarray(p_cam)
         r = jnp.hypot(p_cam[..., 0], p_cam[..., 1])
-        return jnp.arctan2(r, p_cam[..., 2]) <= self.max_incidence
+        # θ = atan2(r, z) ≤ θmax  ⟺  sin(θmax − θ) ≥ 0  ⟺  z sin θmax ≥ r cos θmax (θ, θmax ∈ [0, π])
+        limit = self.max_incidence
+        return p_cam[..., 2] * jnp.sin(limit) >= r * jnp.cos(limit)
 
     @functools.partial(jax.jit, static_argnames=("margin",))
     def in_image(self, uv: jax.Array, margin: float = 0.0) -> jax.Array:
