@@ -123,6 +123,25 @@ def test_bad_inspection_folders_give_one_clear_line(inspection, tmp_path, capsys
     code, _, err = run(capsys, "unroll", broken, "--out", tmp_path / "o")
     one_line_error(code, err, "00003.jpg")
 
+    (broken / "frames" / "00003.jpg").write_bytes(b"")
+    code, _, err = run(capsys, "unroll", broken, "--out", tmp_path / "o")
+    one_line_error(code, err, "00003.jpg", "empty")
+
+    (broken / "frames" / "00003.jpg").write_bytes(b"\xff\xd8 this is not a JPEG at all")
+    code, _, err = run(capsys, "unroll", broken, "--out", tmp_path / "o")
+    one_line_error(code, err, "00003.jpg", "decode")
+
+    meta["camera"]["circle_diameter_px"] = 400.0
+    (broken / "inspection.json").write_text(json.dumps(meta))
+    code, _, err = run(capsys, "info", broken)
+    one_line_error(code, err, "inspection.json", "camera.circle_diameter_px")
+
+    meta["camera"]["circle_diameter_px"] = 156.25
+    del meta["frames"]["count"]
+    (broken / "inspection.json").write_text(json.dumps(meta))
+    code, _, err = run(capsys, "info", broken)
+    one_line_error(code, err, "inspection.json", "frames.count")
+
     code, _, err = run(capsys, "info", tmp_path / "does-not-exist")
     one_line_error(code, err, "does-not-exist")
 
