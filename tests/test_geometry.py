@@ -389,5 +389,5 @@ def test_wall_grid_sidecar_round_trip_and_errors():
     assert grid.z0_m + grid.rows * grid.m_per_px >= 1.0 - 1e-12
     with pytest.raises(InputError, match="m.json: rows: missing"):
         WallGrid.from_sidecar({k: v for k, v in meta.items() if k != "rows"}, file="m.json")
-    with pytest.raises(InputError, match="cols: expected int"):
+    with pytest.raises(InputError, match="cols: expected an integer"):
         WallGrid.from_sidecar({**meta, "cols": "1200"})

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from sewer_jax.errors import InputError
+from sewer_jax.validate import require_int, require_number
 
 MODELS = ("equidistant", "kannala_brandt")
 _KB_KEYS = ("k1", "k2", "k3", "k4")
@@ -84,25 +85,8 @@ class FisheyeCamera:
         if not isinstance(block, Mapping):
             raise InputError(f"expected an object, got {type(block).__name__}", key=prefix)
 
-        def number(key: str, *, positive: bool = False, default: float | None = None) -> float:
-            if key not in block:
-                if default is not None:
-                    return default
-                raise InputError("missing required key", key=f"{prefix}.{key}")
-            value = block[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise InputError(f"expected a number, got {value!r}", key=f"{prefix}.{key}")
-            if positive and value <= 0:
-                raise InputError(f"must be positive, got {value!r}", key=f"{prefix}.{key}")
-            return float(value)
-
-        def integer(key: str) -> int:
-            value = block.get(key)
-            if key not in block:
-                raise InputError("missing required key", key=f"{prefix}.{key}")
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise InputError(f"expected a positive integer, got {value!r}", key=f"{prefix}.{key}")
-            return value
+        def number(key: str, positive: bool = False) -> float:
+            return require_number(block, key, file=None, prefix=prefix, positive=positive)
 
         if "model" not in block:
             raise InputError("missing required key", key=f"{prefix}.model")
@@ -110,7 +94,8 @@ class FisheyeCamera:
         if model not in MODELS:
             raise InputError(f"unknown camera model {model!r}; expected one of {', '.join(MODELS)}",
                              key=f"{prefix}.model")
-        width, height = integer("width"), integer("height")
+        width = require_int(block, "width", file=None, prefix=prefix)
+        height = require_int(block, "height", file=None, prefix=prefix)
         cx, cy = number("cx"), number("cy")
         diameter = number("circle_diameter_px", positive=True)
         fov = number("fov_deg", positive=True)
@@ -127,8 +112,8 @@ class FisheyeCamera:
         if model == "equidistant":
             return cls.equidistant(width, height, cx, cy, diameter, fov)
         k = tuple(number(name) for name in _KB_KEYS)
-        fx = number("fx", positive=True, default=f_default)
-        fy = number("fy", positive=True, default=f_default)
+        fx = number("fx", positive=True) if "fx" in block else f_default
+        fy = number("fy", positive=True) if "fy" in block else f_default
         return cls(cx=cx, cy=cy, fx=fx, fy=fy, k=k, circle_diameter_px=diameter, fov_deg=fov,
                    model=model, width=width, height=height)
 

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from sewer_jax.errors import InputError
+from sewer_jax.validate import require_int, require_number
 
 TWO_PI = 2.0 * math.pi
 
@@ -132,19 +133,12 @@ class WallGrid:
     @classmethod
     def from_sidecar(cls, meta: Mapping[str, Any], *, file=None) -> "WallGrid":
         """Read the grid from a SPEC §2 sidecar; missing or malformed keys raise InputError."""
-        values = {}
-        for key, kind in (("mm_per_px", float), ("z0_m", float), ("theta0_deg", float),
-                          ("rows", int), ("cols", int)):
-            if key not in meta:
-                raise InputError("missing required key", file=file, key=key)
-            value = meta[key]
-            ok = isinstance(value, int) if kind is int else isinstance(value, (int, float))
-            if isinstance(value, bool) or not ok:
-                raise InputError(f"expected {kind.__name__}, got {value!r}", file=file, key=key)
-            values[key] = kind(value)
-        if values["mm_per_px"] <= 0 or values["cols"] <= 0 or values["rows"] < 0:
-            raise InputError("mm_per_px and cols must be positive, rows non-negative", file=file,
-                             key="mm_per_px" if values["mm_per_px"] <= 0 else "cols")
+        values = {key: require_number(meta, key, file=file, positive=positive)
+                  for key, positive in (("mm_per_px", True), ("z0_m", False), ("theta0_deg", False))}
+        values.update(rows=require_int(meta, "rows", file=file, positive=False),
+                      cols=require_int(meta, "cols", file=file))
+        if values["rows"] < 0:
+            raise InputError(f"must not be negative, got {values['rows']}", file=file, key="rows")
         return cls(**values)
 
 

@@ -18,7 +18,8 @@ import numpy as np
 
 from sewer_jax.errors import InputError
 from sewer_jax.geometry.cylinder import WallGrid
-from sewer_jax.io._common import read_bytes, read_json_object, require_int, require_number
+from sewer_jax.io._common import read_bytes, read_json_object
+from sewer_jax.validate import require_int, require_number
 from sewer_jax.io.atomic import atomic_write_bytes, atomic_write_json
 
 _FORMATS = {".png": ".png", ".jpg": ".jpg", ".jpeg": ".jpg"}

@@ -14,15 +14,10 @@ from typing import Any, Iterator, Mapping
 
 from sewer_jax.errors import InputError
 from sewer_jax.geometry.camera import FisheyeCamera
-from sewer_jax.io._common import (
-    optional_str,
-    read_json_object,
-    require_int,
-    require_number,
-    require_object,
-)
+from sewer_jax.io._common import read_json_object
 from sewer_jax.io.atomic import atomic_write_json
 from sewer_jax.io.frames import FrameSource, PatternFrames, VideoFrames
+from sewer_jax.validate import optional_str, require_int, require_number, require_object
 
 FORMAT = "sewer-jax/inspection@1"
 INSPECTION_JSON = "inspection.json"
