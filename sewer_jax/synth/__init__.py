@@ -17,3 +17,21 @@ __all__ = [
     "render_frames", "render_truth_wall", "render_wall", "smooth_wall", "wavy_trajectory",
     "write_analytic_inspection",
 ]
+
+# The procedural wall (materials, defects, exact labels): sewer_jax.synth.wall.
+from sewer_jax.synth.wall import (  # noqa: E402
+    CLASS_NAMES,
+    MATERIALS,
+    WallLayout,
+    WallRegion,
+    WallSpec,
+    iter_wall_sections,
+    make_layout,
+    paint_region,
+    paint_wall,
+)
+
+__all__ += [
+    "CLASS_NAMES", "MATERIALS", "WallLayout", "WallRegion", "WallSpec", "iter_wall_sections",
+    "make_layout", "paint_region", "paint_wall",
+]
