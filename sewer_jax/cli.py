@@ -17,7 +17,7 @@ from sewer_jax import __version__
 EXIT_INPUT_ERROR = 2
 
 
-def _progress(label: str):
+def _progress(label: str, unit: str = "frames"):
     """A one-line progress counter on stderr (redrawn in place on a terminal)."""
     started = time.perf_counter()
     interactive = sys.stderr.isatty()
@@ -26,7 +26,7 @@ def _progress(label: str):
         if interactive or done == total:
             rate = done / max(time.perf_counter() - started, 1e-9)
             end = "\n" if done == total else ""
-            print(f"\r  {label}: {done}/{total} frames ({rate:.1f}/s)", end=end, file=sys.stderr,
+            print(f"\r  {label}: {done}/{total} {unit} ({rate:.1f}/s)", end=end, file=sys.stderr,
                   flush=True)
     return report
 
@@ -81,6 +81,44 @@ def cmd_demo(args) -> int:
           f"{result.axis_error:.2f}, true poses {result.true_pose_error:.2f}")
     print(f"inspection:  {result.inspection}")
     print(f"comparison:  {result.comparison}")
+    return 0
+
+
+def _value_error_as_input(fn):
+    """Spec validation raises ValueError; on the command line it is a bad argument."""
+    from sewer_jax.errors import InputError
+
+    try:
+        return fn()
+    except ValueError as err:
+        raise InputError(str(err), key="arguments") from None
+
+
+def cmd_synth(args) -> int:
+    from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+
+    _config(args)
+    spec = SynthSpec(frames=args.frames, seed=args.seed, preset=args.preset,
+                     diameter_mm=args.diameter_mm, material=args.material,
+                     jpeg_quality=args.jpeg_quality, size_px=args.size,
+                     spacing_mm=args.spacing_mm)
+    spec = _value_error_as_input(spec.resolved)
+    started = time.perf_counter()
+    out = write_synthetic_inspection(args.out, spec, progress=_progress("render"))
+    print(f"wrote {out} ({spec.frames} frames, preset {spec.preset}, DN{spec.diameter_mm:g} "
+          f"{spec.material}, JPEG q{spec.jpeg_quality}) in {time.perf_counter() - started:.1f} s")
+    return 0
+
+
+def cmd_synth_dataset(args) -> int:
+    from sewer_jax.synth.dataset import DatasetSpec, write_dataset
+
+    _config(args)
+    spec = DatasetSpec(walls=args.walls, seed=args.seed, length_m=args.length_m,
+                       diameter_mm=args.diameter_mm)
+    _value_error_as_input(spec.validate)
+    out = write_dataset(args.out, spec, progress=_progress("walls", unit="walls"))
+    print(f"wrote {out} ({spec.walls} walls)")
     return 0
 
 
@@ -139,6 +177,41 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--size", type=_int_at_least(64), default=1024, help="frame size in px (default: 1024)")
     _add_config_options(demo)
     demo.set_defaults(run=cmd_demo)
+
+    synth = commands.add_parser(
+        "synth", help="render a synthetic inspection with exact ground truth",
+        description="Paint a sewer wall (nine classes), drive a robot through it and render "
+                    "its fisheye frames with flash, noise and JPEG; writes an inspection folder "
+                    "with truth/ (poses.csv, wall, labels).")
+    synth.add_argument("out", metavar="OUT", type=Path, help="inspection folder to create")
+    synth.add_argument("--frames", type=_int_at_least(2), default=120,
+                       help="frames to render (default: 120, i.e. 6 m at 5 cm)")
+    synth.add_argument("--seed", type=_int_at_least(0), default=0)
+    synth.add_argument("--preset", choices=("easy", "paper", "hard"), default="paper",
+                       help="difficulty (default: paper: DN300 stoneware, JPEG q30, 5 cm)")
+    synth.add_argument("--diameter-mm", type=float, help="pipe diameter, 200..500 (preset's)")
+    synth.add_argument("--material", choices=("stoneware", "concrete"), help="(preset's)")
+    synth.add_argument("--jpeg-quality", type=int, help="JPEG quality 1..100 (preset's)")
+    synth.add_argument("--size", type=_int_at_least(64), default=1024,
+                       help="frame size in px (default: 1024)")
+    synth.add_argument("--spacing-mm", type=float, default=50.0,
+                       help="nominal distance between frames (default: 50)")
+    _add_config_options(synth)
+    synth.set_defaults(run=cmd_synth)
+
+    dataset = commands.add_parser(
+        "synth-dataset", help="write a synthetic segmentation dataset (SPEC §7)",
+        description="Paint N walls and cut them into 600x1200 chunks with labels, spread "
+                    "over train/val/test (about 70/15/15; a wall never spans two splits).")
+    dataset.add_argument("out", metavar="OUT", type=Path, help="dataset folder to create")
+    dataset.add_argument("--walls", type=_int_at_least(3), required=True)
+    dataset.add_argument("--seed", type=_int_at_least(0), required=True)
+    dataset.add_argument("--length-m", type=float, default=24.0,
+                         help="length of each wall (default: 24)")
+    dataset.add_argument("--diameter-mm", type=float,
+                         help="one diameter for all walls (default: each draws from 200..500)")
+    _add_config_options(dataset)
+    dataset.set_defaults(run=cmd_synth_dataset)
 
     info = commands.add_parser("info", help="validate an inspection folder and summarise it")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)

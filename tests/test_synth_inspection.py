@@ -1,0 +1,128 @@
+"""Synthetic inspections and datasets on disk: SPEC layouts, exact truth, seeds, arguments."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sewer_jax import io
+from sewer_jax.cli import main
+from sewer_jax.synth.dataset import DatasetSpec, split_walls, write_dataset
+from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+
+TINY = SynthSpec(frames=6, seed=3, size_px=160, batch_frames=4)
+
+
+def digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return write_synthetic_inspection(tmp_path_factory.mktemp("synth") / "a", TINY)
+
+
+def test_synthetic_inspection_is_a_valid_inspection_with_truth(tiny):
+    inspection = io.load_inspection(tiny)
+    assert inspection.frame_count == 6 and inspection.spacing_mm == 50.0
+    assert inspection.material == "stoneware" and inspection.diameter_mm == 300.0
+    frame = inspection.frames[0]
+    assert frame.shape == (160, 160, 3) and frame.max() > 100  # lit by the flash
+    meta = json.loads((tiny / "inspection.json").read_text())
+    assert meta["synthetic"]["preset"] == "paper" and meta["synthetic"]["jpeg_quality"] == 30
+    poses = io.read_poses_csv(tiny / "truth" / "poses.csv", expected_count=6)
+    assert poses.t[0, 2] == 0.0
+
+
+def test_wall_and_labels_share_one_grid_covering_the_drive(tiny):
+    wall, grid, wall_meta = io.read_mosaic(tiny / "truth", stem="wall")
+    labels, label_grid, _ = io.read_mosaic(tiny / "truth", stem="labels", unchanged=True)
+    assert grid == label_grid and labels.shape == wall.shape[:2] and labels.dtype == np.uint8
+    assert labels.max() <= 8
+    poses = io.read_poses_csv(tiny / "truth" / "poses.csv")
+    assert grid.z0_m < 0 and grid.z0_m + grid.rows * grid.m_per_px > poses.t[-1, 2]
+    assert wall_meta["diameter_mm"] == 300.0
+    assert (labels[:20] == 8).all()  # the start shaft
+
+
+def test_same_seed_gives_identical_files(tiny, tmp_path):
+    again = write_synthetic_inspection(tmp_path / "b", TINY)
+    assert digest(again) == digest(tiny)
+    other = write_synthetic_inspection(tmp_path / "c", SynthSpec(**{**TINY.__dict__, "seed": 4}))
+    assert digest(other)["frames/00000.jpg"] != digest(tiny)["frames/00000.jpg"]
+
+
+def test_presets_and_overrides_resolve():
+    hard = SynthSpec(preset="hard").resolved()
+    assert hard.material == "concrete" and hard.jpeg_quality == 15
+    custom = SynthSpec(diameter_mm=400, material="concrete", jpeg_quality=20).resolved()
+    assert (custom.diameter_mm, custom.material, custom.jpeg_quality) == (400.0, "concrete", 20)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(preset="medium"), "unknown preset"), (dict(diameter_mm=100), "diameter_mm"),
+    (dict(material="pvc"), "material"), (dict(jpeg_quality=0), "jpeg_quality"),
+    (dict(frames=1), "frames")])
+def test_bad_synth_specs(bad, message):
+    with pytest.raises(ValueError, match=message):
+        SynthSpec(**bad).resolved()
+
+
+def test_cli_synth_and_its_argument_errors(tmp_path, capsys):
+    code = main(["synth", str(tmp_path / "cli"), "--frames", "4", "--size", "128",
+                 "--preset", "easy", "--seed", "1"])
+    assert code == 0 and (tmp_path / "cli" / "frames" / "00003.jpg").is_file()
+    assert "preset easy" in capsys.readouterr().out
+    code = main(["synth", str(tmp_path / "bad"), "--diameter-mm", "90"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "diameter_mm must be within 200..500" in err[0]
+    with pytest.raises(SystemExit) as exit_:
+        main(["synth", str(tmp_path / "bad"), "--preset", "medium"])
+    assert exit_.value.code == 2
+    with pytest.raises(SystemExit):
+        main(["synth", str(tmp_path / "bad"), "--frames", "1"])
+
+
+# ---------------------------------------------------------------------- dataset
+def test_split_walls_keeps_every_split_and_whole_walls():
+    rng = np.random.default_rng(0)
+    for count in (3, 4, 7, 20, 41):
+        splits = split_walls(count, rng)
+        assert len(splits) == count and set(splits) == {"train", "val", "test"}
+        assert splits.count("train") >= round(0.6 * count) - 1
+
+
+def test_dataset_layout_and_exact_labels(tmp_path, capsys):
+    code = main(["synth-dataset", str(tmp_path / "ds"), "--walls", "3", "--seed", "5",
+                 "--length-m", "2.0", "--diameter-mm", "300"])
+    assert code == 0
+    meta = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert meta["format"] == "sewer-jax/dataset@1" and meta["chunk"] == [600, 1200]
+    assert meta["classes"][0] == "background" and len(meta["classes"]) == 9
+    assert meta["mm_per_px"] == pytest.approx(np.pi * 300 / 1200)
+    seeds = [w["seed"] for split in ("train", "val", "test") for w in meta["walls"][split]]
+    assert len(set(seeds)) == 3  # a wall never spans two splits
+    for split in ("train", "val", "test"):
+        images = sorted((tmp_path / "ds" / split / "images").glob("*.png"))
+        labels = sorted((tmp_path / "ds" / split / "labels").glob("*.png"))
+        assert images and [p.name for p in images] == [p.name for p in labels]
+        image, label = io.read_image(images[0]), io.read_image(labels[0], unchanged=True)
+        assert image.shape == (600, 1200, 3) and label.shape == (600, 1200)
+        assert label.dtype == np.uint8 and label.max() <= 8
+
+
+def test_dataset_argument_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["synth-dataset", str(tmp_path / "x"), "--walls", "2", "--seed", "0"])
+    code = main(["synth-dataset", str(tmp_path / "x"), "--walls", "3", "--seed", "0",
+                 "--length-m", "0.1"])
+    assert code == 2 and "length_m" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="walls"):
+        DatasetSpec(walls=1).validate()
+    with pytest.raises(ValueError, match="diameter_mm"):
+        write_dataset(tmp_path / "y", DatasetSpec(walls=3, diameter_mm=600))
