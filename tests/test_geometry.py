@@ -391,3 +391,23 @@ def test_wall_grid_sidecar_round_trip_and_errors():
         WallGrid.from_sidecar({k: v for k, v in meta.items() if k != "rows"}, file="m.json")
     with pytest.raises(InputError, match="cols: expected an integer"):
         WallGrid.from_sidecar({**meta, "cols": "1200"})
+
+
+# ---------------------------------------------------------------------- fast math
+def test_fast_atan2_matches_the_library_in_every_quadrant():
+    from sewer_jax.geometry.fastmath import atan2
+
+    rng = np.random.default_rng(11)
+    y = np.concatenate([rng.normal(size=20000), [0.0, 1.0, -1.0, 0.0, 1e-30, 3.0]])
+    x = np.concatenate([rng.normal(size=20000), [1.0, 0.0, 0.0, -1.0, 1.0, 3.0]])
+    with jax.enable_x64(False):
+        fast = np.asarray(atan2(jnp.asarray(y, jnp.float32), jnp.asarray(x, jnp.float32)), np.float64)
+        grad = jax.vmap(jax.grad(atan2, argnums=(0, 1)))(jnp.asarray(y, jnp.float32),
+                                                          jnp.asarray(x, jnp.float32))
+    exact = np.arctan2(y, x)
+    assert np.max(np.abs(fast - exact)) < 2e-6
+    r2 = x * x + y * y
+    np.testing.assert_allclose(np.asarray(grad[0])[:20000], (x / r2)[:20000], rtol=1e-3, atol=1e-4)
+    # float64 takes the exact library path.
+    exact64 = np.asarray(atan2(jnp.asarray(y), jnp.asarray(x)))
+    np.testing.assert_allclose(exact64, exact, rtol=0, atol=1e-15)

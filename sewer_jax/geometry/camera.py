@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from sewer_jax.errors import InputError
+from sewer_jax.geometry.fastmath import atan2
 from sewer_jax.validate import require_int, require_number
 
 MODELS = ("equidistant", "kannala_brandt")
@@ -172,7 +173,7 @@ class FisheyeCamera:
         r2 = x * x + y * y
         near_axis = (z > 0) & (r2 < (_AXIS_EPS * z) ** 2)
         r = jnp.sqrt(jnp.where(near_axis | (r2 == 0), 1.0, r2))
-        theta = jnp.arctan2(r, z)
+        theta = atan2(r, z)
         scale_far = self.distort(theta) / r
         # Near the axis θ ≈ r/z: θ_d/r → (1/z)(1 - r²/3z²)(1 + k1 θ²), θ ≈ r/z.
         z_safe = jnp.where(near_axis, z, 1.0)

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from sewer_jax.errors import InputError
+from sewer_jax.geometry.fastmath import atan2
 from sewer_jax.validate import require_int, require_number
 
 TWO_PI = 2.0 * math.pi
@@ -59,7 +60,7 @@ def wall_point(theta: jax.Array, z: jax.Array, radius) -> jax.Array:
 @jax.jit
 def wall_coords(p_world: jax.Array) -> tuple[jax.Array, jax.Array]:
     """World point ``[..., 3]`` → ``(theta in [0, 2π), z)``: clock angle and axial position."""
-    theta = jnp.arctan2(p_world[..., 0], -p_world[..., 1])
+    theta = atan2(p_world[..., 0], -p_world[..., 1])
     return jnp.mod(theta, TWO_PI), p_world[..., 2]
 
 
