@@ -149,20 +149,21 @@ class RollingWall:
     def count(self) -> int:
         return math.ceil(self.grid.rows / self.section_rows)
 
-    def window(self, z_from: float, z_to: float) -> WallTexture:
-        """The sections covering ``[z_from, z_to]`` (clipped to the wall) as one texture; older
-        sections are dropped."""
+    def window(self, z_from: float, z_to: float, min_sections: int = 1) -> WallTexture:
+        """The sections covering ``[z_from, z_to]`` as one texture, padded (past the wall's end)
+        to at least ``min_sections`` so that every window has the same shape; older sections
+        are dropped."""
         rows = (np.array([z_from, z_to]) - float(self.grid.z0_m)) / self.grid.m_per_px
         first = int(np.clip(rows[0] // self.section_rows, 0, self.count - 1))
         last = int(np.clip(rows[1] // self.section_rows, 0, self.count - 1))
         for k in [k for k in self.sections if k < first]:
             del self.sections[k]
         parts = [self._section(k) for k in range(first, last + 1)]
-        texture = WallTexture.from_arrays(
+        return WallTexture.from_arrays(
             np.concatenate([p.rgb for p in parts]), np.concatenate([p.height_mm for p in parts]),
             np.concatenate([p.gloss for p in parts]), float(parts[0].grid.z0_m),
-            self.grid.mm_per_px)
-        return texture
+            self.grid.mm_per_px,
+            pad_to_rows=max(min_sections, last - first + 1) * self.section_rows)
 
 
 def _wall_spec(spec: SynthSpec, poses: Pose) -> WallSpec:
@@ -206,11 +207,15 @@ def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: f
     sensor = SensorRays.of(camera)
     settings = preset.render
     noise_key = jax.random.PRNGKey(spec.seed)
+    # Windows of one length (unless a batch travels unusually far) keep one compiled renderer.
+    typical_span = _BEHIND_M + settings.view_distance_m + 1.5 * spec.batch_frames * spec.spacing_mm / 1000
+    window_sections = math.ceil(typical_span / _SECTION_M) + 1
 
     for first in range(0, spec.frames, spec.batch_frames):
         index = np.minimum(np.arange(first, first + spec.batch_frames), spec.frames - 1)
         z = poses.t[index, 2]
-        texture = wall.window(z.min() - _BEHIND_M, z.max() + settings.view_distance_m)
+        texture = wall.window(z.min() - _BEHIND_M, z.max() + settings.view_distance_m,
+                              min_sections=window_sections)
         # Relative to the texture's start, so float32 stays exact far down the pipe.
         origin = float(texture.z0_m)
         batch = Pose(jnp.asarray(poses.R[index], jnp.float32),

@@ -73,7 +73,7 @@ class RenderSettings:
 
     exposure: float = 1.25          # grey level (/255) of a white wall at d = r, head-on
     specular: float = 0.6           # strength of flash highlights on glossy (wet, glazed) wall
-    shininess: float = 40.0         # Blinn–Phong exponent of those highlights
+    shininess: int = 40             # Blinn–Phong exponent (an integer: x ** n is n multiplies, not exp∘log)
     vignetting: float = 0.35        # brightness lost at the image circle's edge
     read_noise: float = 2.0         # sensor noise, grey levels (1 sigma) ...
     shot_noise: float = 0.6         # ... plus this × brightness in variance (photon noise)
@@ -92,10 +92,19 @@ class WallTexture:
     channels: jax.Array
     height_mm: jax.Array
     z0_m: jax.Array
+    rows_valid: jax.Array  # rows past this are padding (seen as "beyond the wall": black)
     mm_per_px: float
 
     @classmethod
-    def from_arrays(cls, rgb, height_mm, gloss, z0_m: float, mm_per_px: float) -> "WallTexture":
+    def from_arrays(cls, rgb, height_mm, gloss, z0_m: float, mm_per_px: float,
+                    pad_to_rows: int | None = None) -> "WallTexture":
+        """``pad_to_rows`` pads the region with unseen rows so that windows of different length
+        share one shape (and one compiled renderer)."""
+        rows = np.shape(height_mm)[0]
+        if pad_to_rows is not None and pad_to_rows > rows:
+            pad = pad_to_rows - rows
+            rgb, height_mm, gloss = (np.pad(a, ((0, pad),) + ((0, 0),) * (np.ndim(a) - 1))
+                                     for a in (rgb, height_mm, gloss))
         height = jnp.asarray(height_mm, jnp.float32)
         # Slopes by central differences; around the pipe they wrap (column cols−1 meets 0).
         slope_z = jnp.gradient(height, axis=0) / mm_per_px
@@ -105,7 +114,7 @@ class WallTexture:
             jnp.asarray(gloss, jnp.float32)[..., None], slope_z[..., None], slope_s[..., None],
         ], axis=-1)
         return cls(channels=channels, height_mm=height, z0_m=jnp.asarray(z0_m, jnp.float32),
-                   mm_per_px=float(mm_per_px))
+                   rows_valid=jnp.asarray(rows, jnp.int32), mm_per_px=float(mm_per_px))
 
     @classmethod
     def from_region(cls, region) -> "WallTexture":
@@ -118,7 +127,7 @@ class WallTexture:
         n_rows, n_cols = self.height_mm.shape
         row = (z - self.z0_m) * (1000.0 / self.mm_per_px)
         col = jnp.mod(theta, TWO_PI) * (n_cols / TWO_PI)
-        inside = (row >= 0) & (row <= n_rows - 1)
+        inside = (row >= 0) & (row <= self.rows_valid - 1)
         row = jnp.clip(row, 0.0, n_rows - 1.001)
         r0, c0 = jnp.floor(row), jnp.floor(col)
         wr, wc = row - r0, col - c0
@@ -140,7 +149,8 @@ class WallTexture:
         return top * (1 - wr) + bottom * wr, inside
 
 
-jax.tree_util.register_dataclass(WallTexture, data_fields=["channels", "height_mm", "z0_m"],
+jax.tree_util.register_dataclass(WallTexture,
+                                 data_fields=["channels", "height_mm", "z0_m", "rows_valid"],
                                  meta_fields=["mm_per_px"])
 
 
@@ -196,17 +206,16 @@ def _shade(pose: Pose, sensor: SensorRays, texture: WallTexture, radius,
     values, inside = jax.lax.optimization_barrier(texture.sample(texture.channels, theta, z))
     albedo, gloss = values[..., :3], values[..., 4]
     slope_z, slope_s = values[..., 5], values[..., 6]
-    # Inward surface normal of the height field: −(e_rho + h_s e_theta + h_z e_z), normalised.
-    # e_rho = (sin θ, −cos θ, 0) and e_theta = (cos θ, sin θ, 0), read off the hit point.
+    # Inward surface normal of the height field, −(e_rho + h_s e_theta + h_z e_z) normalised,
+    # with e_rho = (sin θ, −cos θ, 0) and e_theta = (cos θ, sin θ, 0) read off the hit point.
+    # Written per component: stacking [P, 3] vectors made this step 5× slower on XLA:CPU.
     rho = jnp.maximum(jnp.hypot(hit[..., 0], hit[..., 1]), 1e-9)
     sin_t, minus_cos_t = hit[..., 0] / rho, hit[..., 1] / rho
-    zero = jnp.zeros_like(rho)
-    e_rho = jnp.stack([sin_t, minus_cos_t, zero], -1)
-    e_theta = jnp.stack([-minus_cos_t, sin_t, zero], -1)
-    e_z = jnp.array([0.0, 0.0, 1.0], jnp.float32)
-    normal = -(e_rho + slope_s[..., None] * e_theta + slope_z[..., None] * e_z)
-    normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
-    cos_incidence = jnp.clip(jnp.sum(normal * -direction, axis=-1), 0.0, 1.0)
+    nx = -(sin_t - slope_s * minus_cos_t)
+    ny = -(minus_cos_t + slope_s * sin_t)
+    nz = -slope_z
+    towards_camera = -(nx * direction[..., 0] + ny * direction[..., 1] + nz * direction[..., 2])
+    cos_incidence = jnp.clip(towards_camera * jax.lax.rsqrt(nx * nx + ny * ny + nz * nz), 0.0, 1.0)
     falloff = (radius / jnp.maximum(distance, 1e-3)) ** 2
     highlight = settings.specular * gloss * cos_incidence ** settings.shininess
     light = falloff * settings.exposure * 255.0
