@@ -11,8 +11,6 @@ otherwise write: the same ray–cylinder geometry in NumPy with the wall looked 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
@@ -21,14 +19,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).parent))
-from unroll import machine  # noqa: E402  (the benchmarks share their machine report)
+from common import write_results
 
-from sewer_jax.geometry import Pose, WallGrid  # noqa: E402
-from sewer_jax.synth import default_camera  # noqa: E402
-from sewer_jax.synth.render import RenderSettings, SensorRays, WallTexture, render_photos  # noqa: E402
-from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory  # noqa: E402
-from sewer_jax.synth.wall import WallSpec, iter_wall_sections, make_layout, paint_region  # noqa: E402
+from sewer_jax.geometry import Pose, WallGrid
+from sewer_jax.synth import default_camera
+from sewer_jax.synth.render import RenderSettings, SensorRays, WallTexture, render_photos
+from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory
+from sewer_jax.synth.wall import WallSpec, iter_wall_sections, make_layout, paint_region
 
 DIAMETER_MM = 300.0
 RADIUS = DIAMETER_MM / 2000.0
@@ -46,8 +43,12 @@ def numpy_render(camera, rays_cam, index, R, t, wall_rgb, grid: WallGrid, settin
     theta = np.mod(np.arctan2(hit[:, 0], -hit[:, 1]), 2 * np.pi)
     col = (theta * grid.cols / (2 * np.pi)).astype(np.float32)
     row = ((hit[:, 2] - grid.z0_m) / grid.m_per_px).astype(np.float32)
-    albedo = cv2.remap(wall_rgb, col[None], row[None], cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_CONSTANT)[0].astype(np.float32) / 255
+    # cv2.remap maps must be < 32767 on a side: lay the rays out as rows of 1024.
+    pad = (-col.size) % 1024
+    maps = [np.pad(m, (0, pad)).reshape(-1, 1024) for m in (col, row)]
+    albedo = cv2.remap(wall_rgb, maps[0], maps[1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT).reshape(-1, 3)[:col.size]
+    albedo = albedo.astype(np.float32) / 255
     cos_inc = np.clip(-(d[:, 0] * hit[:, 0] + d[:, 1] * hit[:, 1]) / RADIUS, 0, 1)
     value = albedo * (cos_inc * (RADIUS / lam) ** 2 * settings.exposure * 255)[:, None]
     value += rng.normal(0, settings.read_noise, value.shape)
@@ -84,7 +85,7 @@ def main(argv=None) -> dict:
     index, rays = np.asarray(sensor.index), np.asarray(sensor.rays, np.float64)
     start = time.perf_counter()
     for k in range(frames):
-        baseline = numpy_render(camera, rays, index, np.asarray(poses.R[k]), np.asarray(poses.t[k]),
+        numpy_render(camera, rays, index, np.asarray(poses.R[k]), np.asarray(poses.t[k]),
                                 region.rgb, region.grid, settings, rng)
     numpy_seconds = (time.perf_counter() - start) / frames
 
@@ -112,7 +113,6 @@ def main(argv=None) -> dict:
         "wall_m": args.wall_m, "wall_rows": rows, "wall_cols": 1200,
         "wall_seconds": wall_seconds, "wall_m_per_s": args.wall_m / wall_seconds,
         "wall_class_fractions": (counts / counts.sum()).tolist(),
-        "machine": machine(),
     }
     print(f"{'step':52s} {'ms/frame':>9s} {'frames/s':>9s}")
     print(f"{'JAX render (relief, flash, vignetting, noise)':52s} {results['jax_ms_per_frame']:9.1f} "
@@ -122,9 +122,7 @@ def main(argv=None) -> dict:
     print(f"{'JPEG encode, quality 30':52s} {results['jpeg_q30_ms_per_frame']:9.1f}")
     print(f"painting a {args.wall_m:g} m DN300 wall ({rows} x 1200 px, in 5 m sections): "
           f"{wall_seconds:.1f} s ({results['wall_m_per_s']:.1f} m/s)")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    write_results(args.json, results)
     return results
 
 

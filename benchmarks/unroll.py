@@ -12,19 +12,14 @@ the axis assumption, where every frame has the same map), for scale.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
-import platform
-import statistics
-import sys
-import time
 from pathlib import Path
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import timed, write_results
 
 from sewer_jax.geometry import Pose, rot_x, rot_y
 from sewer_jax.synth import default_camera
@@ -54,29 +49,6 @@ def numpy_maps(camera, R: np.ndarray, t: np.ndarray, grid: UnrollGrid):
 def opencv_unroll(image, camera, R, t, grid):
     map_u, map_v = numpy_maps(camera, R, t, grid)
     return cv2.remap(image, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-
-
-def timed(fn, repeat: int) -> float:
-    """Median wall time of ``fn()`` in ms over ``repeat`` runs (after one warm-up)."""
-    fn()
-    samples = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - start) * 1000.0)
-    return statistics.median(samples)
-
-
-def machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": sys.version.split()[0],
-            "jax": jax.__version__, "jax_backend": jax.default_backend(),
-            "opencv": cv2.__version__, "numpy": np.__version__, "opencv_threads": cv2.getNumThreads()}
 
 
 def main(argv=None) -> dict:
@@ -124,7 +96,6 @@ def main(argv=None) -> dict:
     results["ratio_opencv_over_jax"] = results["opencv_ms_per_frame"] / results["jax_ms_per_frame"]
     results["ratio_batch_opencv_over_jax"] = (results["opencv_batch_ms_per_frame"]
                                               / results["jax_batch_ms_per_frame"])
-    results["machine"] = machine()
 
     print(f"unroll of one {results['frame']} frame into a {results['band']} band "
           f"(routes agree to {agreement:.2f} grey levels on average)")
@@ -138,9 +109,7 @@ def main(argv=None) -> dict:
         print(f"{label:44s} {results[key]:9.2f}")
     print(f"OpenCV route / JAX: single {results['ratio_opencv_over_jax']:.2f}x, "
           f"batch {results['ratio_batch_opencv_over_jax']:.2f}x")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    write_results(args.json, results)
     return results
 
 

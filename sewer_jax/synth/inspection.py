@@ -57,7 +57,7 @@ class Preset:
 
 
 PRESETS: dict[str, Preset] = {
-    "easy": Preset(300.0, "stoneware", 60,
+    "easy": Preset(300.0, "stoneware", 40,
                    dict(wander_m=0.004, tilt_deg=1.0, roll_deg=1.0, odometry_noise=0.01,
                         slip_probability=0.0, jerk_probability=0.0),
                    RenderSettings(read_noise=1.0, shot_noise=0.3),
