@@ -1,0 +1,96 @@
+"""Pairwise poses: Gauss–Newton on the 10 unknowns inside RANSAC."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sewer_jax.geometry import Pose, rot_z, wall_point
+from sewer_jax.synth import default_camera
+from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory
+from sewer_jax.tracking import to_spec_gauge
+from sewer_jax.tracking.pair import PairConfig, solve_pair
+
+RADIUS = 0.15
+CAMERA = default_camera(1024)
+
+
+def observe(pose: Pose, points, rng, noise_px):
+    """Unit camera rays of wall points as a feature detector would see them (pixel noise)."""
+    p = np.asarray(pose.apply_inverse(points))
+    uv = np.asarray(CAMERA.project(jnp.asarray(p))) + rng.normal(0, noise_px, (len(p), 2))
+    return np.array(CAMERA.unproject(jnp.asarray(uv)))
+
+
+def make_pair(seed, count=150, outliers=0.0, noise_px=0.3, off_wall=0.0):
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(seed)
+        truth = robot_trajectory(TrajectorySpec(count=2, seed=seed, tilt_deg=4.0))
+        poses = Pose(jnp.asarray(truth.R), jnp.asarray(truth.t))
+        theta = rng.uniform(0, 2 * np.pi, count)
+        z = float(poses.t[1, 2]) + rng.uniform(0.02, 0.12, count)
+        radius = np.full(count, RADIUS)
+        bulge = rng.random(count) < off_wall  # e.g. a root hanging 3-6 cm into the pipe
+        radius[bulge] -= rng.uniform(0.03, 0.06, bulge.sum())
+        points = jnp.stack([radius * np.sin(theta), -radius * np.cos(theta), z], -1)
+        rays_a, rays_b = observe(poses[0], points, rng, noise_px), observe(poses[1], points, rng, noise_px)
+        bad = rng.random(count) < outliers
+        rays_b[bad] = observe(poses[1], points[rng.permutation(count)], rng, noise_px)[bad]
+        roll_a = np.arctan2(truth.R[0, 1, 0], truth.R[0, 0, 0])
+        start_a = Pose(np.asarray(rot_z(roll_a)), np.array([0.0, 0.0, truth.t[0, 2]]))
+        start_b = Pose(np.eye(3), np.array([0.0, 0.0, truth.t[0, 2] + 0.05]))
+        return truth, start_a, start_b, rays_a, rays_b, ~(bad | bulge)
+
+
+def errors(result, truth):
+    """Lateral (mm), rotation (deg) and axial-step (mm) errors after aligning both pairs in the
+    SPEC gauge (a roll about and a shift along the axis are unobservable)."""
+    with jax.enable_x64(True):
+        est = to_spec_gauge(Pose.stack([result.pose_a, result.pose_b]))
+        ref = to_spec_gauge(Pose(jnp.asarray(truth.R), jnp.asarray(truth.t)))
+    lateral = np.abs(np.asarray(est.t[:, :2] - ref.t[:, :2])).max() * 1000
+    relative = np.einsum("kji,kjl->kil", np.asarray(est.R), np.asarray(ref.R))
+    rotation = np.degrees(np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1, 1))).max()
+    axial = abs(float(est.t[1, 2] - ref.t[1, 2])) * 1000
+    return lateral, rotation, axial
+
+
+def test_clean_pair_recovers_the_true_poses():
+    truth, a, b, rays_a, rays_b, _ = make_pair(0)
+    result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS)
+    lateral, rotation, axial = errors(result, truth)
+    assert bool(result.ok) and int(result.inlier_count) >= 140
+    # One pair sees a narrow ring of wall, so lateral offset and tilt are correlated; the chain
+    # (each frame in two pairs) tightens this. Noise-free data is fitted exactly (next test).
+    assert lateral < 0.5 and rotation < 0.2 and axial < 0.2
+    assert float(result.rms_mm) < 0.5
+
+
+def test_noise_free_pair_is_solved_exactly():
+    truth, a, b, rays_a, rays_b, _ = make_pair(0, noise_px=0.0)
+    result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS,
+                        config=PairConfig(gauss_newton_steps=20))
+    lateral, rotation, axial = errors(result, truth)
+    assert lateral < 1e-6 and rotation < 1e-6 and axial < 1e-6
+
+
+@pytest.mark.parametrize("outliers, off_wall", [(0.3, 0.0), (0.1, 0.25)])
+def test_ransac_rejects_mismatches_and_points_off_the_cylinder(outliers, off_wall):
+    truth, a, b, rays_a, rays_b, good = make_pair(1, count=200, outliers=outliers, off_wall=off_wall)
+    result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS)
+    lateral, rotation, axial = errors(result, truth)
+    inliers = np.asarray(result.inliers)
+    assert lateral < 1.0 and rotation < 0.5 and axial < 0.3
+    assert (inliers & ~good).sum() <= 0.05 * good.sum()  # few wrong matches accepted
+    assert (inliers & good).sum() >= 0.9 * good.sum()    # nearly all right ones kept
+
+
+def test_too_few_matches_return_the_start_flagged():
+    truth, a, b, rays_a, rays_b, _ = make_pair(2, count=20)
+    mask = np.zeros(20, bool)
+    mask[:5] = True
+    result = solve_pair(a, b, rays_a, rays_b, mask, RADIUS)
+    assert not bool(result.ok) and int(result.inlier_count) == 0
+    np.testing.assert_allclose(result.pose_b.t, b.t)
