@@ -122,6 +122,30 @@ def cmd_synth_dataset(args) -> int:
     return 0
 
 
+def cmd_evaluate_poses(args) -> int:
+    import json
+
+    from sewer_jax import io
+    from sewer_jax.errors import InputError
+    from sewer_jax.tracking.evaluate import pose_errors
+
+    _config(args)
+    truth = io.read_poses_csv(args.truth)
+    estimate = io.read_poses_csv(args.estimate, expected_count=len(truth))
+    if len(truth) < 2:
+        raise InputError("need at least two frames to compare paths", file=args.truth)
+    summary = pose_errors(estimate, truth).summary()
+    print(f"{summary['frames']} frames over {summary['distance_m']:.2f} m (gauge-aligned)")
+    print(f"{'':10s} {'median':>10s} {'max':>10s}")
+    for label, key, unit in (("lateral", "lateral_mm", "mm"), ("axial", "axial_mm", "mm"),
+                             ("rotation", "rotation_deg", "deg")):
+        print(f"{label:10s} {summary[key + '_median']:10.3f} {summary[key + '_max']:10.3f} {unit}")
+    print(f"axial error at most {summary['axial_percent_of_distance_max']:.3f} % of the distance")
+    if args.json:
+        print(json.dumps(summary))
+    return 0
+
+
 def cmd_info(args) -> int:
     from sewer_jax import io
 
@@ -212,6 +236,17 @@ def build_parser() -> argparse.ArgumentParser:
                          help="one diameter for all walls (default: each draws from 200..500)")
     _add_config_options(dataset)
     dataset.set_defaults(run=cmd_synth_dataset)
+
+    evaluate = commands.add_parser(
+        "evaluate-poses", help="compare an estimated camera path with the truth",
+        description="Gauge-aligned (roll about and shift along the pipe axis removed) lateral, "
+                    "axial and rotation errors of EST against TRUTH, median and max.")
+    evaluate.add_argument("estimate", metavar="EST.csv", type=Path)
+    evaluate.add_argument("truth", metavar="TRUTH.csv", type=Path)
+    evaluate.add_argument("--json", action="store_true",
+                          help="also print the numbers as one JSON object (last line)")
+    _add_config_options(evaluate)
+    evaluate.set_defaults(run=cmd_evaluate_poses)
 
     info = commands.add_parser("info", help="validate an inspection folder and summarise it")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)
