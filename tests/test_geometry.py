@@ -411,3 +411,12 @@ def test_fast_atan2_matches_the_library_in_every_quadrant():
     # float64 takes the exact library path.
     exact64 = np.asarray(atan2(jnp.asarray(y), jnp.asarray(x)))
     np.testing.assert_allclose(exact64, exact, rtol=0, atol=1e-15)
+
+
+def test_roll_yaw_pitch_inverts_the_drive_parameterisation():
+    from sewer_jax.geometry import roll_yaw_pitch
+
+    rng = np.random.default_rng(12)
+    angles = rng.uniform(-0.3, 0.3, (50, 3))
+    R = rot_z(jnp.asarray(angles[:, 0])) @ rot_y(jnp.asarray(angles[:, 1])) @ rot_x(jnp.asarray(angles[:, 2]))
+    np.testing.assert_allclose(roll_yaw_pitch(R), angles, atol=1e-12)

@@ -21,6 +21,7 @@ from sewer_jax.geometry.pose import (
     quaternion_to_rotvec,
     rot_x,
     rot_y,
+    roll_yaw_pitch,
     rot_z,
     rotvec_to_matrix,
     skew,
@@ -30,6 +31,6 @@ from sewer_jax.geometry.pose import (
 __all__ = [
     "MODELS", "FisheyeCamera", "Pose", "axis_poses", "WallGrid", "clock_hour", "matrix_to_quaternion",
     "matrix_to_rotvec", "quaternion_to_matrix", "quaternion_to_rotvec", "ray_cylinder",
-    "rot_x", "rot_y", "rot_z", "rotvec_to_matrix", "skew", "small_angle_rotation",
+    "roll_yaw_pitch", "rot_x", "rot_y", "rot_z", "rotvec_to_matrix", "skew", "small_angle_rotation",
     "wall_coords", "wall_point",
 ]

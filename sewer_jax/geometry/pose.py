@@ -120,6 +120,18 @@ def matrix_to_rotvec(m: jax.Array) -> jax.Array:
     return quaternion_to_rotvec(matrix_to_quaternion(m))
 
 
+def roll_yaw_pitch(R: jax.Array) -> jax.Array:
+    """The angles ``(roll, yaw, pitch)`` ``[..., 3]`` of ``R = Rz(roll) · Ry(yaw) · Rx(pitch)``.
+
+    For a camera looking down the pipe: pitch tilts the view up/down, yaw left/right, roll
+    turns the image about the pipe axis (how the synthetic robot drives are parameterised).
+    """
+    yaw = -jnp.arcsin(jnp.clip(R[..., 2, 0], -1.0, 1.0))
+    pitch = jnp.arctan2(R[..., 2, 1], R[..., 2, 2])
+    roll = jnp.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return jnp.stack([roll, yaw, pitch], axis=-1)
+
+
 def small_angle_rotation(alpha: jax.Array) -> jax.Array:
     """``Rx(αx) · Ry(αy) · Rz(αz)``: the paper's rotation update (its linearisation is
     ``I + [α]×``, the matrix of the paper's linearised line-of-sight equation)."""
