@@ -15,6 +15,7 @@ from sewer_jax.geometry.cylinder import (
 from sewer_jax.geometry.pose import (
     Pose,
     axis_poses,
+    from_roll_yaw_pitch,
     matrix_to_quaternion,
     matrix_to_rotvec,
     quaternion_to_matrix,
@@ -29,7 +30,7 @@ from sewer_jax.geometry.pose import (
 )
 
 __all__ = [
-    "MODELS", "FisheyeCamera", "Pose", "axis_poses", "WallGrid", "clock_hour", "matrix_to_quaternion",
+    "MODELS", "FisheyeCamera", "Pose", "axis_poses", "from_roll_yaw_pitch", "WallGrid", "clock_hour", "matrix_to_quaternion",
     "matrix_to_rotvec", "quaternion_to_matrix", "quaternion_to_rotvec", "ray_cylinder",
     "roll_yaw_pitch", "rot_x", "rot_y", "rot_z", "rotvec_to_matrix", "skew", "small_angle_rotation",
     "wall_coords", "wall_point",

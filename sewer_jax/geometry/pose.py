@@ -132,6 +132,13 @@ def roll_yaw_pitch(R: jax.Array) -> jax.Array:
     return jnp.stack([roll, yaw, pitch], axis=-1)
 
 
+def from_roll_yaw_pitch(angles: jax.Array) -> jax.Array:
+    """``Rz(roll) · Ry(yaw) · Rx(pitch)`` for ``angles[..., 3] = (roll, yaw, pitch)``; the
+    inverse of :func:`roll_yaw_pitch`."""
+    angles = jnp.asarray(angles)
+    return rot_z(angles[..., 0]) @ rot_y(angles[..., 1]) @ rot_x(angles[..., 2])
+
+
 def small_angle_rotation(alpha: jax.Array) -> jax.Array:
     """``Rx(αx) · Ry(αy) · Rz(αz)``: the paper's rotation update (its linearisation is
     ``I + [α]×``, the matrix of the paper's linearised line-of-sight equation)."""

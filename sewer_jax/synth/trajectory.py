@@ -12,9 +12,10 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import numpy as np
 
-from sewer_jax.geometry.pose import Pose
+from sewer_jax.geometry.pose import Pose, from_roll_yaw_pitch
 
 _MAX_LATERAL_M = 0.025
 _MAX_TILT_DEG = 5.0
@@ -70,17 +71,6 @@ def _jerks(rng: np.random.Generator, count: int, probability: float) -> np.ndarr
     return np.convolve(kicks, decay)[:count]
 
 
-def _rotation_zyx(roll: np.ndarray, yaw: np.ndarray, pitch: np.ndarray) -> np.ndarray:
-    """``Rz(roll) · Ry(yaw) · Rx(pitch)`` for arrays of angles → ``[K, 3, 3]`` (float64)."""
-    cr, sr, cy, sy, cp, sp = (np.cos(roll), np.sin(roll), np.cos(yaw), np.sin(yaw),
-                              np.cos(pitch), np.sin(pitch))
-    o, i = np.zeros_like(roll), np.ones_like(roll)
-    Rz = np.stack([np.stack([cr, -sr, o], -1), np.stack([sr, cr, o], -1), np.stack([o, o, i], -1)], -2)
-    Ry = np.stack([np.stack([cy, o, sy], -1), np.stack([o, i, o], -1), np.stack([-sy, o, cy], -1)], -2)
-    Rx = np.stack([np.stack([i, o, o], -1), np.stack([o, cp, -sp], -1), np.stack([o, sp, cp], -1)], -2)
-    return Rz @ Ry @ Rx
-
-
 def robot_trajectory(spec: TrajectorySpec) -> Pose:
     """The true camera poses ``[count]`` (float64 NumPy arrays) of one drive."""
     spec.validate()
@@ -106,4 +96,6 @@ def robot_trajectory(spec: TrajectorySpec) -> Pose:
     yaw = np.radians(wander(spec.tilt_deg))
     roll = np.radians(wander(spec.roll_deg))
     roll = np.clip(roll - roll[0], -math.radians(_MAX_TILT_DEG), math.radians(_MAX_TILT_DEG))
-    return Pose(_rotation_zyx(roll, yaw, pitch), np.stack([x, y, z], axis=-1))
+    with jax.enable_x64(True):
+        R = np.asarray(from_roll_yaw_pitch(np.stack([roll, yaw, pitch], axis=-1)), np.float64)
+    return Pose(R, np.stack([x, y, z], axis=-1))
