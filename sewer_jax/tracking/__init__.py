@@ -1,5 +1,21 @@
 """Camera pose estimation: features, pairwise poses with RANSAC, the global sparse chain."""
 
+from sewer_jax.tracking.chain import (
+    BlockTridiagonalNormalCholesky,
+    ChainConfig,
+    ChainResult,
+    solve_chain,
+)
+from sewer_jax.tracking.features import (
+    FeatureConfig,
+    Features,
+    Matches,
+    MatchSet,
+    detect,
+    evaluate_matches,
+    match_pair,
+    match_sequence,
+)
 from sewer_jax.tracking.residuals import (
     FREE,
     GAUGED,
@@ -9,6 +25,10 @@ from sewer_jax.tracking.residuals import (
     to_spec_gauge,
     wall_hits,
 )
+from sewer_jax.tracking.synthetic import synthetic_chain
 
-__all__ = ["FREE", "GAUGED", "apply_delta", "gauge_delta", "match_residuals", "to_spec_gauge",
-           "wall_hits"]
+__all__ = ["FeatureConfig", "Features", "Matches", "MatchSet", "detect", "evaluate_matches",
+           "match_pair", "match_sequence",
+           "FREE", "GAUGED", "BlockTridiagonalNormalCholesky", "ChainConfig", "ChainResult",
+           "apply_delta", "gauge_delta", "match_residuals", "solve_chain", "synthetic_chain",
+           "to_spec_gauge", "wall_hits"]

@@ -1,0 +1,501 @@
+"""Global pose optimisation over the whole chain of frames (the paper's final adjustment).
+
+All ``K`` poses are refined at once from the matches of every consecutive pair ``(k, k+1)``:
+``6K − 2`` unknowns (frame 0 keeps its ``αz`` and ``Δtz``: the SPEC §1 gauge, fixed through
+:func:`~sewer_jax.tracking.residuals.gauge_delta`'s slots). The unknowns ``y[K, 6]`` are the
+paper's deltas (:func:`~sewer_jax.tracking.residuals.apply_delta`) from the initial poses.
+
+Why a custom linear solver: optimistix's Gauss-Newton hands the Jacobian over as a matrix-free
+operator, and lineax's defaults either materialise it densely (QR: ~29 GB at K = 1000) or
+iterate without a preconditioner (CG fails on long chains). A pair's residuals depend on two
+neighbouring frames only, so ``JᵀJ`` is block tridiagonal with 6 × 6 blocks;
+:class:`BlockTridiagonalNormalCholesky` recovers the Jacobian blocks exactly with 12 coloured
+JVPs (even and odd frames never share a residual), forms the blocks of ``JᵀJ`` and solves by
+block Cholesky in ``lax.scan``: O(K) time and memory, never a dense matrix.
+
+Residual layout (what the solver relies on): the residual function returns a tuple
+``(pair [K−1, P], frame [K, Q])``; row ``k`` of ``pair`` may depend on frames ``k`` and
+``k+1`` only, row ``k`` of ``frame`` on frame ``k`` only. A later ``k ↔ k+2`` term would add
+a third leaf ``[K−2, P2]`` and three colours (``k mod 3``), giving a block-pentadiagonal
+system; only the tridiagonal case is implemented.
+
+Robust loss: iteratively reweighted least squares in an outer loop. Each round fixes the
+per-match weights from the residual norms at the current solution (Cauchy, or Huber, at a
+scale annealed geometrically from ``initial_scale_mm`` to ``robust_scale_mm``) and runs one
+optimistix Gauss-Newton solve with them. Fixed weights inside a solve keep it a plain
+least-squares problem (quadratic convergence, a clean termination test); the annealing
+lets the first round accept inliers that are still millimetres off from a rough start.
+
+Weak pairs (fewer than ``min_inliers`` inliers: a dark, blurred or missing frame) would leave
+the relative pose of their two frames (at least its z shift and roll) undetermined. A
+first-difference prior ``w_k · s ⊙ (y[k+1] − y[k])`` on every pair keeps the correction of
+both frames alike, i.e. it keeps the initial relative pose (from the pair solver or the
+odometry's constant-velocity guess); its weight is tiny for good pairs and
+``weak_prior_weight`` for weak ones. A tiny Tikhonov term on every delta keeps the normal
+equations positive definite whatever the data, so a pair with 0 matches never gives NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Literal, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from sewer_jax.geometry import Pose
+from sewer_jax.tracking.residuals import FREE, GAUGED, apply_delta, gauge_delta, \
+    match_residuals, to_spec_gauge
+
+_SAFE_RAY = (0.0, 0.0, 1.0)  # stands in for padded rays so that padding never makes inf/NaN
+_COLOURS = 2                 # frames k mod 2: neighbours differ, so one JVP per colour suffices
+
+
+# ---------------------------------------------------------------------- configuration
+@dataclasses.dataclass(frozen=True)
+class ChainConfig:
+    """How :func:`solve_chain` solves (hashable: it is a static argument of the jitted parts).
+
+    Attributes:
+        max_steps: Gauss-Newton steps per reweighting round (it converges in 3–5 from a
+            pair-solver start; the cap only guards against a bad start).
+        rtol, atol: optimistix's Cauchy termination on the deltas (rad, m) and the residuals
+            (mm): stop when both change by less than ``atol + rtol·|value|``.
+        loss: ``"cauchy"`` (outliers get almost no say: their influence falls like 1/r),
+            ``"huber"`` (bounded but non-vanishing influence) or ``"none"``.
+        robust_scale_mm: the robust loss's scale in the last round: about 2–3× the residual
+            noise of an inlier (0.3 px ≈ 0.1–0.3 mm on the wall).
+        initial_scale_mm: its scale in the first round: the error of the starting poses, so
+            that matches a rough start puts millimetres off still count as inliers.
+        rounds: reweighting rounds (each is one Gauss-Newton solve).
+        inlier_factor: a match is an inlier when its residual is below
+            ``inlier_factor × scale`` (with ``loss="none"``: every masked match); inliers are
+            counted for the weak-pair test and the quality report.
+        min_inliers: a pair with fewer inliers is weak: its frames get the strong prior and
+            are flagged.
+        step_prior_weight: weight of the first-difference prior on every pair (keeps the
+            initial relative pose; tiny, so good data is not biased).
+        weak_prior_weight: the same prior's weight on weak pairs (one millimetre of wall
+            motion costs as much as a residual of this many millimetres).
+        tikhonov_weight: weight of a pull of every delta towards 0 (keeps ``JᵀJ`` positive
+            definite whatever the data; tiny).
+    """
+
+    max_steps: int = 20
+    rtol: float = 1e-8
+    atol: float = 1e-10
+    loss: Literal["cauchy", "huber", "none"] = "cauchy"
+    robust_scale_mm: float = 1.0
+    initial_scale_mm: float = 10.0
+    rounds: int = 4
+    inlier_factor: float = 3.0
+    min_inliers: int = 12
+    step_prior_weight: float = 1e-3
+    weak_prior_weight: float = 1.0
+    tikhonov_weight: float = 1e-4
+
+    def validate(self) -> None:
+        if self.loss not in ("cauchy", "huber", "none"):
+            raise ValueError(f"loss must be 'cauchy', 'huber' or 'none', got {self.loss!r}")
+        if self.rounds < 1 or self.max_steps < 1:
+            raise ValueError("rounds and max_steps must be at least 1")
+        if not (self.robust_scale_mm > 0 and self.initial_scale_mm > 0):
+            raise ValueError("robust_scale_mm and initial_scale_mm must be positive")
+        if min(self.step_prior_weight, self.weak_prior_weight, self.tikhonov_weight) < 0:
+            raise ValueError("prior weights must not be negative")
+
+    def scales_mm(self) -> list[float]:
+        """The robust scale of each round: geometric from ``initial`` to ``robust``."""
+        if self.rounds == 1:
+            return [self.robust_scale_mm]
+        ratio = self.robust_scale_mm / self.initial_scale_mm
+        return [self.initial_scale_mm * ratio ** (r / (self.rounds - 1)) for r in range(self.rounds)]
+
+
+@dataclasses.dataclass(frozen=True)
+class ChainResult:
+    """The refined chain (NumPy arrays, float64).
+
+    Attributes:
+        poses: camera-to-world poses ``[K]`` in the SPEC §1 gauge.
+        inliers: inlier matches touching each frame ``[K]`` (both its pairs).
+        pair_inliers: inlier matches of each pair ``[K−1]``.
+        rms_mm: residual RMS of the inliers touching each frame ``[K]``, mm (NaN: none).
+        covariance: marginal covariance ``[K, 6, 6]`` of each frame's delta
+            ``(αx, αy, αz, Δtx, Δty, Δtz)`` (rad, m) in the SPEC gauge: the diagonal blocks of
+            ``σ̂² (JᵀJ)⁻¹``; frame 0's ``αz``, ``Δtz`` rows are 0 (fixed by the gauge).
+        sigma: ``sqrt`` of the covariance diagonal ``[K, 6]`` (rad, m).
+        sigma0_mm: the estimated residual standard deviation σ̂ of an inlier component, mm.
+        weak: frames touching a weak pair ``[K]`` (their pose leans on the prior).
+        iterations: Gauss-Newton steps over all rounds.
+        cost: the final objective ``½‖r‖²`` (weighted residuals and priors, mm²).
+        converged: whether every round's solve met its tolerance within ``max_steps``.
+    """
+
+    poses: Pose
+    inliers: np.ndarray
+    pair_inliers: np.ndarray
+    rms_mm: np.ndarray
+    covariance: np.ndarray
+    sigma: np.ndarray
+    sigma0_mm: float
+    weak: np.ndarray
+    iterations: int
+    cost: float
+    converged: bool
+
+
+# ---------------------------------------------------------------------- the residuals
+class ChainProblem(NamedTuple):
+    """Everything the residual function needs besides the deltas (a pytree of arrays)."""
+
+    initial: Pose           # [K]
+    rays_a: jax.Array       # [K−1, M, 3]
+    rays_b: jax.Array       # [K−1, M, 3]
+    sqrt_weight: jax.Array  # [K−1, M]: mask × √(robust weight)
+    step_weight: jax.Array  # [K−1]: first-difference prior weight per pair
+    tikhonov: jax.Array     # scalar
+    radius: jax.Array       # scalar, metres
+
+
+def free_mask(count: int, dtype=jnp.float64) -> jax.Array:
+    """``[K, 6]`` ones, except frame 0's gauge-fixed slots (``αz``, ``Δtz``): 0."""
+    return jnp.ones((count, FREE), dtype).at[0].set(gauge_delta(jnp.ones(GAUGED, dtype)))
+
+
+def _prior_scale(radius: jax.Array) -> jax.Array:
+    """Deltas (rad, m) → millimetres of wall motion, so priors and matches share a unit."""
+    r_mm = 1000.0 * radius
+    return jnp.stack([r_mm, r_mm, r_mm, 1000.0, 1000.0, 1000.0])
+
+
+def gauged_poses(y: jax.Array, initial: Pose) -> Pose:
+    """The poses the unknowns ``y[K, 6]`` stand for (frame 0's gauge slots ignored)."""
+    return apply_delta(initial, y * free_mask(y.shape[0], y.dtype))
+
+
+def pair_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
+    """Unweighted match residuals ``[K−1, M, 3]`` in mm at the deltas ``y``."""
+    poses = gauged_poses(y, problem.initial)
+    return jax.vmap(match_residuals, in_axes=(0, 0, 0, 0, None))(
+        poses[:-1], poses[1:], problem.rays_a, problem.rays_b, problem.radius)
+
+
+def chain_residuals(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
+    """The weighted residual vector optimistix minimises, in the layout the solver expects.
+
+    Returns ``(pair [K−1, 3M + 6], frame [K, 6])``: per pair its weighted match residuals and
+    its first-difference prior, per frame its Tikhonov term (all in mm).
+    """
+    d = y * free_mask(y.shape[0], y.dtype)
+    scale = _prior_scale(problem.radius)
+    matches = pair_residuals(y, problem) * problem.sqrt_weight[..., None]
+    step = problem.step_weight[:, None] * scale * (d[1:] - d[:-1])
+    pair = jnp.concatenate([matches.reshape(matches.shape[0], -1), step], axis=1)
+    return pair, problem.tikhonov * scale * d
+
+
+# ---------------------------------------------------------------------- the linear solver
+class NormalBlocks(eqx.Module):
+    """The chain's Jacobian blocks, transposed: ``JaT[k] = (∂pair_k/∂y_k)ᵀ [6, P]``,
+    ``JbT[k] = (∂pair_k/∂y_{k+1})ᵀ``, ``DT[k] = (∂frame_k/∂y_k)ᵀ [6, Q]``."""
+
+    JaT: jax.Array
+    JbT: jax.Array
+    DT: jax.Array
+
+
+def jacobian_blocks(operator: lx.AbstractLinearOperator) -> NormalBlocks:
+    """Recover every Jacobian block of a chain operator from 12 coloured JVPs.
+
+    Tangent ``(c, j)`` is parameter ``j`` of every frame ``k`` with ``k mod 2 = c``. A pair
+    row ``k`` sees exactly one frame of each colour (``k`` and ``k+1``), a frame row only its
+    own, so each JVP's output row holds one Jacobian column of one block, exactly.
+    """
+    count = operator.in_structure().shape[0]
+    dtype = operator.in_structure().dtype
+    colour = jnp.arange(count) % _COLOURS
+    tangents = (colour[None, None, :, None] == jnp.arange(_COLOURS)[:, None, None, None]) \
+        & (jnp.arange(FREE)[None, :, None, None] == jnp.arange(FREE)[None, None, None, :])
+    tangents = tangents.astype(dtype).reshape(_COLOURS * FREE, count, FREE)
+    pair, frame = jax.vmap(operator.mv)(tangents)
+    pair = pair.reshape(_COLOURS, FREE, *pair.shape[1:])     # [2, 6, K−1, P]
+    frame = frame.reshape(_COLOURS, FREE, *frame.shape[1:])  # [2, 6, K, Q]
+    k_pair = jnp.arange(count - 1)
+    return NormalBlocks(JaT=pair[k_pair % _COLOURS, :, k_pair, :],
+                        JbT=pair[(k_pair + 1) % _COLOURS, :, k_pair, :],
+                        DT=frame[colour, :, jnp.arange(count), :])
+
+
+def normal_equations(blocks: NormalBlocks) -> tuple[jax.Array, jax.Array]:
+    """Diagonal ``A[K, 6, 6]`` and super-diagonal ``B[K−1, 6, 6]`` blocks of ``JᵀJ``, with
+    frame 0's gauge slots made an identity row and column (their update is 0)."""
+    gram = lambda x, z: jnp.einsum("kir,kjr->kij", x, z)  # noqa: E731
+    diag = gram(blocks.DT, blocks.DT)
+    diag = diag.at[:-1].add(gram(blocks.JaT, blocks.JaT)).at[1:].add(gram(blocks.JbT, blocks.JbT))
+    free0 = free_mask(1, diag.dtype)[0]
+    diag = diag.at[0].set(diag[0] * jnp.outer(free0, free0) + jnp.diag(1.0 - free0))
+    upper = gram(blocks.JaT, blocks.JbT)
+    upper = upper.at[0].multiply(free0[:, None])
+    return diag, upper
+
+
+class BlockCholesky(eqx.Module):
+    """``H = L Lᵀ`` of a block-tridiagonal SPD matrix: ``chol[k] = L_kk`` (lower),
+    ``below[k] = L_{k+1,k} = B_kᵀ L_kk⁻ᵀ``; ``upper`` keeps ``B`` for the covariance."""
+
+    chol: jax.Array   # [K, 6, 6]
+    below: jax.Array  # [K−1, 6, 6]
+    upper: jax.Array  # [K−1, 6, 6]
+
+
+def _tri_solve(lower: jax.Array, rhs: jax.Array, *, transpose: bool = False) -> jax.Array:
+    """``L⁻¹ rhs`` (or ``L⁻ᵀ rhs``) for a lower-triangular block."""
+    return jax.scipy.linalg.solve_triangular(lower, rhs, lower=True, trans=1 if transpose else 0)
+
+
+def block_cholesky(diag: jax.Array, upper: jax.Array) -> BlockCholesky:
+    """Factor block by block: ``S_0 = A_0``, ``S_{k+1} = A_{k+1} − L_{k+1,k} L_{k+1,k}ᵀ``."""
+    def step(schur, blocks):
+        a_next, b = blocks
+        l_kk = jnp.linalg.cholesky(schur)
+        l_below = _tri_solve(l_kk, b).T  # B_kᵀ L_kk⁻ᵀ
+        return a_next - l_below @ l_below.T, (l_kk, l_below)
+
+    last, (chol, below) = jax.lax.scan(step, diag[0], (diag[1:], upper))
+    chol = jnp.concatenate([chol, jnp.linalg.cholesky(last)[None]], axis=0)
+    return BlockCholesky(chol, below, upper)
+
+
+def block_solve(factor: BlockCholesky, rhs: jax.Array) -> jax.Array:
+    """``H⁻¹ rhs`` for ``rhs[K, 6]``: forward elimination, then back substitution."""
+    def forward(prev, blocks):
+        l_kk, l_below, g = blocks
+        z = _tri_solve(l_kk, g - l_below @ prev)
+        return z, z
+
+    first = _tri_solve(factor.chol[0], rhs[0])
+    _, rest = jax.lax.scan(forward, first, (factor.chol[1:], factor.below, rhs[1:]))
+    z = jnp.concatenate([first[None], rest], axis=0)
+
+    def backward(nxt, blocks):
+        l_kk, l_below, zk = blocks
+        x = _tri_solve(l_kk, zk - l_below.T @ nxt, transpose=True)
+        return x, x
+
+    last = _tri_solve(factor.chol[-1], z[-1], transpose=True)
+    _, rest = jax.lax.scan(backward, last, (factor.chol[:-1], factor.below, z[:-1]), reverse=True)
+    return jnp.concatenate([rest, last[None]], axis=0)
+
+
+def marginal_covariance(factor: BlockCholesky) -> jax.Array:
+    """Diagonal blocks ``[K, 6, 6]`` of ``H⁻¹`` in O(K): ``Σ_{K−1} = S_{K−1}⁻¹``,
+    ``Σ_k = S_k⁻¹ + G_k Σ_{k+1} G_kᵀ`` with ``G_k = S_k⁻¹ B_k`` (the RTS-smoother recursion)."""
+    eye = jnp.eye(FREE, dtype=factor.chol.dtype)
+
+    def schur_inverse(l_kk):
+        inv_l = _tri_solve(l_kk, eye)
+        return inv_l.T @ inv_l
+
+    def backward(sigma_next, blocks):
+        l_kk, l_below = blocks
+        gain = _tri_solve(l_kk, l_below.T, transpose=True)  # L_kk⁻ᵀ L_kk⁻¹ B_k = S_k⁻¹ B_k
+        sigma = schur_inverse(l_kk) + gain @ sigma_next @ gain.T
+        return sigma, sigma
+
+    last = schur_inverse(factor.chol[-1])
+    _, rest = jax.lax.scan(backward, last, (factor.chol[:-1], factor.below), reverse=True)
+    return jnp.concatenate([rest, last[None]], axis=0)
+
+
+class _ChainSolverState(eqx.Module):
+    blocks: NormalBlocks
+    factor: BlockCholesky
+    transposed: bool = eqx.field(static=True)
+
+
+class BlockTridiagonalNormalCholesky(lx.AbstractLinearSolver):
+    """Least-squares solve ``min ‖J x − r‖`` of a chain Jacobian through its block-tridiagonal
+    normal equations ``JᵀJ x = Jᵀ r`` (block Cholesky, O(K)).
+
+    The operator must map ``y[K, 6]`` to the :func:`chain_residuals` layout. Frame 0's
+    gauge slots get a zero update. The normal equations square the condition number; in
+    float64, with the Tikhonov term and millimetre-scaled residuals, that is harmless here.
+    Transposed (``Jᵀ u = v``, underdetermined) it returns the minimum-norm solution
+    ``J (JᵀJ)⁻¹ v``, which is what lineax's transpose rule expects.
+    """
+
+    def init(self, operator: lx.AbstractLinearOperator, options: dict[str, Any]) -> _ChainSolverState:
+        del options
+        blocks = jacobian_blocks(operator)
+        return _ChainSolverState(blocks, block_cholesky(*normal_equations(blocks)), False)
+
+    def compute(self, state: _ChainSolverState, vector, options: dict[str, Any]):
+        del options
+        blocks = state.blocks
+        free = free_mask(blocks.DT.shape[0], blocks.DT.dtype)
+        if state.transposed:
+            x = block_solve(state.factor, vector * free)
+            pair = jnp.einsum("kir,ki->kr", blocks.JaT, x[:-1]) \
+                + jnp.einsum("kir,ki->kr", blocks.JbT, x[1:])
+            return (pair, jnp.einsum("kir,ki->kr", blocks.DT, x)), lx.RESULTS.successful, {}
+        pair, frame = vector
+        rhs = jnp.einsum("kir,kr->ki", blocks.DT, frame)
+        rhs = rhs.at[:-1].add(jnp.einsum("kir,kr->ki", blocks.JaT, pair))
+        rhs = rhs.at[1:].add(jnp.einsum("kir,kr->ki", blocks.JbT, pair))
+        return block_solve(state.factor, rhs * free) * free, lx.RESULTS.successful, {}
+
+    def transpose(self, state: _ChainSolverState, options: dict[str, Any]):
+        return _ChainSolverState(state.blocks, state.factor, not state.transposed), options
+
+    def conj(self, state: _ChainSolverState, options: dict[str, Any]):
+        return state, options  # real operators only
+
+    def assume_full_rank(self) -> bool:
+        return False  # the gauge columns are zero: the safe answer for lineax's autodiff
+
+
+# ---------------------------------------------------------------------- one round, summaries
+def _robust_weight(norm_mm: jax.Array, scale_mm: jax.Array, loss: str) -> jax.Array:
+    """IRLS weight ``ρ'(s)/s`` of a match whose residual norm is ``norm_mm``."""
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (norm_mm / scale_mm) ** 2)
+    if loss == "huber":
+        return jnp.minimum(1.0, scale_mm / jnp.maximum(norm_mm, 1e-300))
+    return jnp.ones_like(norm_mm)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> ChainProblem:
+    """Fix the robust weights and the priors' weights from the residuals at ``y``."""
+    norm = jnp.linalg.norm(pair_residuals(y, problem), axis=-1)
+    weight = mask * _robust_weight(norm, scale_mm, config.loss)
+    inlier = mask if config.loss == "none" else mask * (norm < config.inlier_factor * scale_mm)
+    inliers = jnp.sum(inlier, axis=-1)
+    step = config.step_prior_weight + config.weak_prior_weight * (inliers < config.min_inliers)
+    return problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig):
+    """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed."""
+    solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol,
+                              linear_solver=BlockTridiagonalNormalCholesky())
+    sol = optx.least_squares(chain_residuals, solver, y0, args=problem,
+                             max_steps=config.max_steps, throw=False)
+    return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str, jax.Array]:
+    """Quality, weak flags and marginal covariance at the solution (all O(K))."""
+    count = y.shape[0]
+    norm = jnp.linalg.norm(pair_residuals(y, problem), axis=-1)
+    inlier = mask if config.loss == "none" else \
+        mask * (norm < config.inlier_factor * config.robust_scale_mm)
+    pair_inliers = jnp.sum(inlier, axis=-1)
+    pair_sq = jnp.sum(inlier * norm ** 2, axis=-1)
+    touching = lambda v: jnp.zeros(count, v.dtype).at[:-1].add(v).at[1:].add(v)  # noqa: E731
+    inliers = touching(pair_inliers)
+    rms = jnp.sqrt(touching(pair_sq) / (3.0 * jnp.maximum(inliers, 1.0)))
+    weak_pair = (pair_inliers < config.min_inliers).astype(y.dtype)
+    weak = touching(weak_pair) > 0
+
+    residuals, linear = jax.linearize(lambda v: chain_residuals(v, problem), y)
+    operator = lx.FunctionLinearOperator(linear, jax.ShapeDtypeStruct(y.shape, y.dtype))
+    factor = BlockTridiagonalNormalCholesky().init(operator, {}).factor
+    weight = problem.sqrt_weight ** 2
+    dof = jnp.maximum(3.0 * jnp.sum(weight) - (FREE * count - 2), 1.0)
+    sigma0_sq = jnp.sum(weight * norm ** 2) / dof  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
+    free = free_mask(count, y.dtype)
+    covariance = sigma0_sq * marginal_covariance(factor) * free[:, :, None] * free[:, None, :]
+    cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
+    return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
+                weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost)
+
+
+def _rotate_covariance(covariance: jax.Array, turn: jax.Array) -> jax.Array:
+    """Re-express delta covariances after a world rotation ``turn``: the deltas are
+    world-frame small rotations and translations, so both halves rotate with it."""
+    z = jnp.zeros((3, 3), turn.dtype)
+    big = jnp.block([[turn, z], [z, turn]])
+    return big @ covariance @ big.T
+
+
+# ---------------------------------------------------------------------- the public solve
+def _validate(initial: Pose, rays_a, rays_b, mask) -> int:
+    count = int(np.shape(initial.t)[0])
+    if count < 2:
+        raise ValueError(f"a chain needs at least 2 frames, got {count}")
+    pairs, matches = np.shape(mask)[:2] if np.ndim(mask) == 2 else (None, None)
+    expected = (count - 1, matches, 3)
+    if pairs != count - 1 or np.shape(rays_a) != expected or np.shape(rays_b) != expected:
+        raise ValueError(f"for {count} frames expected rays_a, rays_b of shape [{count - 1}, M, 3] "
+                         f"and mask [{count - 1}, M]; got {np.shape(rays_a)}, {np.shape(rays_b)}, "
+                         f"{np.shape(mask)}")
+    return count
+
+
+def make_problem(initial: Pose, rays_a, rays_b, mask, radius) -> tuple[ChainProblem, jax.Array]:
+    """Float64 problem with plain (unit) weights, and the mask as 0/1 floats. Padded rays are
+    replaced by a harmless ray (their weight is 0, but ``0 · inf`` would still be NaN)."""
+    mask = jnp.asarray(mask, jnp.float64)
+    safe = jnp.asarray(_SAFE_RAY, jnp.float64)
+    rays = [jnp.where(mask[..., None] > 0, jnp.asarray(r, jnp.float64), safe) for r in (rays_a, rays_b)]
+    initial = Pose(jnp.asarray(initial.R, jnp.float64), jnp.asarray(initial.t, jnp.float64))
+    count = initial.t.shape[0]
+    problem = ChainProblem(initial, rays[0], rays[1], mask, jnp.zeros(count - 1), jnp.asarray(0.0),
+                           jnp.asarray(radius, jnp.float64))
+    return problem, mask
+
+
+def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
+                config: ChainConfig = ChainConfig()) -> ChainResult:
+    """Refine all poses of a chain from the matches of its consecutive pairs.
+
+    Args:
+        initial: starting poses ``[K]`` (e.g. chained pair solutions), any gauge.
+        rays_a, rays_b: ``[K−1, M, 3]`` unit camera rays of the matches of pair ``(k, k+1)``
+            in frame ``k`` and frame ``k+1``; pad every pair to the same ``M``.
+        mask: ``[K−1, M]``, true for real matches (padding and known outliers: false).
+        radius: pipe radius, metres.
+        config: see :class:`ChainConfig`.
+
+    Runs in float64 whatever the global setting. The work is O(K); the compiled functions
+    are cached per shape and config.
+    """
+    config.validate()
+    _validate(initial, rays_a, rays_b, mask)
+    with jax.enable_x64(True):
+        problem, mask = make_problem(initial, rays_a, rays_b, mask, radius)
+        problem = problem._replace(tikhonov=jnp.asarray(config.tikhonov_weight, jnp.float64))
+        y = jnp.zeros((problem.initial.t.shape[0], FREE), jnp.float64)
+        steps, converged = 0, True
+        for scale in config.scales_mm():
+            problem = _reweight(y, problem, mask, jnp.asarray(scale), config)
+            y, num_steps, ok = _gauss_newton(y, problem, config)
+            steps += int(num_steps)
+            converged &= bool(ok)
+        summary = _summarise(y, problem, mask, config)
+        solved = gauged_poses(y, problem.initial)
+        poses = to_spec_gauge(solved)
+        turn = poses.R[0] @ solved.R[0].T
+        covariance = _rotate_covariance(summary["covariance"], turn)
+        return ChainResult(
+            poses=Pose(np.asarray(poses.R), np.asarray(poses.t)),
+            inliers=np.asarray(summary["inliers"]).astype(int),
+            pair_inliers=np.asarray(summary["pair_inliers"]).astype(int),
+            rms_mm=np.asarray(summary["rms_mm"]),
+            covariance=np.asarray(covariance),
+            sigma=np.sqrt(np.maximum(np.diagonal(np.asarray(covariance), axis1=-2, axis2=-1), 0.0)),
+            sigma0_mm=float(summary["sigma0_mm"]),
+            weak=np.asarray(summary["weak"]),
+            iterations=steps,
+            cost=float(summary["cost"]),
+            converged=converged,
+        )

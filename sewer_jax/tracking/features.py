@@ -1,0 +1,778 @@
+"""Features on the unrolled wall and matches between consecutive frames (the paper's §2.2).
+
+Why the unroll. Sewer walls are poorly textured and the frames heavily JPEG-compressed, and two
+frames 5 cm apart see the same wall patch at very different incidence angles, so descriptors
+computed on the raw fisheye images hardly match. Unrolled under the *axis assumption* (camera
+on the pipe axis, ``R = I``), consecutive frames look nearly alike: the wall is metric there
+(square pixels of ``π · D / cols`` mm), and the true, slightly off-axis pose only adds a
+smooth, small warp plus a shift along the pipe. We therefore unroll each frame once, on the band
+``[z_near, z_far)`` ahead of the camera where the wall is imaged sharpest (the outer ring of the
+fisheye), detect keypoints and descriptors there (SIFT or ORB from OpenCV, on the grey unroll
+with CLAHE because the walls are low-contrast), and map every keypoint back exactly: its unroll
+coordinate is a wall point under the axis pose, which :meth:`FisheyeCamera.project` turns into
+the fisheye pixel the unroll sampled, and :meth:`FisheyeCamera.unproject` into the camera ray
+the pose solvers need. The unroll is padded circularly before detection, so keypoints on the
+seam (column 0 ≡ column ``cols``) are found like any other.
+
+What we measured (``benchmarks/features.py``, against the true poses) shaped the rest. On the
+synthetic 'paper' walls (dark stoneware, JPEG quality 30) a wall patch that frame ``b`` sees
+sharply, near the camera, frame ``a`` saw 5 cm further away through coarse JPEG blocks: at
+1200 columns almost no descriptor's nearest neighbour is right and plain ratio-test matches
+are essentially all wrong; at 600 columns (1.57 mm/px for DN300) the two views look alike
+enough that the right partner is usually among a feature's few best descriptor matches, though
+still rarely the best. Keypoint positions also repeat poorly. Hence:
+
+Matching (after Furch & Eisert 2013, "An iterative method for improving feature matches"):
+
+1. *Seeds by motion vote.* Each feature of ``a`` proposes its ``vote_candidates`` best
+   descriptor matches in ``b``; each proposal votes (weight ``1/(1 + rank)``) for its
+   displacement ``(Δrow, Δcol)`` in unroll coordinates, ``Δcol`` wrapped into
+   ``[−cols/2, cols/2)`` (column ``cols−1`` neighbours column 0). Per clock sector (an
+   off-axis, tilted camera moves the wall differently around the pipe) the mode of a
+   3 × 3-smoothed histogram is the sector's motion; wrong proposals scatter, right ones pile
+   up there. Motions below ``min_shift_px`` or, with ``forward``, towards larger rows are not
+   counted: fixed patterns (JPEG blocks, the light falloff) match themselves at zero motion,
+   and the camera travels along +z. A feature's best-ranked proposal within
+   ``vote_radius_px`` of its sector's motion becomes a seed; two seeds on one feature of
+   ``b`` keep the better descriptor distance.
+2. *Correlation refinement.* Every seed is refined by normalised cross-correlation of a's
+   patch (``patch_px``) around the feature, at its exact sub-pixel position, in b's unroll
+   within ``refine_px`` of the proposal, on a ``refine_scale`` × finer unroll, with a
+   sub-pixel parabola peak. Seeds below ``min_ncc`` are dropped, and so are those whose
+   displacement disagrees by more than ``seed_tolerance_px`` with the median displacement of
+   their ``neighbours`` nearest seeds (leave-one-out). The match in ``b`` is thus the
+   correlation peak, not b's keypoint.
+3. *Rounds* ``r = 1 … rounds``: every still-unmatched feature of ``a`` gets its displacement
+   predicted as the median displacement of its ``neighbours`` nearest accepted matches
+   (wrap-aware distances), and is searched (correlation as in 2) only within
+   ``windows_px[r−1]`` of the prediction; it is accepted above ``min_ncc``. After each round
+   all accepted matches are re-checked against their neighbours (leave-one-out median,
+   tolerance ``max(window, seed_tolerance_px / 2)``), so a wrong early match is dropped once
+   its neighbourhood is known. The window narrows round by round as the growing set of
+   matches predicts the local motion ever better, which keeps the correlation search from
+   locking onto look-alike texture nearby.
+
+``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
+neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
+
+The per-pair output is padded to a static ``max_matches`` (``M``) so the pose solvers have
+static shapes; when more matches are found, the best-scoring ones are kept evenly around the
+circumference. Numerics here are numpy/OpenCV; only the unroll runs in JAX.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable, Sequence
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sewer_jax.geometry import FisheyeCamera, Pose, wall_point
+from sewer_jax.tracking.residuals import wall_hits
+from sewer_jax.unroll import UnrollGrid, unroll
+
+DETECTORS = ("sift", "orb")
+_PAD_COLS = 48          # circular padding of the unroll for detection across the seam
+_MASK_ERODE_PX = 6      # keep descriptors off the border of the seen region
+_SECTORS = 12           # clock sectors for spreading the kept matches around the pipe
+CORRECT_MM = 2.0        # evaluate_matches: a match is correct within this wall distance
+
+Progress = Callable[[int, int], None]
+
+
+# ---------------------------------------------------------------------- configuration
+@dataclasses.dataclass(frozen=True)
+class FeatureConfig:
+    """Detection and matching settings (defaults chosen by ``benchmarks/features.py``).
+
+    Attributes:
+        detector: ``"sift"`` or ``"orb"``.
+        max_features: keypoints kept per frame (strongest first).
+        z_near_m, z_far_m, cols: the provisional unroll band ahead of the camera.
+        blur_px: Gaussian sigma (fisheye pixels) applied to the frame before unrolling: it
+            suppresses the JPEG 8×8 block edges, which sit at fixed fisheye pixels and so
+            would match themselves in every pair (0 disables).
+        min_shift_px: seed candidates that move less than this many unroll pixels are
+            dropped as fixed patterns (JPEG blocks, the light falloff, lens dirt): the robot
+            moves between frames. Keep it well below the frame spacing (8 px ≈ 12 mm at the
+            default DN300 / 600 columns, against a 50 mm spacing).
+        forward: the seeds' vote only counts motions towards smaller rows: the camera travels
+            along +z (SPEC §1), so the wall ahead comes closer between frames. This halves the
+            space wrong candidates can vote in and rules out the fixed patterns.
+        clahe_clip: CLAHE clip limit on the grey unroll (0 disables it).
+        clahe_tile_px: CLAHE tile size in unroll pixels.
+        sift_contrast: SIFT ``contrastThreshold`` (low: the walls are poorly textured).
+        orb_fast_threshold: ORB ``fastThreshold``.
+        seed_ratio: Lowe ratio of the plain baseline (``rounds = 0``).
+        vote_sectors: clock sectors that vote for their own motion.
+        vote_bin_px: bin size of the motion histogram (unroll pixels).
+        vote_radius_px: radius of the displacement vote that keeps the seeds moving with the
+            dominant motion (unroll pixels; it must cover the spread of the true motion).
+        vote_candidates: each feature's best descriptor matches that vote for the motion.
+        patch_px: half-size of the correlation patch (unroll pixels).
+        refine_px: correlation search radius around a seed's descriptor match.
+        min_ncc: normalised cross-correlation a match needs.
+        back_check_px: forward–backward correlation check tolerance (0 disables it).
+        seed_tolerance_px: neighbour-consistency tolerance for seeds (unroll pixels).
+        rounds: number of iterative rounds (0: seeds only).
+        windows_px: search-window radius per round (narrowing), unroll pixels.
+        neighbours: accepted matches used to predict a feature's displacement.
+        refine_scale: resolution factor of the unroll the correlation refinement runs on:
+            detection wants the coarse unroll (both frames of a pair then look alike), the
+            2 mm accuracy wants finer pixels.
+        reach_px: a feature is searched in a round only once its ``neighbours`` nearest
+            accepted matches lie within this distance (unroll pixels).
+        max_matches: static number of match slots per pair (``M``).
+    """
+
+    detector: str = "orb"
+    max_features: int = 3000
+    z_near_m: float = 0.02
+    z_far_m: float = 0.20
+    cols: int = 600
+    blur_px: float = 1.5
+    min_shift_px: float = 8.0
+    forward: bool = True
+    clahe_clip: float = 2.0
+    clahe_tile_px: int = 64
+    sift_contrast: float = 0.01
+    orb_fast_threshold: int = 5
+    seed_ratio: float = 0.8
+    vote_candidates: int = 8
+    patch_px: int = 10
+    refine_px: float = 3.0
+    min_ncc: float = 0.7
+    back_check_px: float = 0.35
+    vote_bin_px: float = 4.0
+    vote_sectors: int = 6
+    vote_radius_px: float = 12.0
+    seed_tolerance_px: float = 3.0
+    rounds: int = 4
+    windows_px: tuple[float, ...] = (4.0, 3.0, 2.0, 2.0)
+    neighbours: int = 8
+    reach_px: float = 40.0
+    max_matches: int = 400
+    refine_scale: int = 2
+
+    def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
+        if self.rounds > len(self.windows_px):
+            raise ValueError(f"rounds ({self.rounds}) exceeds the windows given "
+                             f"({len(self.windows_px)})")
+        if self.max_matches < 1 or self.max_features < 1 or self.neighbours < 1:
+            raise ValueError("max_matches, max_features and neighbours must be positive")
+
+    def grid(self, diameter_mm: float, scale: int = 1) -> UnrollGrid:
+        """The provisional unroll grid of the detection band (``scale`` × its resolution)."""
+        return UnrollGrid.for_pipe(diameter_mm, z_near_m=self.z_near_m, z_far_m=self.z_far_m,
+                                   cols=self.cols * scale)
+
+
+# ---------------------------------------------------------------------- data
+@dataclasses.dataclass(frozen=True)
+class Features:
+    """Keypoints of one frame.
+
+    Attributes:
+        uv: fisheye pixel of each keypoint ``[N, 2]`` (x, y).
+        rays: unit camera rays ``[N, 3]``.
+        rc: fractional unroll coordinate ``[N, 2]`` (row, col), col in ``[0, cols)``.
+        descriptors: ``[N, 128]`` float32 (SIFT) or ``[N, 32]`` uint8 (ORB).
+        cols, rows: size of the unroll (``cols`` is the period of ``rc[:, 1]``).
+        detector: which detector made the descriptors.
+        image, seen: the enhanced unroll and its mask at ``scale`` × the detection
+            resolution, padded by ``scale · _PAD_COLS`` wrapped columns on each side (for the
+            correlation refinement of matches).
+    """
+
+    uv: np.ndarray
+    rays: np.ndarray
+    rc: np.ndarray
+    descriptors: np.ndarray
+    cols: int
+    rows: int
+    detector: str
+    image: np.ndarray
+    seen: np.ndarray
+    scale: int = 1
+
+    def __len__(self) -> int:
+        return int(self.rc.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class Matches:
+    """Matches of one pair: feature ``index_a[i]`` of frame a is seen at unroll coordinate
+    ``rc_b[i]`` of frame b (a keypoint of b, or the correlation peak that refined one).
+
+    ``score`` is the match quality in [0, 1] (normalised cross-correlation for refined matches,
+    ``1 − ratio`` for plain ones), ``round`` the stage that accepted it (0: seed),
+    ``per_round`` the number of matches after each stage.
+    """
+
+    index_a: np.ndarray
+    rc_b: np.ndarray
+    score: np.ndarray
+    round: np.ndarray
+    per_round: tuple[int, ...]
+
+    def __len__(self) -> int:
+        return int(self.index_a.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchSet:
+    """Matches of all consecutive pairs ``(k, k+1)``, padded to ``M`` slots per pair.
+
+    Arrays are ``[K−1, M, ...]``; padded slots have ``mask`` False, zero uv and the ray
+    ``(0, 0, 1)`` (finite for solvers that compute on every slot).
+    """
+
+    rays_a: np.ndarray
+    rays_b: np.ndarray
+    uv_a: np.ndarray
+    uv_b: np.ndarray
+    score: np.ndarray
+    mask: np.ndarray
+    counts: np.ndarray
+    detect_ms: float = 0.0
+    match_ms: float = 0.0
+
+
+# ---------------------------------------------------------------------- detection
+def _grey(frame: np.ndarray) -> np.ndarray:
+    """uint8 grey frame from RGB / grey input of any numeric dtype."""
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8:
+        frame = np.clip(frame, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
+
+
+def axis_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
+                config: FeatureConfig, scale: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The grey unroll of the detection band under the axis assumption: ``(uint8, mask)``.
+
+    ``scale`` multiplies the resolution (rows and columns): pixel ``(i, j)`` at scale 1 is
+    pixel ``(s·i, s·j)`` at scale ``s``.
+    """
+    radius = diameter_mm / 2000.0
+    grey = _grey(frame)
+    if config.blur_px > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), config.blur_px)
+    values, mask = unroll(jnp.asarray(grey), camera, Pose.identity(),
+                          config.grid(diameter_mm, scale), radius)
+    return np.clip(np.asarray(values) + 0.5, 0, 255).astype(np.uint8), np.asarray(mask)
+
+
+def _enhance(image: np.ndarray, config: FeatureConfig, scale: int = 1) -> np.ndarray:
+    """CLAHE: the walls are low-contrast and lit unevenly, so equalise locally."""
+    if config.clahe_clip <= 0:
+        return image
+    tile = config.clahe_tile_px * scale
+    tiles = (max(1, image.shape[1] // tile), max(1, image.shape[0] // tile))
+    return cv2.createCLAHE(clipLimit=config.clahe_clip, tileGridSize=tiles).apply(image)
+
+
+def _detector(config: FeatureConfig):
+    if config.detector == "sift":
+        return cv2.SIFT_create(nfeatures=config.max_features,
+                               contrastThreshold=config.sift_contrast)
+    return cv2.ORB_create(nfeatures=config.max_features, fastThreshold=config.orb_fast_threshold,
+                          edgeThreshold=15, patchSize=31)
+
+
+def _pad_circular(image: np.ndarray, pad: int = _PAD_COLS) -> np.ndarray:
+    """The unroll with ``pad`` columns of wrap-around on each side (the seam is real)."""
+    return np.concatenate([image[:, -pad:], image, image[:, :pad]], axis=1)
+
+
+def _detect_on_unroll(padded: np.ndarray, padded_mask: np.ndarray, cols: int,
+                      config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints ``(row, col)`` ``[N, 2]`` and descriptors on a circularly padded unroll."""
+    mask = cv2.erode(padded_mask.astype(np.uint8) * 255,
+                     np.ones((2 * _MASK_ERODE_PX + 1,) * 2, np.uint8))
+    keypoints, descriptors = _detector(config).detectAndCompute(padded, mask)
+    if descriptors is None or not keypoints:
+        width = 128 if config.detector == "sift" else 32
+        dtype = np.float32 if config.detector == "sift" else np.uint8
+        return np.zeros((0, 2)), np.zeros((0, width), dtype)
+    xy = np.array([kp.pt for kp in keypoints], np.float64)
+    response = np.array([kp.response for kp in keypoints])
+    # Keep each seam keypoint once: the copy whose centre lies in the original columns.
+    inside = (xy[:, 0] >= _PAD_COLS - 0.5) & (xy[:, 0] < _PAD_COLS + cols - 0.5)
+    order = np.argsort(-response[inside], kind="stable")[:config.max_features]
+    rc = np.stack([xy[inside, 1], xy[inside, 0] - _PAD_COLS], axis=1)[order]
+    rc[:, 1] = np.mod(rc[:, 1], cols)
+    return rc, descriptors[inside][order]
+
+
+def unroll_to_camera(rc: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
+                     config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Unroll coordinates ``[N, 2]`` → fisheye pixels ``[N, 2]`` and unit rays ``[N, 3]``.
+
+    The unroll coordinate is a wall point under the axis pose (camera at the origin, ``R = I``),
+    so its camera-frame position is the wall point itself; projecting it gives exactly the
+    pixel the unroll sampled.
+    """
+    if len(rc) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    wall = config.grid(diameter_mm).at(0.0)
+    theta, z = wall.coords_of(jnp.asarray(rc[:, 0]), jnp.asarray(rc[:, 1]))
+    p_cam = wall_point(theta, z, diameter_mm / 2000.0)
+    uv = camera.project(p_cam)
+    rays = camera.unproject(uv)
+    return np.asarray(uv, np.float64), np.asarray(rays, np.float64)
+
+
+def detect(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
+           config: FeatureConfig = FeatureConfig()) -> Features:
+    """Keypoints of one fisheye frame, detected on its axis-assumption unroll."""
+    image, mask = axis_unroll(frame, camera, diameter_mm, config)
+    padded = _enhance(_pad_circular(image), config)
+    padded_mask = _pad_circular(mask)
+    rc, descriptors = _detect_on_unroll(padded, padded_mask, config.cols, config)
+    rc, keep = np.unique(np.round(rc, 2), axis=0, return_index=True)  # SIFT repeats a point
+    descriptors = descriptors[keep]                                   # per orientation
+    uv, rays = unroll_to_camera(rc, camera, diameter_mm, config)
+    scale = config.refine_scale
+    if scale > 1:
+        fine, fine_mask = axis_unroll(frame, camera, diameter_mm, config, scale)
+        padded = _enhance(_pad_circular(fine, _PAD_COLS * scale), config, scale)
+        padded_mask = _pad_circular(fine_mask, _PAD_COLS * scale)
+    return Features(uv=uv, rays=rays, rc=rc, descriptors=descriptors, cols=config.cols,
+                    rows=config.grid(diameter_mm).rows, detector=config.detector,
+                    image=np.where(padded_mask, padded, 0).astype(np.float32),
+                    seen=padded_mask, scale=scale)
+
+
+# ---------------------------------------------------------------------- geometry helpers
+def wrapped_delta(rc_to: np.ndarray, rc_from: np.ndarray, cols: int) -> np.ndarray:
+    """``rc_to − rc_from`` (broadcasting) with the column difference wrapped into
+    ``[−cols/2, cols/2)``: column ``cols−1`` is one pixel from column 0."""
+    delta = np.asarray(rc_to, np.float64) - np.asarray(rc_from, np.float64)
+    delta[..., 1] = np.mod(delta[..., 1] + cols / 2.0, cols) - cols / 2.0
+    return delta
+
+
+def _pairwise_distance(p: np.ndarray, q: np.ndarray, cols: int) -> np.ndarray:
+    """Wrap-aware Euclidean distances ``[P, Q]`` between unroll coordinates."""
+    return np.linalg.norm(wrapped_delta(q[None, :, :], p[:, None, :], cols), axis=-1)
+
+
+def descriptor_distances(a: np.ndarray, b: np.ndarray, detector: str) -> np.ndarray:
+    """All descriptor distances ``[Na, Nb]``: L2 for SIFT, Hamming for ORB."""
+    if detector == "orb":
+        bits_a = np.unpackbits(a, axis=1).astype(np.float32) * 2 - 1
+        bits_b = np.unpackbits(b, axis=1).astype(np.float32) * 2 - 1
+        return (bits_a.shape[1] - bits_a @ bits_b.T) / 2.0
+    a, b = a.astype(np.float32), b.astype(np.float32)
+    squared = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    return np.sqrt(np.maximum(squared, 0.0))
+
+
+def predict_displacement(query: np.ndarray, anchors: np.ndarray, displacements: np.ndarray,
+                         k: int, cols: int, exclude_self: bool = False) -> np.ndarray:
+    """Median displacement ``[Q, 2]`` of the ``k`` anchors nearest each query point.
+
+    With ``exclude_self`` the queries are the anchors themselves and each one's own
+    displacement is left out (leave-one-out consistency check).
+    """
+    distance = _pairwise_distance(query, anchors, cols)
+    if exclude_self:
+        np.fill_diagonal(distance, np.inf)
+    k = min(k, anchors.shape[0] - int(exclude_self))
+    nearest = np.argpartition(distance, k - 1, axis=1)[:, :k]
+    return np.median(displacements[nearest], axis=1)
+
+
+def _consistent(rc_a: np.ndarray, rc_b: np.ndarray, k: int, cols: int,
+                tolerance: float) -> np.ndarray:
+    """Which matches move like their neighbours (bool ``[M]``); all True when too few."""
+    if rc_a.shape[0] <= max(k // 2, 2):
+        return np.ones(rc_a.shape[0], bool)
+    displacement = wrapped_delta(rc_b, rc_a, cols)
+    predicted = predict_displacement(rc_a, rc_a, displacement, k, cols, exclude_self=True)
+    return np.linalg.norm(displacement - predicted, axis=1) <= tolerance
+
+
+# ---------------------------------------------------------------------- matching
+def _two_smallest(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row: index of the smallest value, the smallest and the second smallest."""
+    if values.shape[1] == 1:
+        return np.zeros(values.shape[0], int), values[:, 0], np.full(values.shape[0], np.inf)
+    part = np.argpartition(values, 1, axis=1)[:, :2]
+    first = np.take_along_axis(values, part, axis=1)
+    swap = first[:, 1] < first[:, 0]
+    best = np.where(swap, part[:, 1], part[:, 0])
+    return best, np.min(first, axis=1), np.max(first, axis=1)
+
+
+def seed_matches(distance: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mutual nearest neighbours passing Lowe's ratio test: ``(index_a, index_b, ratio)``."""
+    if distance.shape[0] == 0 or distance.shape[1] == 0:
+        empty = np.zeros(0, int)
+        return empty, empty, np.zeros(0)
+    best, d1, d2 = _two_smallest(distance)
+    back = np.argmin(distance, axis=0)
+    r = d1 / np.maximum(d2, 1e-9)
+    keep = (back[best] == np.arange(distance.shape[0])) & (r < ratio)
+    return np.flatnonzero(keep), best[keep], r[keep]
+
+
+def dominant_motion(displacement: np.ndarray, weight: np.ndarray, rows: int, cols: int,
+                    bin_px: float) -> np.ndarray:
+    """The displacement ``(Δrow, Δcol)`` most candidate pairs agree on (a Hough vote).
+
+    ``displacement[P, 2]`` are wrapped candidate displacements with vote weights ``[P]``. On a
+    poorly textured wall the best descriptor match is often wrong, but the right partner is
+    usually among a feature's few best; wrong candidates scatter over the whole image while
+    right ones pile up at the camera's motion, so the vote finds it even when most are wrong.
+    The histogram wraps around the circumference and is smoothed over 3 × 3 bins.
+    """
+    row_bins = max(1, int(math.ceil(2 * rows / bin_px)))
+    col_bins = max(1, int(math.ceil(cols / bin_px)))
+    r = np.clip(((displacement[:, 0] + rows) / bin_px).astype(int), 0, row_bins - 1)
+    c = np.mod(((displacement[:, 1] + cols / 2.0) / bin_px).astype(int), col_bins)
+    votes = np.zeros((row_bins, col_bins))
+    np.add.at(votes, (r, c), weight)
+    smooth = sum(np.roll(np.roll(votes, dr, 0), dc, 1) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
+    peak_r, peak_c = np.unravel_index(np.argmax(smooth), smooth.shape)
+    near = (np.abs(r - peak_r) <= 1) & (np.abs(np.mod(c - peak_c + col_bins // 2, col_bins)
+                                                - col_bins // 2) <= 1)
+    w = weight[near]
+    return (displacement[near] * w[:, None]).sum(axis=0) / max(w.sum(), 1e-12)
+
+
+def _candidates(distance: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each feature of a's ``k`` best partners in b: indices ``[Na, k]`` and ranks ``[Na, k]``."""
+    k = min(k, distance.shape[1])
+    part = np.argpartition(distance, k - 1, axis=1)[:, :k]
+    order = np.argsort(np.take_along_axis(distance, part, axis=1), axis=1)
+    return np.take_along_axis(part, order, axis=1), np.broadcast_to(np.arange(k), part.shape)
+
+
+def _vote_seeds(a: Features, b: Features, distance: np.ndarray, rows: int,
+                config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seeds from the dominant motion, voted per clock sector: each feature's best-ranked
+    candidate that moves with its sector.
+
+    An off-axis, tilted camera moves the wall differently around the pipe (up to tens of
+    pixels between the crown and the invert), so one global mode would fit only part of it;
+    each sector votes among the features of twice its width around it.
+    """
+    cand, rank = _candidates(distance, config.vote_candidates)
+    disp = wrapped_delta(b.rc[cand], a.rc[:, None, :], a.cols)
+    moved = np.linalg.norm(disp, axis=-1) >= config.min_shift_px
+    if config.forward:
+        moved &= disp[..., 0] <= -config.min_shift_px
+    weight = moved / (1.0 + rank)
+    sectors = max(1, config.vote_sectors)
+    width = a.cols / sectors
+    ok = np.zeros(cand.shape, bool)
+    for sector in range(sectors):
+        offset = np.abs(wrapped_delta(a.rc, np.array([0.0, (sector + 0.5) * width]), a.cols)[:, 1])
+        pool, core = offset <= width, offset <= width / 2
+        if not weight[pool].any():
+            continue
+        centre = dominant_motion(disp[pool].reshape(-1, 2), weight[pool].ravel(), rows, a.cols,
+                                 config.vote_bin_px)
+        ok[core] = moved[core] & (np.linalg.norm(disp[core] - centre, axis=-1)
+                                  <= config.vote_radius_px)
+    first = np.where(ok.any(axis=1), np.argmax(ok, axis=1), -1)  # best-ranked candidate in range
+    index_a = np.flatnonzero(first >= 0)
+    index_b = cand[index_a, first[index_a]]
+    d1 = distance[index_a, index_b]
+    keep = _resolve_conflicts(index_a, index_b, d1)
+    return index_a[keep], index_b[keep], d1[keep]
+
+
+def _resolve_conflicts(index_a: np.ndarray, index_b: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """Positions to keep so that every ``index_b`` appears once (the lowest cost wins)."""
+    order = np.lexsort((cost, index_b))
+    first = np.ones(order.shape[0], bool)
+    first[1:] = index_b[order][1:] != index_b[order][:-1]
+    return order[first]
+
+
+def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radius: float,
+           patch_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where points ``rc_a [P, 2]`` of a's unroll lie in b's, by correlation:
+    ``(rc_b [P, 2], ncc [P])``.
+
+    The patch of a around each feature (sampled at its exact sub-pixel position) is searched in
+    b within ``radius`` pixels of ``guess_b``; the sub-pixel peak of the normalised
+    cross-correlation is the match. Keypoint positions on these walls repeat poorly (the
+    texture is faint and the JPEG blocks sit differently in every frame), but the patch around
+    one still correlates; this is what turns a rough guess into a match within a millimetre or
+    two. It runs on the ``scale`` × finer unroll; ``radius`` and ``patch_px`` are in detection
+    pixels. Peaks on the border of the search area, patches leaving the seen region and
+    textureless patches get ``ncc = −1``.
+    """
+    f = a.scale
+    h, s = int(patch_px * f), int(math.ceil(radius * f))
+    out, ncc = guess_b.astype(np.float64).copy(), np.full(rc_a.shape[0], -1.0)
+    for i, ((ra, ca), (gr, gc)) in enumerate(zip(rc_a * f, guess_b)):
+        gr, gc = gr * f, gc * f
+        if not (_inside(a, ra, ca, h) and _inside(b, gr, gc, h + s)):
+            continue
+        template = cv2.getRectSubPix(a.image, (2 * h + 1, 2 * h + 1), (ca + _PAD_COLS * f, ra))
+        if template.std() < 1.0:
+            continue
+        area = cv2.getRectSubPix(b.image, (2 * (h + s) + 1,) * 2, (gc + _PAD_COLS * f, gr))
+        score = cv2.matchTemplate(area, template, cv2.TM_CCOEFF_NORMED)
+        pr, pc = np.unravel_index(np.argmax(score), score.shape)
+        if not (0 < pr < 2 * s and 0 < pc < 2 * s):
+            continue
+        out[i] = ((gr + pr - s + _parabola(score[pr - 1:pr + 2, pc])) / f,
+                  (gc + pc - s + _parabola(score[pr, pc - 1:pc + 2])) / f)
+        ncc[i] = score[pr, pc]
+    out[:, 1] = np.mod(out[:, 1], b.cols)
+    return out, ncc
+
+
+def _parabola(values: np.ndarray) -> float:
+    """Sub-pixel offset of the peak of three samples (−0.5 … 0.5)."""
+    denominator = values[0] - 2.0 * values[1] + values[2]
+    return float(np.clip(0.5 * (values[0] - values[2]) / denominator, -0.5, 0.5)) \
+        if denominator < 0 else 0.0
+
+
+def _inside(features: Features, row: float, col: float, half: int) -> bool:
+    """Whether a square of half-size ``half`` around ``(row, col)`` (fine pixels) was seen
+    (corners and centre checked)."""
+    pad = _PAD_COLS * features.scale
+    r0, r1 = int(math.floor(row)) - half - 1, int(math.ceil(row)) + half + 1
+    if r0 < 0 or r1 >= features.seen.shape[0] or half + 1 > pad:
+        return False
+    c0 = int(math.floor(col)) + pad - half - 1
+    c1 = int(math.ceil(col)) + pad + half + 1
+    seen = features.seen
+    return bool(seen[r0, c0] and seen[r0, c1] and seen[r1, c0] and seen[r1, c1]
+                and seen[int(row), int(col) + pad])
+
+
+def _plausible(a: Features, index_a: np.ndarray, rc_b: np.ndarray,
+               config: FeatureConfig) -> np.ndarray:
+    """Which matches move like a travelling camera: at least ``min_shift_px``, and (with
+    ``forward``) towards smaller rows. Correlation, like the descriptors, can lock onto the
+    fixed patterns that sit still in every frame."""
+    motion = wrapped_delta(rc_b, a.rc[index_a], a.cols)
+    ok = np.linalg.norm(motion, axis=-1) >= config.min_shift_px
+    return ok & (motion[:, 0] <= -config.min_shift_px) if config.forward else ok
+
+
+def _accept(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, radius: float,
+            config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refine guesses by correlation; keep those that correlate well, move plausibly and
+    correlate back: b's patch at the peak, searched in a, must lead back to a's feature
+    within ``back_check_px`` (a look-alike found in b rarely points back to the start)."""
+    rc_b, ncc = refine(a, b, a.rc[index_a], guess_b, radius, config.patch_px)
+    ok = (ncc >= config.min_ncc) & _plausible(a, index_a, rc_b, config)
+    if config.back_check_px > 0 and ok.any():
+        back, back_ncc = refine(b, a, rc_b[ok], a.rc[index_a[ok]], config.refine_px,
+                                config.patch_px)
+        miss = np.linalg.norm(wrapped_delta(back, a.rc[index_a[ok]], a.cols), axis=1)
+        ok[ok] = (back_ncc >= config.min_ncc) & (miss <= config.back_check_px)
+    return index_a[ok], rc_b[ok], ncc[ok]
+
+
+def _near_accepted(a: Features, free: np.ndarray, accepted: np.ndarray,
+                   config: FeatureConfig) -> np.ndarray:
+    """The free features with ``neighbours`` accepted matches within ``reach_px``: predicting
+    the motion from far-away matches extrapolates it, so the others wait for a later round."""
+    distance = _pairwise_distance(a.rc[free], a.rc[accepted], a.cols)
+    k = min(config.neighbours, accepted.size)
+    kth = np.partition(distance, k - 1, axis=1)[:, k - 1]
+    return free[kth <= config.reach_px]
+
+
+def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> Matches:
+    """Seeds, then ``config.rounds`` neighbourhood-constrained rounds (see the module doc).
+
+    With ``rounds == 0`` this is the plain baseline: mutual nearest neighbours passing the
+    ratio test ``seed_ratio``, nothing else.
+    """
+    if a.cols != b.cols or a.detector != b.detector:
+        raise ValueError("features of a pair must come from the same unroll grid and detector")
+    distance = descriptor_distances(a.descriptors, b.descriptors, a.detector)
+    if config.rounds == 0 or len(a) == 0 or len(b) == 0:
+        index_a, index_b, ratio = seed_matches(distance, config.seed_ratio)
+        moved = np.linalg.norm(wrapped_delta(b.rc[index_b], a.rc[index_a], a.cols),
+                               axis=1) >= config.min_shift_px
+        index_a, index_b, ratio = index_a[moved], index_b[moved], ratio[moved]
+        return Matches(index_a=index_a, rc_b=b.rc[index_b].reshape(-1, 2), score=1.0 - ratio,
+                       round=np.zeros(index_a.shape[0], int), per_round=(int(index_a.size),))
+    seed_a, seed_b, _ = _vote_seeds(a, b, distance, a.rows, config)
+    index_a, rc_b, score = _accept(a, b, seed_a, b.rc[seed_b], config.refine_px, config)
+    keep = _consistent(a.rc[index_a], rc_b, config.neighbours, a.cols, config.seed_tolerance_px)
+    index_a, rc_b, score = index_a[keep], rc_b[keep], score[keep]
+    rounds = np.zeros(index_a.shape[0], int)
+    per_round = [int(index_a.size)]
+    for r in range(1, config.rounds + 1):
+        window = config.windows_px[r - 1]
+        free = np.setdiff1d(np.arange(len(a)), index_a)
+        if free.size and index_a.size:
+            free = _near_accepted(a, free, index_a, config)
+        if free.size and index_a.size:
+            motion = wrapped_delta(rc_b, a.rc[index_a], a.cols)
+            guess = a.rc[free] + predict_displacement(a.rc[free], a.rc[index_a], motion,
+                                                      config.neighbours, a.cols)
+            new_a, new_rc, new_score = _accept(a, b, free, guess, window, config)
+            index_a = np.concatenate([index_a, new_a])
+            rc_b = np.concatenate([rc_b, new_rc])
+            score = np.concatenate([score, new_score])
+            rounds = np.concatenate([rounds, np.full(new_a.size, r)])
+        keep = _consistent(a.rc[index_a], rc_b, config.neighbours, a.cols,
+                           max(window, config.seed_tolerance_px / 2))
+        index_a, rc_b, score, rounds = index_a[keep], rc_b[keep], score[keep], rounds[keep]
+        per_round.append(int(index_a.size))
+    return Matches(index_a=index_a.astype(int), rc_b=rc_b.reshape(-1, 2), score=score,
+                   round=rounds, per_round=tuple(per_round))
+
+
+def plain_config(config: FeatureConfig = FeatureConfig(), ratio: float = 0.8) -> FeatureConfig:
+    """The baseline: mutual nearest neighbours + Lowe's ratio test only, no neighbourhoods."""
+    return dataclasses.replace(config, seed_ratio=ratio, rounds=0)
+
+
+# ---------------------------------------------------------------------- padding, sequences
+def select_spread(score: np.ndarray, col: np.ndarray, cols: int, limit: int) -> np.ndarray:
+    """Indices of at most ``limit`` matches: best scores first, taken round-robin over clock
+    sectors so a full pair still constrains the pose all around the pipe."""
+    if score.shape[0] <= limit:
+        return np.argsort(-score, kind="stable")
+    sector = np.floor(np.mod(col, cols) * _SECTORS / cols).astype(int)
+    order = np.lexsort((-score, sector))
+    rank = np.empty(order.shape[0], int)
+    starts = np.searchsorted(sector[order], np.arange(_SECTORS))
+    rank[order] = np.arange(order.shape[0]) - starts[sector[order]]
+    return np.lexsort((-score, rank))[:limit]
+
+
+def pad_matches(a: Features, matches: Matches, camera: FisheyeCamera, diameter_mm: float,
+                config: FeatureConfig) -> dict[str, np.ndarray]:
+    """One pair's static slots ``[M, ...]`` (see :class:`MatchSet`)."""
+    limit = config.max_matches
+    pick = select_spread(matches.score, a.rc[matches.index_a, 1], a.cols, limit)
+    n = pick.shape[0]
+    uv_b, rays_b = unroll_to_camera(matches.rc_b[pick], camera, diameter_mm, config)
+    out = {"rays_a": np.tile([0.0, 0.0, 1.0], (limit, 1)),
+           "rays_b": np.tile([0.0, 0.0, 1.0], (limit, 1)),
+           "uv_a": np.zeros((limit, 2)), "uv_b": np.zeros((limit, 2)), "score": np.zeros(limit),
+           "mask": np.zeros(limit, bool)}
+    out["rays_a"][:n], out["rays_b"][:n] = a.rays[matches.index_a[pick]], rays_b
+    out["uv_a"][:n], out["uv_b"][:n] = a.uv[matches.index_a[pick]], uv_b
+    out["score"][:n], out["mask"][:n] = matches.score[pick], True
+    return out
+
+
+def _stack_pairs(pairs: list[dict[str, np.ndarray]], detect_ms: float, match_ms: float
+                 ) -> MatchSet:
+    stacked = {key: np.stack([p[key] for p in pairs]) for key in pairs[0]}
+    return MatchSet(**stacked, counts=stacked["mask"].sum(axis=1), detect_ms=detect_ms,
+                    match_ms=match_ms)
+
+
+def match_features(features: Sequence[Features], camera: FisheyeCamera, diameter_mm: float,
+                   config: FeatureConfig = FeatureConfig(),
+                   progress: Progress | None = None) -> MatchSet:
+    """Matches of every consecutive pair of already detected frames (see :func:`match_sequence`)."""
+    if len(features) < 2:
+        raise ValueError(f"need at least 2 frames, got {len(features)}")
+    pairs, start = [], time.perf_counter()
+    for k in range(1, len(features)):
+        matches = match_pair(features[k - 1], features[k], config)
+        pairs.append(pad_matches(features[k - 1], matches, camera, diameter_mm, config))
+        if progress is not None:
+            progress(k, len(features) - 1)
+    return _stack_pairs(pairs, 0.0, 1000.0 * (time.perf_counter() - start) / len(pairs))
+
+
+def detect_all(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter_mm: float,
+               config: FeatureConfig = FeatureConfig()) -> tuple[list[Features], float]:
+    """Features of every frame and the mean detection time per frame (ms). Each holds its
+    unroll (a few MB): for long inspections use the streaming :func:`match_sequence`."""
+    start = time.perf_counter()
+    features = [detect(frames[k], camera, diameter_mm, config) for k in range(len(frames))]
+    return features, 1000.0 * (time.perf_counter() - start) / max(len(features), 1)
+
+
+def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter_mm: float,
+                   config: FeatureConfig = FeatureConfig(),
+                   progress: Progress | None = None) -> MatchSet:
+    """Matches of every consecutive pair, each frame detected once and used for both pairs.
+
+    ``frames`` is anything indexable with ``len`` (an :class:`~sewer_jax.io.FrameSource`, a
+    list, an array ``[K, H, W(, 3)]``). ``progress(done, total)`` is called after each pair.
+    Streams: only two frames' features (with their unrolls) are held at a time.
+    """
+    count = len(frames)
+    if count < 2:
+        raise ValueError(f"need at least 2 frames, got {count}")
+    pairs: list[dict[str, np.ndarray]] = []
+    timings = {"detect": 0.0, "match": 0.0}
+
+    def timed(kind: str, fn: Callable, *args):
+        start = time.perf_counter()
+        result = fn(*args)
+        timings[kind] += time.perf_counter() - start
+        return result
+
+    previous = timed("detect", detect, frames[0], camera, diameter_mm, config)
+    for k in range(1, count):
+        current = timed("detect", detect, frames[k], camera, diameter_mm, config)
+        matches = timed("match", match_pair, previous, current, config)
+        pairs.append(pad_matches(previous, matches, camera, diameter_mm, config))
+        previous = current
+        if progress is not None:
+            progress(k, count - 1)
+    return _stack_pairs(pairs, 1000.0 * timings["detect"] / count,
+                        1000.0 * timings["match"] / (count - 1))
+
+
+# ---------------------------------------------------------------------- evaluation
+def match_errors_mm(rays_a: np.ndarray, rays_b: np.ndarray, pose_a: Pose, pose_b: Pose,
+                    radius: float) -> np.ndarray:
+    """Wall distance (mm) between where matched rays land under the given (true) poses."""
+    with jax.enable_x64(True):
+        def hits(pose: Pose, rays: np.ndarray) -> np.ndarray:
+            pose64 = Pose(jnp.asarray(pose.R, jnp.float64), jnp.asarray(pose.t, jnp.float64))
+            return np.asarray(wall_hits(pose64, jnp.asarray(rays, jnp.float64), radius))
+
+        return 1000.0 * np.linalg.norm(hits(pose_a, rays_a) - hits(pose_b, rays_b), axis=-1)
+
+
+def evaluate_matches(matches: MatchSet, truth_poses: Pose, radius: float,
+                     tolerance_mm: float = CORRECT_MM) -> dict[str, float]:
+    """Counts and correctness of a match set against the true poses.
+
+    A match is correct when its two rays, intersected with the wall under the true poses,
+    land within ``tolerance_mm`` of each other.
+    """
+    pairs = matches.mask.shape[0]
+    valid = matches.mask
+    errors = np.full(valid.shape, np.nan)
+    for k in range(pairs):
+        if valid[k].any():  # padded slots hold the axis ray, which never meets the wall
+            errors[k, valid[k]] = match_errors_mm(
+                matches.rays_a[k][valid[k]], matches.rays_b[k][valid[k]],
+                Pose(truth_poses.R[k], truth_poses.t[k]),
+                Pose(truth_poses.R[k + 1], truth_poses.t[k + 1]), radius)
+    correct = valid & (np.nan_to_num(errors, nan=np.inf) <= tolerance_mm)
+    total = int(valid.sum())
+    return {
+        "pairs": pairs,
+        "matches": total,
+        "matches_per_pair": total / pairs,
+        "min_matches": int(valid.sum(axis=1).min()),
+        "correct": int(correct.sum()),
+        "correct_per_pair": float(correct.sum()) / pairs,
+        "correct_fraction": float(correct.sum()) / total if total else float("nan"),
+        "median_error_mm": float(np.median(errors[valid])) if total else float("nan"),
+    }

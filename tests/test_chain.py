@@ -1,0 +1,175 @@
+"""The global chain solver: convergence, the structured linear algebra against dense
+references, the robust loss, weak pairs and the marginal covariance."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import pytest
+
+from sewer_jax.tracking.chain import (
+    BlockTridiagonalNormalCholesky,
+    ChainConfig,
+    block_cholesky,
+    chain_residuals,
+    jacobian_blocks,
+    make_problem,
+    marginal_covariance,
+    normal_equations,
+    solve_chain,
+)
+from sewer_jax.tracking.synthetic import perturb, synthetic_chain
+
+K, M, RADIUS = 8, 40, 0.15
+
+
+def pose_errors(result_poses, truth):
+    """Per frame: position error (mm, [K, 3]) and rotation error (deg, [K, 3] small angles)."""
+    dt = (np.asarray(result_poses.t) - truth.t) * 1000.0
+    d = np.einsum("kji,kjl->kil", np.asarray(result_poses.R), truth.R)
+    w = np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], 1) / 2
+    return dt, np.degrees(w)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    truth, rays_a, rays_b, mask = synthetic_chain(K, M, seed=3, pixel_noise_px=0.3)
+    return truth, rays_a, rays_b, mask, perturb(truth, seed=4)
+
+
+@pytest.fixture(scope="module")
+def noisy_result(noisy):
+    truth, rays_a, rays_b, mask, initial = noisy
+    return solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+
+
+@pytest.fixture(scope="module")
+def linearised(noisy):
+    """A chain operator at a non-trivial point, its structured state and the dense Jacobian."""
+    _, rays_a, rays_b, mask, initial = noisy
+    with jax.enable_x64(True):
+        problem, _ = make_problem(initial, rays_a, rays_b, mask, RADIUS)
+        problem = problem._replace(step_weight=jnp.linspace(0.01, 1.0, K - 1),
+                                   tikhonov=jnp.asarray(0.05))
+        y = jnp.asarray(np.random.default_rng(0).normal(scale=1e-3, size=(K, 6)))
+        fn = lambda v: chain_residuals(v, problem)  # noqa: E731
+        residual, linear = jax.linearize(fn, y)
+        operator = lx.FunctionLinearOperator(linear, jax.ShapeDtypeStruct(y.shape, y.dtype))
+        state = BlockTridiagonalNormalCholesky().init(operator, {})
+        flat = lambda v: jnp.concatenate([r.ravel() for r in fn(v)])  # noqa: E731
+        dense = np.asarray(jax.jacfwd(flat)(y)).reshape(-1, K * 6)
+        r = np.concatenate([np.asarray(x).ravel() for x in residual])
+        yield dict(operator=operator, state=state, dense=dense, residual=residual, r=r)
+
+
+def dense_normal(dense: np.ndarray) -> np.ndarray:
+    """``JᵀJ`` with frame 0's gauge slots (αz, Δtz) as identity rows and columns."""
+    h = dense.T @ dense
+    for slot in (2, 5):
+        h[slot, :] = h[:, slot] = 0.0
+        h[slot, slot] = 1.0
+    return h
+
+
+def test_noise_free_chain_converges_to_truth_in_spec_gauge():
+    truth, rays_a, rays_b, mask = synthetic_chain(K, M, seed=5, pixel_noise_px=0.0)
+    result = solve_chain(perturb(truth, seed=6), rays_a, rays_b, mask, RADIUS)
+    dt, dr = pose_errors(result.poses, truth)
+    assert np.abs(dt).max() < 1e-3 and np.abs(dr).max() < 1e-5
+    assert result.poses.t[0, 2] == pytest.approx(0.0, abs=1e-12)
+    assert result.poses.R[0, 1, 0] == pytest.approx(0.0, abs=1e-12)
+    assert result.converged and not result.weak.any()
+
+
+def test_noisy_chain_reaches_its_information_limit(noisy, noisy_result):
+    truth = noisy[0]
+    dt, dr = pose_errors(noisy_result.poses, truth)
+    sigma_mm, sigma_deg = noisy_result.sigma[:, 3:] * 1000.0, np.degrees(noisy_result.sigma[:, :3])
+    # The errors are what the data allow (40 matches a pair: ~0.2–0.6 mm, 0.1–0.2° at 1σ,
+    # largest at the chain's ends): within 4σ of the reported uncertainty. The floor covers
+    # frame 0's gauge-fixed roll, whose small-angle error is not zero when its tilt differs.
+    assert np.all(np.abs(dt) <= 4 * sigma_mm + 0.01) and np.all(np.abs(dr) <= 4 * sigma_deg + 0.05)
+    assert np.abs(dt[:, :2]).max() < 2.0 and np.abs(dr).max() < 0.6
+    assert 0.05 < noisy_result.sigma0_mm < 0.5
+    assert np.all(noisy_result.inliers[1:-1] == 2 * M)
+    assert np.all(noisy_result.rms_mm < 0.5)
+    # From the truth itself it finds the same optimum: the start does not matter.
+    _, rays_a, rays_b, mask, _ = noisy
+    again = solve_chain(truth, rays_a, rays_b, mask, RADIUS)
+    np.testing.assert_allclose(again.poses.t, noisy_result.poses.t, atol=1e-8)
+
+
+def test_jacobian_blocks_equal_jacfwd(linearised):
+    dense, blocks = linearised["dense"], linearised["state"].blocks
+    rows = blocks.JaT.shape[2]
+    with jax.enable_x64(True):
+        rebuilt = np.zeros_like(dense)
+        for k in range(K - 1):
+            rebuilt[k * rows:(k + 1) * rows, 6 * k:6 * k + 6] = np.asarray(blocks.JaT[k]).T
+            rebuilt[k * rows:(k + 1) * rows, 6 * k + 6:6 * k + 12] = np.asarray(blocks.JbT[k]).T
+        offset = (K - 1) * rows
+        for k in range(K):
+            rebuilt[offset + 6 * k:offset + 6 * k + 6, 6 * k:6 * k + 6] = np.asarray(blocks.DT[k]).T
+    np.testing.assert_allclose(rebuilt, dense, rtol=1e-10, atol=1e-9)
+
+
+def test_block_solve_equals_dense_solve(linearised):
+    dense, r = linearised["dense"], linearised["r"]
+    h = dense_normal(dense)
+    g = dense.T @ r
+    g[[2, 5]] = 0.0
+    expected = np.linalg.solve(h, g)
+    with jax.enable_x64(True):
+        solution, _, _ = BlockTridiagonalNormalCholesky().compute(
+            linearised["state"], linearised["residual"], {})
+    np.testing.assert_allclose(np.asarray(solution).ravel(), expected, rtol=1e-9,
+                               atol=1e-9 * np.abs(expected).max())
+    # And it is the least-squares solution that lineax.linear_solve would hand optimistix.
+    with jax.enable_x64(True):
+        via_lineax = lx.linear_solve(linearised["operator"], linearised["residual"],
+                                     BlockTridiagonalNormalCholesky()).value
+    np.testing.assert_allclose(np.asarray(via_lineax).ravel(), expected, rtol=1e-9,
+                               atol=1e-9 * np.abs(expected).max())
+
+
+def test_marginal_covariance_equals_dense_inverse(linearised):
+    inverse = np.linalg.inv(dense_normal(linearised["dense"]))
+    with jax.enable_x64(True):
+        blocks = linearised["state"].blocks
+        sigma = np.asarray(marginal_covariance(block_cholesky(*normal_equations(blocks))))
+    for k in range(K):
+        expected = inverse[6 * k:6 * k + 6, 6 * k:6 * k + 6]
+        np.testing.assert_allclose(sigma[k], expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())
+
+
+def test_outliers_are_handled_by_the_robust_loss(noisy, noisy_result):
+    truth, _, _, _, initial = noisy
+    _, rays_a, rays_b, mask = synthetic_chain(K, M, seed=3, pixel_noise_px=0.3, outlier_fraction=0.2)
+    robust = solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+    dt, dr = pose_errors(robust.poses, truth)
+    clean_dt, clean_dr = pose_errors(noisy_result.poses, truth)
+    # Outliers cost a little information (fewer inliers), never the solution.
+    assert np.abs(dt - clean_dt).max() < 0.6 and np.abs(dr - clean_dr).max() < 0.25
+    assert np.abs(dt).max() < 2.5
+    assert 0.6 * 2 * M < robust.inliers[1:-1].min() < 0.9 * 2 * M
+    plain = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=ChainConfig(loss="none", rounds=1))
+    plain_dt, _ = pose_errors(plain.poses, truth)
+    assert np.abs(plain_dt).max() > 3 * np.abs(dt).max()
+
+
+@pytest.mark.parametrize("empty_pairs, flagged", [((3,), (3, 4)), ((3, 4), (3, 4, 5))])
+def test_pairs_without_matches_are_bridged_and_flagged(noisy, empty_pairs, flagged):
+    truth, rays_a, rays_b, mask, initial = noisy
+    mask = mask.copy()
+    mask[list(empty_pairs)] = False
+    result = solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+    assert np.all(np.isfinite(result.poses.t)) and np.all(np.isfinite(result.poses.R))
+    assert np.all(np.isfinite(result.covariance))
+    assert np.flatnonzero(result.weak).tolist() == list(flagged)
+    dt, dr = pose_errors(result.poses, truth)
+    assert np.abs(dt).max() < 6.0 and np.abs(dr).max() < 1.5
+    # The gap shows in the uncertainty: the far side's z and roll lean on the prior only.
+    clean = solve_chain(initial, rays_a, rays_b, noisy[3], RADIUS)
+    assert np.all(result.sigma[flagged[-1]:, [2, 5]] > 1.5 * clean.sigma[flagged[-1]:, [2, 5]])

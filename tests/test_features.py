@@ -1,0 +1,166 @@
+"""Features and consecutive-frame matches (sewer_jax.tracking.features) against the truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sewer_jax import io
+from sewer_jax.geometry import Pose, wall_point
+from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+from sewer_jax.tracking import features as F
+
+CONFIG = F.FeatureConfig()
+
+
+@pytest.fixture(scope="module")
+def inspection(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("features") / "inspection"
+    write_synthetic_inspection(folder, SynthSpec(frames=4, seed=1, preset="hard", size_px=640))
+    ins = io.load_inspection(folder)
+    truth = io.read_poses_csv(ins.truth_dir / "poses.csv", ins.frame_count)
+    return ins, truth
+
+
+@pytest.fixture(scope="module")
+def detected(inspection):
+    ins, _ = inspection
+    features, _ = F.detect_all(ins.frames, ins.camera, ins.diameter_mm, CONFIG)
+    return features
+
+
+def test_keypoints_map_back_to_their_fisheye_pixels(inspection, detected):
+    ins, _ = inspection
+    feats = detected[1]
+    assert len(feats) > 200
+    grid = CONFIG.grid(ins.diameter_mm).at(0.0)
+    theta, z = grid.coords_of(feats.rc[:, 0], feats.rc[:, 1])
+    uv = np.asarray(ins.camera.project(wall_point(theta, z, ins.radius_m)))
+    np.testing.assert_allclose(feats.uv, uv, atol=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(feats.rays, axis=1), 1.0, atol=1e-5)
+    # The ray points where the pixel says: projecting it gives the pixel back.
+    np.testing.assert_allclose(np.asarray(ins.camera.project(feats.rays)), feats.uv, atol=1e-2)
+    assert (feats.rc[:, 1] >= 0).all() and (feats.rc[:, 1] < CONFIG.cols).all()
+
+
+def test_matches_are_mostly_correct_and_static(inspection, detected):
+    ins, truth = inspection
+    matches = F.match_features(detected, ins.camera, ins.diameter_mm, CONFIG)
+    pairs = ins.frame_count - 1
+    assert matches.rays_a.shape == (pairs, CONFIG.max_matches, 3)
+    assert matches.uv_b.shape == (pairs, CONFIG.max_matches, 2)
+    assert matches.mask.shape == (pairs, CONFIG.max_matches) and matches.mask.dtype == bool
+    np.testing.assert_array_equal(matches.counts, matches.mask.sum(axis=1))
+    assert np.isfinite(matches.rays_a).all() and np.isfinite(matches.rays_b).all()
+    stats = F.evaluate_matches(matches, truth, ins.radius_m)
+    assert stats["min_matches"] >= 30
+    assert stats["correct_fraction"] >= 0.8, stats
+
+
+def test_iterative_finds_at_least_as_many_correct_as_plain(inspection, detected):
+    ins, truth = inspection
+    a, b = detected[1], detected[2]
+    pose_a, pose_b = Pose(truth.R[1], truth.t[1]), Pose(truth.R[2], truth.t[2])
+
+    def correct(config):
+        m = F.match_pair(a, b, config)
+        _, rays_b = F.unroll_to_camera(m.rc_b, ins.camera, ins.diameter_mm, config)
+        errors = F.match_errors_mm(a.rays[m.index_a], rays_b, pose_a, pose_b, ins.radius_m)
+        return int((errors <= F.CORRECT_MM).sum())
+
+    assert correct(CONFIG) >= correct(F.plain_config(CONFIG)) > 0
+
+
+def test_wrapped_delta_and_prediction_cross_column_zero():
+    cols = 600
+    delta = F.wrapped_delta(np.array([[10.0, 2.0]]), np.array([[5.0, 597.0]]), cols)
+    np.testing.assert_allclose(delta, [[5.0, 5.0]])
+    # Anchors on both sides of the seam all move by (+3, +4); a query at column 0 sees them
+    # as its neighbours (not the features half the pipe away, which move differently).
+    anchors = np.array([[50.0, 596.0], [50.0, 598.0], [52.0, 1.0], [48.0, 3.0],
+                        [50.0, 300.0], [51.0, 302.0]])
+    motion = np.array([[3.0, 4.0]] * 4 + [[-20.0, -20.0]] * 2)
+    predicted = F.predict_displacement(np.array([[50.0, 0.0]]), anchors, motion, 4, cols)
+    np.testing.assert_allclose(predicted, [[3.0, 4.0]])
+
+
+def _synthetic_features(rc: np.ndarray, image: np.ndarray, descriptors: np.ndarray) -> F.Features:
+    n = rc.shape[0]
+    padded = F._pad_circular(image)
+    return F.Features(uv=np.zeros((n, 2)), rays=np.tile([0.0, 0.0, 1.0], (n, 1)), rc=rc,
+                      descriptors=descriptors, cols=image.shape[1], rows=image.shape[0],
+                      detector="orb", image=padded.astype(np.float32),
+                      seen=np.ones(padded.shape, bool), scale=1)
+
+
+def test_matching_follows_motion_across_the_seam():
+    """Frame b is frame a shifted by (−20 rows, +7 columns) around the pipe: features near
+    column 0 move across the seam and must still match there."""
+    rng = np.random.default_rng(0)
+    cols, rows, shift = 400, 120, (-20, 7)
+    wall = cv2_blur(rng.uniform(0, 255, (rows + 40, cols)))
+    image_a = wall[0:rows]
+    image_b = np.roll(wall, shift[1], axis=1)[20:20 + rows]  # b row = a row − 20, col + 7
+    n = 300
+    rc_a = np.stack([rng.uniform(40, rows - 15, n), rng.uniform(0, cols, n)], axis=1)
+    rc_b = np.stack([rc_a[:, 0] + shift[0], np.mod(rc_a[:, 1] + shift[1], cols)], axis=1)
+    descriptors = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    noisy = descriptors.copy()
+    flip = rng.random(noisy.shape) < 0.08  # a few bits differ, as between real frames
+    noisy[flip] ^= rng.integers(1, 256, int(flip.sum()), dtype=np.uint8)
+    a = _synthetic_features(rc_a, image_a, descriptors)
+    b = _synthetic_features(rc_b, image_b, noisy)
+    config = dataclasses.replace(CONFIG, cols=cols, vote_radius_px=6.0)
+    m = F.match_pair(a, b, config)
+    error = np.linalg.norm(F.wrapped_delta(m.rc_b, rc_b[m.index_a], cols), axis=1)
+    assert len(m) > 0.8 * n
+    assert (error < 0.5).mean() > 0.95
+    seam = (rc_a[m.index_a, 1] > cols - shift[1]) & (error < 0.5)
+    assert seam.sum() >= 2  # matches that wrapped from the last columns to the first ones
+
+
+def cv2_blur(noise: np.ndarray) -> np.ndarray:
+    import cv2
+    return cv2.GaussianBlur(noise.astype(np.float32), (0, 0), 1.5) * 4 - 3 * 127.0
+
+
+def test_padding_selection_is_static_and_spread():
+    score = np.linspace(1, 0, 1000)
+    col = np.concatenate([np.full(900, 10.0), np.linspace(0, 599, 100)])
+    pick = F.select_spread(score, col, 600, 120)
+    assert pick.shape == (120,) and len(set(pick.tolist())) == 120
+    assert (col[pick] > 60).sum() >= 60  # the few matches elsewhere are not crowded out
+
+
+def test_dark_frame_yields_no_matches(inspection):
+    ins, _ = inspection
+    dark = np.zeros((ins.camera.height, ins.camera.width, 3), np.uint8)
+    feats = F.detect(dark, ins.camera, ins.diameter_mm, CONFIG)
+    assert len(feats) == 0 and feats.rays.shape == (0, 3)
+    matches = F.match_sequence([dark, dark, ins.frames[0]], ins.camera, ins.diameter_mm, CONFIG)
+    assert matches.mask.shape == (2, CONFIG.max_matches)
+    assert matches.counts.tolist() == [0, 0]
+    stats = F.evaluate_matches(matches, Pose.identity((3,)), ins.radius_m)
+    assert stats["matches"] == 0
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        F.FeatureConfig(detector="akaze")
+    with pytest.raises(ValueError):
+        F.FeatureConfig(rounds=5, windows_px=(4.0,))
+
+
+def test_match_sequence_streams_like_match_features(inspection, detected):
+    ins, _ = inspection
+    frames = [ins.frames[k] for k in range(3)]
+    calls = []
+    streamed = F.match_sequence(frames, ins.camera, ins.diameter_mm, CONFIG,
+                                progress=lambda done, total: calls.append((done, total)))
+    batch = F.match_features(detected[:3], ins.camera, ins.diameter_mm, CONFIG)
+    assert calls == [(1, 2), (2, 2)]
+    np.testing.assert_array_equal(streamed.counts, batch.counts)
+    np.testing.assert_allclose(streamed.rays_b, batch.rays_b)
+    assert streamed.detect_ms > 0 and streamed.match_ms > 0
