@@ -18,6 +18,25 @@ unroll:
   # pixels at the edge of the image circle treated as invalid (bilinear interpolation needs a neighbour)
   interpolation_margin_px: 1.0
 
+# Camera pose estimation: features, pairwise poses with RANSAC, the global chain.
+tracking:
+  # keypoint detector on the provisional unroll (chosen by benchmarks/features.py)
+  detector: orb
+  # keypoints kept per frame (strongest first)
+  max_features: 3000
+  # match slots per frame pair (static shape of the solvers)
+  max_matches: 400
+  # RANSAC: a match fits a pair's poses when its two wall points are this close (mm on the wall)
+  pair_inlier_mm: 1.5
+  # RANSAC: minimal subsets fitted per pair
+  ransac_hypotheses: 128
+  # global chain: scale of the Cauchy loss in its last round (mm; 2-3x an inlier's residual noise)
+  robust_scale_mm: 1.0
+  # pairs with fewer inlier matches are weak: their frames are bridged from the neighbours and flagged
+  min_inliers: 12
+  # global chain: robust reweighting rounds
+  chain_rounds: 4
+
 # Stitching frames into the pipe mosaic (SPEC §4).
 stitch:
   # mosaics longer than this many metres are written in sections (mosaic-000.png, ...)

@@ -61,7 +61,9 @@ def cmd_unroll(args) -> int:
 
     config = _config(args)
     inspection = io.load_inspection(args.inspection)
-    poses, source = resolve_poses(inspection, args.poses)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    poses, source = resolve_poses(inspection, args.poses, config, args.out,
+                                  progress=_progress("match", unit="pairs"))
     result = run_unroll(inspection, poses, args.out, config, poses_source=source,
                         progress=_progress("unroll"))
     print(f"wrote {result.poses_csv}")

@@ -164,10 +164,30 @@ class StitchConfig(Section):
 
 
 @dataclasses.dataclass(frozen=True)
+class TrackingConfig(Section):
+    """Camera pose estimation: features, pairwise poses with RANSAC, the global chain."""
+
+    detector: Literal["orb", "sift"] = option("orb", "keypoint detector on the provisional "
+                                                     "unroll (chosen by benchmarks/features.py)")
+    max_features: int = option(3000, "keypoints kept per frame (strongest first)", gt=0)
+    max_matches: int = option(400, "match slots per frame pair (static shape of the solvers)",
+                              gt=0)
+    pair_inlier_mm: float = option(1.5, "RANSAC: a match fits a pair's poses when its two wall "
+                                        "points are this close (mm on the wall)", gt=0)
+    ransac_hypotheses: int = option(128, "RANSAC: minimal subsets fitted per pair", gt=0)
+    robust_scale_mm: float = option(1.0, "global chain: scale of the Cauchy loss in its last "
+                                         "round (mm; 2-3x an inlier's residual noise)", gt=0)
+    min_inliers: int = option(12, "pairs with fewer inlier matches are weak: their frames are "
+                                  "bridged from the neighbours and flagged", ge=0)
+    chain_rounds: int = option(4, "global chain: robust reweighting rounds", gt=0)
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """The whole configuration: one field per stage section."""
 
     unroll: UnrollConfig = dataclasses.field(default_factory=UnrollConfig)
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     stitch: StitchConfig = dataclasses.field(default_factory=StitchConfig)
 
 

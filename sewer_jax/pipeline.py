@@ -32,14 +32,57 @@ class UnrollResult:
     seen_fraction: float
 
 
-def resolve_poses(inspection: io.Inspection, poses: str | Path) -> tuple[Pose, str]:
-    """``"axis"`` (the commercial assumption) or a poses.csv path → ``(poses, description)``."""
+def resolve_poses(inspection: io.Inspection, poses: str | Path, config: Config | None = None,
+                  out_dir: str | Path | None = None, progress: Progress | None = None
+                  ) -> tuple[Pose, str]:
+    """``"axis"`` (the commercial assumption), ``"estimated"`` (from the frames) or a
+    poses.csv path → ``(poses, description)``.
+
+    Estimating also writes ``path.png`` (the path against the axis assumption, and the truth
+    for a synthetic inspection) and ``tracking.json`` (per-frame quality) to ``out_dir``.
+    """
     if str(poses) == "axis":
         return axis_poses(inspection.frame_count, inspection.spacing_mm / 1000.0), "axis"
+    if str(poses) == "estimated":
+        return estimate_and_report(inspection, config or Config(), out_dir, progress), "estimated"
     path = Path(poses)
     loaded = io.read_poses_csv(path, expected_count=inspection.frame_count)
     check_poses_inside_pipe(loaded, inspection, str(path))
     return loaded, str(path)
+
+
+def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str | Path | None,
+                        progress: Progress | None = None) -> Pose:
+    """Estimate the camera path and record how it went (``tracking.json``, ``path.png``)."""
+    from sewer_jax.plots import plot_path
+    from sewer_jax.tracking.estimate import estimate_poses, stage_configs
+
+    if inspection.frame_count < 2:
+        raise InputError("estimating poses needs at least two frames", file=inspection.json_path,
+                         key="frames.count")
+    features, pair, chain = stage_configs(config.tracking)
+    estimate = estimate_poses(inspection.frames, inspection.camera, inspection.diameter_mm,
+                              inspection.spacing_mm, features=features, pair=pair, chain=chain,
+                              progress=progress)
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        truth_csv = inspection.root / "truth" / "poses.csv"
+        truth = io.read_poses_csv(truth_csv, expected_count=inspection.frame_count) \
+            if truth_csv.is_file() else None
+        plot_path(out_dir / "path.png", estimate.poses, truth=truth,
+                  title=f"camera path: {inspection.root.name}")
+        io.atomic_write_json(out_dir / "tracking.json", {
+            "frames": inspection.frame_count, "seconds": estimate.seconds,
+            "flagged_frames": np.flatnonzero(estimate.flagged).tolist(),
+            "pair_matches": estimate.matches.counts.tolist(),
+            "pair_inliers": estimate.pair_inliers.tolist(),
+            "frame_rms_mm": [None if not np.isfinite(v) else float(v)
+                             for v in estimate.chain.rms_mm],
+            "frame_sigma_lateral_mm": (np.hypot(estimate.chain.sigma[:, 3],
+                                                estimate.chain.sigma[:, 4]) * 1000).tolist(),
+            "chain_iterations": estimate.chain.iterations,
+            "chain_converged": bool(estimate.chain.converged)})
+    return estimate.poses
 
 
 def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, config: Config, *,

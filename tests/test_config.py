@@ -86,7 +86,7 @@ def test_empty_file_and_sections(tmp_path, text):
 
 @pytest.mark.parametrize("text, key, message", [
     ("unrol:\n  cols: 3\n", "unrol",
-     "unknown section 'unrol'; known: stitch, unroll (did you mean 'unroll'?)"),
+     "unknown section 'unrol'; known: stitch, tracking, unroll (did you mean 'unroll'?)"),
     ("unroll:\n  colz: 3\n", "unroll.colz", "unknown key in section 'unroll': 'colz'"),
     ("unroll:\n  colz: 3\n", "unroll.colz", "did you mean 'cols'?"),
     ("unroll:\n  cols: abc\n", "unroll.cols", "expected int, got str 'abc'"),

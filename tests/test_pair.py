@@ -94,3 +94,12 @@ def test_too_few_matches_return_the_start_flagged():
     result = solve_pair(a, b, rays_a, rays_b, mask, RADIUS)
     assert not bool(result.ok) and int(result.inlier_count) == 0
     np.testing.assert_allclose(result.pose_b.t, b.t)
+
+
+def test_padded_slots_with_axial_rays_do_not_poison_the_solve():
+    truth, a, b, rays_a, rays_b, _ = make_pair(3, count=120)
+    rays_a[100:] = rays_b[100:] = [0.0, 0.0, 1.0]  # how match sets pad: never meets the wall
+    mask = np.arange(120) < 100
+    result = solve_pair(a, b, rays_a, rays_b, mask, RADIUS)
+    assert bool(result.ok) and int(result.inlier_count) >= 90
+    assert np.all(np.isfinite(np.asarray(result.pose_b.t)))

@@ -144,6 +144,11 @@ def solve_pair(pose_a: Pose, pose_b: Pose, rays_a, rays_b, mask, radius: float, 
     with jax.enable_x64(True):
         rays_a, rays_b = jnp.asarray(rays_a, jnp.float64), jnp.asarray(rays_b, jnp.float64)
         mask = jnp.asarray(mask, bool)
+        # Padded or invalid slots get a ray that meets the wall: an axial ray never does, and
+        # its infinite residual times a zero weight would still be NaN.
+        sideways = jnp.array([1.0, 0.0, 0.0])
+        rays_a = jnp.where(mask[:, None], rays_a, sideways)
+        rays_b = jnp.where(mask[:, None], rays_b, sideways)
         as64 = lambda p: Pose(jnp.asarray(p.R, jnp.float64), jnp.asarray(p.t, jnp.float64))
         pose_a, pose_b = as64(pose_a), as64(pose_b)
         if int(np.sum(np.asarray(mask))) < config.sample_size:

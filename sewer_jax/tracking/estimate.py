@@ -1,0 +1,128 @@
+"""The whole pose estimation: features → pairwise poses (RANSAC) → the global chain.
+
+The pairs give every frame a first pose: its lateral position and tilts directly (a cylinder
+pins those down), its position along the pipe and its roll by accumulating the pairs'
+relative steps. The chain then refines all frames at once from there. A pair that fails (a
+dark, blurred or over-exposed frame) contributes nothing; its frames are bridged by odometry
+and the chain's prior, and flagged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Sequence
+
+import jax
+import numpy as np
+
+from sewer_jax.geometry import FisheyeCamera, Pose, from_roll_yaw_pitch, roll_yaw_pitch
+from sewer_jax.tracking.chain import ChainConfig, ChainResult, solve_chain
+from sewer_jax.tracking.features import FeatureConfig, MatchSet, match_sequence
+from sewer_jax.tracking.pair import PairConfig, PairResult, solve_pair
+
+Progress = Callable[[int, int], None]
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """Estimated poses (SPEC gauge, float64) with what produced them."""
+
+    poses: Pose
+    flagged: np.ndarray          # frames bridged from their neighbours [K]
+    pair_inliers: np.ndarray     # RANSAC inliers per pair [K−1]
+    pair_ok: np.ndarray          # pairs that were solved [K−1]
+    initial: Pose                # the path from the pairs, before the chain
+    chain: ChainResult
+    matches: MatchSet
+    seconds: dict[str, float]
+
+
+def _axis_start(z: float, spacing_m: float) -> tuple[Pose, Pose]:
+    return (Pose(np.eye(3), np.array([0.0, 0.0, z])),
+            Pose(np.eye(3), np.array([0.0, 0.0, z + spacing_m])))
+
+
+def _placed(pose: Pose, turn: float, z_shift: float) -> Pose:
+    """``pose`` turned about the pipe axis by ``turn`` and shifted along it (a gauge move)."""
+    c, s = np.cos(turn), np.sin(turn)
+    G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+    return Pose(G @ R, G @ t + np.array([0.0, 0.0, z_shift]))
+
+
+def initial_path(pairs: Sequence[PairResult], spacing_m: float) -> tuple[Pose, np.ndarray]:
+    """Chain the pair solutions into one path → ``(poses [K], frames without any pair)``.
+
+    Pair ``k`` fixes frame k's z and roll to its start; each solved pair is turned and shifted
+    so its first frame continues the path, its second frame's z and roll carry on. Lateral
+    position and tilts of a frame in two pairs are the mean of both.
+    """
+    count = len(pairs) + 1
+    estimates: list[list[np.ndarray]] = [[] for _ in range(count)]  # (x, y, yaw, pitch) each
+    roll = np.zeros(count)
+    z = np.zeros(count)
+    for k, pair in enumerate(pairs):
+        if bool(pair.ok):
+            roll_a = float(roll_yaw_pitch(np.asarray(pair.pose_a.R))[0])
+            a = _placed(pair.pose_a, roll[k] - roll_a, z[k] - float(pair.pose_a.t[2]))
+            b = _placed(pair.pose_b, roll[k] - roll_a, z[k] - float(pair.pose_a.t[2]))
+            for frame, pose in ((k, a), (k + 1, b)):
+                r, yaw, pitch = np.asarray(roll_yaw_pitch(np.asarray(pose.R)))
+                estimates[frame].append(np.array([pose.t[0], pose.t[1], yaw, pitch]))
+            roll[k + 1] = float(roll_yaw_pitch(np.asarray(b.R))[0])
+            z[k + 1] = float(b.t[2])
+        else:
+            roll[k + 1], z[k + 1] = roll[k], z[k] + spacing_m
+    alone = np.array([not e for e in estimates])
+    known = np.array([np.mean(e, axis=0) if e else np.full(4, np.nan) for e in estimates])
+    for column in range(4):  # frames no pair saw: interpolate from their neighbours
+        values = known[:, column]
+        good = ~np.isnan(values)
+        values[~good] = np.interp(np.flatnonzero(~good), np.flatnonzero(good), values[good]) \
+            if good.any() else 0.0
+    with jax.enable_x64(True):
+        R = np.asarray(from_roll_yaw_pitch(np.stack([roll, known[:, 2], known[:, 3]], -1)))
+    return Pose(R, np.stack([known[:, 0], known[:, 1], z], axis=-1)), alone
+
+
+def stage_configs(tracking) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
+    """The stages' settings from the ``tracking`` config section (:class:`TrackingConfig`)."""
+    return (FeatureConfig(detector=tracking.detector, max_features=tracking.max_features,
+                          max_matches=tracking.max_matches),
+            PairConfig(inlier_mm=tracking.pair_inlier_mm, hypotheses=tracking.ransac_hypotheses,
+                       min_inliers=tracking.min_inliers),
+            ChainConfig(robust_scale_mm=tracking.robust_scale_mm, rounds=tracking.chain_rounds,
+                        min_inliers=tracking.min_inliers))
+
+
+def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm: float, *,
+                   features: FeatureConfig = FeatureConfig(), pair: PairConfig = PairConfig(),
+                   chain: ChainConfig = ChainConfig(), progress: Progress | None = None
+                   ) -> PoseEstimate:
+    """Estimate every frame's pose from the frames alone (plus the odometer's spacing)."""
+    radius = diameter_mm / 2000.0
+    spacing_m = spacing_mm / 1000.0
+    seconds = {}
+    started = time.perf_counter()
+    matches = match_sequence(frames, camera, diameter_mm, features, progress=progress)
+    seconds["features"] = time.perf_counter() - started
+
+    started = time.perf_counter()
+    pairs = []
+    for k in range(len(matches.counts)):
+        start_a, start_b = _axis_start(0.0, spacing_m)
+        pairs.append(solve_pair(start_a, start_b, matches.rays_a[k], matches.rays_b[k],
+                                matches.mask[k], radius, config=pair, seed=k))
+    seconds["pairs"] = time.perf_counter() - started
+
+    initial, alone = initial_path(pairs, spacing_m)
+    started = time.perf_counter()
+    inliers = np.stack([np.asarray(p.inliers) for p in pairs])
+    result = solve_chain(initial, matches.rays_a, matches.rays_b, inliers, radius, config=chain)
+    seconds["chain"] = time.perf_counter() - started
+    return PoseEstimate(
+        poses=result.poses, flagged=np.asarray(result.weak) | alone,
+        pair_inliers=np.array([int(p.inlier_count) for p in pairs]),
+        pair_ok=np.array([bool(p.ok) for p in pairs]), initial=initial, chain=result,
+        matches=matches, seconds=seconds)
