@@ -253,3 +253,12 @@ def test_patches_fade_out_inside_their_boxes():
                     assert np.abs(patch.height[edge]).max() < 0.05, what
                 else:
                     assert patch.height_alpha[edge].max() < 0.02, what
+
+
+def test_joint_offset_scale_zero_puts_every_section_on_the_nominal_axis():
+    from sewer_jax.synth.wall import WallSpec, make_layout
+
+    exact = make_layout(WallSpec(length_m=8.0, seed=7, joint_offset_scale=0.0))
+    assert all(section.offset_mm == 0.0 for section in exact.sections)
+    stepped = make_layout(WallSpec(length_m=8.0, seed=7))
+    assert any(section.offset_mm > 0.0 for section in stepped.sections)

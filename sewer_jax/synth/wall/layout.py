@@ -387,6 +387,7 @@ def _joints(b: _Builder) -> tuple[list[Joint], list[PipeSection]]:
     for k in range(len(bounds) - 1):
         r = b.rng("section", k)
         offset = abs(r.normal(0, 0.8)) if r.random() > 0.08 else r.uniform(3, 8)
+        offset *= b.spec.joint_offset_scale
         warm = float(np.clip(r.normal(0, 1), -2.5, 2.5))  # batches differ warmer / cooler
         tint = tuple(float(1 + warm * w + r.normal(0, 0.006)) for w in (0.02, 0.0, -0.025))
         sections.append(PipeSection(z0_m=bounds[k], z1_m=bounds[k + 1],

@@ -66,6 +66,9 @@ class WallSpec:
     stains: bool = True
     wet_patches: bool = True
     connections_per_m: float = 0.12
+    # Scales the radial displacement of pipe sections at their joints (0: every section on
+    # the nominal axis, an exact cylinder; 1: realistic steps, a few mm, now and then 3–8 mm).
+    joint_offset_scale: float = 1.0
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the field for any value the painter cannot honour."""
@@ -86,7 +89,7 @@ class WallSpec:
         _number("z_start_m", self.z_start_m)
         if not 0.0 < _number("contrast", self.contrast) <= 3.0:
             raise ValueError(f"WallSpec.contrast must be in (0, 3], got {self.contrast}")
-        for name in ("defect_rate", "connections_per_m", "shaft_m"):
+        for name in ("defect_rate", "connections_per_m", "shaft_m", "joint_offset_scale"):
             if _number(name, getattr(self, name)) < 0:
                 raise ValueError(f"WallSpec.{name} must be >= 0, got {getattr(self, name)}")
         if 2.0 * self.shaft_m >= length:
