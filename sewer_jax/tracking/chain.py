@@ -65,7 +65,9 @@ class ChainConfig:
         max_steps: Gauss-Newton steps per reweighting round (it converges in 3–5 from a
             pair-solver start; the cap only guards against a bad start).
         rtol, atol: optimistix's Cauchy termination on the deltas (rad, m) and the residuals
-            (mm): stop when both change by less than ``atol + rtol·|value|``.
+            (mm): stop when both change by less than ``atol + rtol·|value|``. 1e-5 (10 µm,
+            10 µrad) converges in ~13 steps at K = 1000 to the same poses (to 1 µm) as 1e-10,
+            which never terminated there: over ~600k residuals some element always moved more.
         loss: ``"cauchy"`` (outliers get almost no say: their influence falls like 1/r),
             ``"huber"`` (bounded but non-vanishing influence) or ``"none"``.
         robust_scale_mm: the robust loss's scale in the last round: about 2–3× the residual
@@ -87,8 +89,8 @@ class ChainConfig:
     """
 
     max_steps: int = 20
-    rtol: float = 1e-8
-    atol: float = 1e-10
+    rtol: float = 1e-5
+    atol: float = 1e-5
     loss: Literal["cauchy", "huber", "none"] = "cauchy"
     robust_scale_mm: float = 1.0
     initial_scale_mm: float = 10.0
