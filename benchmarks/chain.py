@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import time
 from pathlib import Path
 
@@ -21,11 +20,10 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_results  # noqa: E402
+from common import write_results  # the script's folder is on sys.path when run as a script
 
-from sewer_jax.tracking.chain import ChainConfig, chain_residuals, make_problem, solve_chain  # noqa: E402
-from sewer_jax.tracking.synthetic import perturb, synthetic_chain  # noqa: E402
+from sewer_jax.tracking.chain import ChainConfig, chain_residuals, make_problem, solve_chain
+from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 
 MATCHES = 200
 RADIUS = 0.15

@@ -16,7 +16,6 @@ import math
 from pathlib import Path
 
 import cv2
-import jax
 import jax.numpy as jnp
 import numpy as np
 from common import timed, write_results

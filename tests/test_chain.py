@@ -14,7 +14,6 @@ from sewer_jax.tracking.chain import (
     ChainConfig,
     block_cholesky,
     chain_residuals,
-    jacobian_blocks,
     make_problem,
     marginal_covariance,
     normal_equations,

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sewer_jax.geometry import Pose, rot_z, wall_point
+from sewer_jax.geometry import Pose, rot_z
 from sewer_jax.synth import default_camera
 from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory
 from sewer_jax.tracking import to_spec_gauge

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 
 import cv2
 import jax.numpy as jnp
@@ -13,7 +12,7 @@ from sewer_jax.geometry import Pose, WallGrid, axis_poses, rot_x, rot_y, rot_z
 from sewer_jax.stitch import frame_bands, plain_mosaic
 from sewer_jax.synth import default_camera, render_frames, render_truth_wall, render_wall, \
     smooth_wall, wavy_trajectory
-from sewer_jax.unroll import UnrollGrid, bilinear_sample, sample_wall, unroll, unroll_batch, \
+from sewer_jax.unroll import UnrollGrid, bilinear_sample, unroll, unroll_batch, \
     wall_to_pixels
 
 RADIUS = 0.15

@@ -7,10 +7,9 @@ Every helper raises :class:`InputError` naming the file and the dotted key, so r
 from __future__ import annotations
 
 import json
-import math
 from os import PathLike
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from sewer_jax.errors import InputError
 from sewer_jax.validate import json_type

@@ -110,8 +110,9 @@ def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm
 
     started = time.perf_counter()
     pairs = []
+    # Every pair starts from the axis + odometry; the chain ties their gauges together.
+    start_a, start_b = _axis_start(0.0, spacing_m)
     for k in range(len(matches.counts)):
-        start_a, start_b = _axis_start(0.0, spacing_m)
         pairs.append(solve_pair(start_a, start_b, matches.rays_a[k], matches.rays_b[k],
                                 matches.mask[k], radius, config=pair, seed=k))
     seconds["pairs"] = time.perf_counter() - started

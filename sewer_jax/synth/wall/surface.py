@@ -124,7 +124,7 @@ class SurfacePainter:
     # -- the pipe ---------------------------------------------------------------------------
     def pipe(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The bare pipe wall at absolute ``rows``: colour, relief, gloss."""
-        spec, look, sp, cols = self.spec, self.look, self.sp, self.spec.cols
+        spec, look, cols = self.spec, self.look, self.spec.cols
         c, s = np.float32(self.contrast), np.float32(self.strength)
         lum = fbm(self.lum, rows, None, cols)
         fine = white_noise(derive_key(self.key, "grain"), rows, None, cols)
