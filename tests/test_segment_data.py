@@ -1,0 +1,219 @@
+"""The segmentation input pipeline: YCbCr + local contrast normalisation, resizing, the dataset
+reader and the deterministic, prefetched, augmented batches."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from sewer_jax import io
+from sewer_jax.errors import InputError
+from sewer_jax.segment import data
+from sewer_jax.synth.wall.spec import CLASS_NAMES
+
+
+def brute_force_normalisation(ycbcr: np.ndarray, half: int, min_std: float) -> np.ndarray:
+    """Per pixel: the box's rows clipped to the image, its columns wrapped round the pipe."""
+    rows, cols = ycbcr.shape[:2]
+    out = np.zeros_like(ycbcr)
+    for i in range(rows):
+        for j in range(cols):
+            box = ycbcr[max(0, i - half):i + half + 1][:, [(j + d) % cols
+                                                          for d in range(-half, half + 1)]]
+            box = box.reshape(-1, 3)
+            out[i, j] = (ycbcr[i, j] - box.mean(0)) / np.maximum(box.std(0), min_std)
+    return out
+
+
+@pytest.fixture(scope="module")
+def textured():
+    rng = np.random.default_rng(0)
+    return rng.integers(20, 236, (2, 12, 20, 3)).astype(np.uint8)
+
+
+def test_ycbcr_matches_opencv(textured):
+    ours = np.asarray(data.rgb_to_ycbcr(textured[0]))
+    reference = cv2.cvtColor(textured[0].astype(np.float32) / 255, cv2.COLOR_RGB2YCrCb)
+    np.testing.assert_allclose(ours, reference[..., [0, 2, 1]], atol=1e-3)
+
+
+def test_preprocess_is_the_windowed_normalisation(textured):
+    out = np.asarray(data.preprocess(textured, window=5, min_std=0.01))
+    assert out.shape == textured.shape and out.dtype == np.float32
+    for image, result in zip(textured, out):
+        ycbcr = np.asarray(data.rgb_to_ycbcr(image))
+        np.testing.assert_allclose(result, brute_force_normalisation(ycbcr, 2, 0.01), atol=1e-4)
+
+
+def test_preprocess_wraps_round_the_pipe(textured):
+    out = np.asarray(data.preprocess(textured, window=7))
+    rolled = np.asarray(data.preprocess(np.roll(textured, 5, axis=2), window=7))
+    np.testing.assert_allclose(rolled, np.roll(out, 5, axis=2), atol=1e-4)
+
+
+def test_preprocess_ignores_brightness_and_contrast_of_the_wall(textured):
+    # A darker, lower-contrast wall (another material, the flash further away) looks the same
+    # to the network wherever its texture stands above the deviation floor.
+    image = textured[0].astype(np.float32)
+    dimmer = 0.6 * image + 12.0                      # gain on RGB, offset on every channel
+    base = np.asarray(data.preprocess(image, window=5, min_std=1e-4))
+    other = np.asarray(data.preprocess(dimmer, window=5, min_std=1e-4))
+    np.testing.assert_allclose(other[..., 0], base[..., 0], atol=1e-3)  # luma
+    np.testing.assert_allclose(other[..., 1:], base[..., 1:], atol=1e-3)  # chroma scales too
+
+
+def test_preprocess_floors_the_deviation_of_flat_regions():
+    flat = np.full((8, 16, 3), 120, np.uint8)
+    flat[4, 3] = 121  # one grey level: noise, not a feature
+    out = np.asarray(data.preprocess(flat, window=5, min_std=0.04))
+    assert np.abs(out).max() < (1 / 255) / 0.04 + 1e-6
+
+
+def test_labels_resize_to_the_class_under_each_network_pixel_centre():
+    labels = np.random.default_rng(1).integers(0, 9, (600, 1200)).astype(np.uint8)
+    small = data.resize_labels(labels, (256, 512))
+    rows = ((np.arange(256) + 0.5) * 600 / 256).astype(int)
+    cols = ((np.arange(512) + 0.5) * 1200 / 512).astype(int)
+    np.testing.assert_array_equal(small, labels[np.ix_(rows, cols)])
+
+
+def test_images_resize_by_area_averaging():
+    image = np.random.default_rng(2).integers(0, 256, (600, 1200, 3)).astype(np.uint8)
+    half = data.resize_image(image, (300, 600))
+    means = image.reshape(300, 2, 600, 2, 3).astype(np.float64).mean(axis=(1, 3))
+    assert np.abs(half.astype(np.float64) - means).max() <= 0.5 + 1e-9
+
+
+# ---------------------------------------------------------------------- the dataset folder
+def write_dataset(root, counts={"train": 5, "val": 1, "test": 2}, shape=(12, 24), seed=0):
+    """A SPEC §7 folder of random chunks; labels encode the chunk index in their first pixel."""
+    rng = np.random.default_rng(seed)
+    index = 0
+    for split, count in counts.items():
+        for k in range(count):
+            image = rng.integers(0, 256, (*shape, 3)).astype(np.uint8)
+            label = rng.integers(0, 9, shape).astype(np.uint8)
+            label[0, 0] = index % 9
+            io.write_image(root / split / "images" / f"{k:06d}.png", image)
+            io.write_image(root / split / "labels" / f"{k:06d}.png", label)
+            index += 1
+    io.atomic_write_json(root / "dataset.json", {
+        "format": data.FORMAT, "classes": list(CLASS_NAMES), "chunk": list(shape),
+        "mm_per_px": 0.785, "walls": {}})
+    return root
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("dataset"))
+
+
+def test_dataset_reads_chunks_of_a_split(dataset_root):
+    train = data.SegmentationDataset(dataset_root, "train")
+    assert len(train) == 5
+    image, label = train[3]
+    assert image.shape == (12, 24, 3) and image.dtype == np.uint8
+    assert label.shape == (12, 24) and label.dtype == np.uint8
+    np.testing.assert_array_equal(image, io.read_image(dataset_root / "train/images/000003.png"))
+    assert len(data.SegmentationDataset(dataset_root, "all")) == 8
+    assert data.SegmentationDataset(dataset_root, "test")[1][1][0, 0] == 7
+
+
+@pytest.mark.parametrize("damage, file_part, key", [
+    (lambda root: (root / "dataset.json").unlink(), "dataset.json", None),
+    (lambda root: (root / "dataset.json").write_text(json.dumps({"format": "other"})),
+     "dataset.json", "format"),
+    (lambda root: (root / "dataset.json").write_text(json.dumps(
+        {"format": data.FORMAT, "classes": ["background", "defect"]})), "dataset.json", "classes"),
+    (lambda root: (root / "train/labels/000002.png").unlink(), "000002.png", None),
+])
+def test_bad_dataset_folders_are_named(tmp_path, damage, file_part, key):
+    root = write_dataset(tmp_path / "ds")
+    damage(root)
+    with pytest.raises(InputError) as err:
+        data.SegmentationDataset(root, "train")
+    assert file_part in str(err.value.file) and err.value.key == key
+
+
+def test_bad_split_and_bad_label_maps_are_named(tmp_path):
+    root = write_dataset(tmp_path / "ds")
+    with pytest.raises(InputError, match="unknown split 'training'"):
+        data.SegmentationDataset(root, "training")
+    io.write_image(root / "train/labels/000001.png", np.zeros((12, 20), np.uint8))
+    io.write_image(root / "train/labels/000004.png", np.zeros((12, 24, 3), np.uint8))
+    train = data.SegmentationDataset(root, "train")
+    with pytest.raises(InputError, match="label map is 12x20 but its image is 12x24") as err:
+        train[1]
+    assert err.value.file.endswith("000001.png")
+    with pytest.raises(InputError, match="single-channel"):
+        train[4]
+
+
+# ---------------------------------------------------------------------- batches
+def test_epoch_plans_depend_only_on_seed_and_epoch():
+    plan = data.epoch_plan(3000, 7, augment=True, seed=3, epoch=2, shuffle=True, drop_last=True)
+    again = data.epoch_plan(3000, 7, augment=True, seed=3, epoch=2, shuffle=True, drop_last=True)
+    other = data.epoch_plan(3000, 7, augment=True, seed=3, epoch=3, shuffle=True, drop_last=True)
+    indices = np.concatenate([i for i, _ in plan])
+    flips = np.concatenate([f for _, f in plan])
+    assert len(plan) == 3000 // 7 and all(len(i) == 7 for i, _ in plan)
+    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+               for a, b in zip(plan, again))
+    assert not np.array_equal(indices, np.concatenate([i for i, _ in other]))
+    assert len(set(indices.tolist())) == len(indices)
+    shares = np.bincount(flips, minlength=3) / len(flips)  # none, along, around: 1/3 each
+    np.testing.assert_allclose(shares, 1 / 3, atol=0.03)
+    plain = data.epoch_plan(10, 4, augment=False, seed=3, epoch=2, shuffle=False,
+                            drop_last=False)
+    assert [i.tolist() for i, _ in plain] == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
+    assert all((f == data.NO_FLIP).all() for _, f in plain)
+
+
+def test_batches_are_resized_flipped_and_preprocessed_chunks(dataset_root):
+    train = data.SegmentationDataset(dataset_root, "train")
+    size = (6, 12)
+    out = list(data.batches(train, 2, size=size, augment=True, seed=5, epoch=0, window=3))
+    plan = data.epoch_plan(len(train), 2, augment=True, seed=5, epoch=0, shuffle=True,
+                           drop_last=True)
+    assert len(out) == 2  # 5 chunks, static batches of 2: the odd one waits for another epoch
+    for (images, labels), (indices, flips) in zip(out, plan):
+        assert images.shape == (2, 6, 12, 3) and images.dtype == np.float32
+        assert labels.shape == (2, 6, 12) and labels.dtype == np.uint8
+        for k, (index, flip) in enumerate(zip(indices, flips)):
+            image, label = train[int(index)]
+            expected = data.apply_flip(data.resize_image(image, size), flip)
+            np.testing.assert_allclose(images[k], data.preprocess(expected, window=3),
+                                       atol=1e-5)
+            np.testing.assert_array_equal(
+                labels[k], data.apply_flip(data.resize_labels(label, size), flip))
+    again = list(data.batches(train, 2, size=size, augment=True, seed=5, epoch=0, window=3))
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(out, again))
+    evaluation = list(data.batches(train, 2, size=size, augment=False, seed=0, epoch=0))
+    assert [len(labels) for _, labels in evaluation] == [2, 2, 1]
+
+
+def test_prefetch_hands_errors_to_the_caller_and_stops_when_closed():
+    class Broken:
+        def __len__(self):
+            return 4
+
+        def __getitem__(self, index):
+            if index == 2:
+                raise InputError("cannot decode image", file="x.png")
+            return np.zeros((4, 8, 3), np.uint8), np.zeros((4, 8), np.uint8)
+
+    stream = data.batches(Broken(), 1, size=(4, 8), augment=False, seed=0, epoch=0)
+    assert next(stream)[0].shape == (1, 4, 8, 3)
+    next(stream)
+    with pytest.raises(InputError, match="cannot decode"):
+        next(stream)
+
+    before = threading.active_count()
+    stream = data.prefetched(lambda: iter(range(10 ** 9)), depth=2)
+    assert next(stream) == 0
+    stream.close()
+    assert threading.active_count() == before
