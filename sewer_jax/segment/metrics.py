@@ -1,0 +1,331 @@
+"""Segmentation scores: the paper's pixel table and the per-object rates of its outlook.
+
+**Pixels.** One confusion matrix ``cm[truth, predicted]`` (int64) is accumulated over every
+scored image; label 255 (not annotated) is skipped. From it: per-class IoU
+``tp / (truth + predicted − tp)`` (nan when a class is neither in the truth nor predicted),
+mean IoU over the classes that have one, pixel accuracy, and the confusion normalised per row
+(each true class's pixels spread over the predictions, in % in the table) — the paper's
+Table 2. The paper averages IoU "over all images"; pooling the pixels of all images first (as
+here, and as Cityscapes and PASCAL VOC do) keeps images that barely show a class from
+dominating it.
+
+**Seam.** Column ``W − 1`` neighbours column 0 (SPEC §2). A network that does not wrap sees the
+two sides of the seam only as image borders; :func:`seam_columns` picks the columns within
+``seam_px`` of either edge so they can be scored apart from the rest (the wrap vs no-wrap
+ablation).
+
+**Objects** (the paper's outlook: "detection rate and false positive rate are perhaps the most
+interesting measures"). Per class, the truth and the prediction are cut into 8-connected
+components, joined across the seam (a crack crossing the crown is one crack). A true object
+and a predicted object *match* when their IoU is at least ``iou_threshold`` (0.3); matching is
+one-to-one, greedily by decreasing IoU. Then, per class:
+
+- **detection rate** = matched true objects / true objects (recall of objects);
+- **false-positive rate** = unmatched predicted objects / predicted objects (the false
+  discovery rate: the share of the reported objects an engineer would find to be nothing).
+
+Predictions on unannotated pixels are dropped before the components are cut. Background is
+not an object class. Counts are summed over images before the rates are taken.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, Iterable, Mapping, Sequence
+
+import cv2
+import numpy as np
+
+from sewer_jax.segment.data import IGNORE_INDEX
+from sewer_jax.synth.wall.spec import CLASS_NAMES
+
+NUM_CLASSES = len(CLASS_NAMES)
+DEFAULT_IOU_THRESHOLD = 0.3
+
+
+# ---------------------------------------------------------------------- pixels
+def confusion_matrix(pred, label, num_classes: int = NUM_CLASSES,
+                     ignore_index: int = IGNORE_INDEX) -> np.ndarray:
+    """``int64 [C, C]`` counts of (true class = row, predicted class = column) pixels."""
+    pred = np.asarray(pred)
+    label = np.asarray(label)
+    if pred.shape != label.shape:
+        raise ValueError(f"prediction {pred.shape} and label {label.shape} differ in shape")
+    annotated = label != ignore_index
+    truth = label[annotated].astype(np.int64)
+    guess = pred[annotated].astype(np.int64)
+    for name, values in (("label", truth), ("prediction", guess)):
+        if values.size and (values.min() < 0 or values.max() >= num_classes):
+            raise ValueError(f"{name} values must lie in 0..{num_classes - 1} (or be "
+                             f"{ignore_index}), found {values.min()}..{values.max()}")
+    counts = np.bincount(truth * num_classes + guess, minlength=num_classes * num_classes)
+    return counts.reshape(num_classes, num_classes)
+
+
+def iou_from_confusion(cm: np.ndarray) -> np.ndarray:
+    """Per-class IoU ``tp / (row + column − tp)``; nan where the class is nowhere."""
+    cm = np.asarray(cm, np.float64)
+    tp = np.diag(cm)
+    union = cm.sum(0) + cm.sum(1) - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, tp / union, np.nan)
+
+
+def row_normalised(cm: np.ndarray) -> np.ndarray:
+    """Each row divided by its sum (the true class's pixels); nan rows for absent classes."""
+    cm = np.asarray(cm, np.float64)
+    totals = cm.sum(1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(totals > 0, cm / totals, np.nan)
+
+
+def _finite_or_none(value: float) -> float | None:
+    return None if not math.isfinite(value) else float(value)
+
+
+def segmentation_scores(cm: np.ndarray, class_names: Sequence[str] = CLASS_NAMES) -> dict:
+    """Pixel scores of a confusion matrix, as plain JSON values (``None`` where undefined).
+
+    Keys: ``mean_iou``, ``per_class_iou`` (name → IoU), ``pixel_accuracy``, ``pixels``,
+    ``class_pixels`` (name → true pixels), ``confusion`` (counts) and
+    ``confusion_row_normalised`` (fractions; rows = truth).
+    """
+    cm = np.asarray(cm, np.int64)
+    iou = iou_from_confusion(cm)
+    total = int(cm.sum())
+    defined = iou[np.isfinite(iou)]
+    return {
+        "mean_iou": float(defined.mean()) if defined.size else None,
+        "per_class_iou": {name: _finite_or_none(v) for name, v in zip(class_names, iou)},
+        "pixel_accuracy": float(np.trace(cm) / total) if total else None,
+        "pixels": total,
+        "class_pixels": {name: int(n) for name, n in zip(class_names, cm.sum(1))},
+        "confusion": cm.tolist(),
+        "confusion_row_normalised": [[_finite_or_none(v) for v in row]
+                                     for row in row_normalised(cm)],
+    }
+
+
+def seam_columns(cols: int, seam_px: int) -> np.ndarray:
+    """``bool [cols]``: the columns within ``seam_px`` of column 0 or column ``cols − 1``."""
+    if seam_px < 0:
+        raise ValueError(f"seam_px must not be negative, got {seam_px}")
+    j = np.arange(cols)
+    return (j < seam_px) | (j >= cols - seam_px)
+
+
+# ---------------------------------------------------------------------- objects
+def connected_objects(mask: np.ndarray, *, wrap: bool = True) -> tuple[np.ndarray, int]:
+    """8-connected components of ``mask [H, W]`` → (``int32`` ids, 0 = none; count).
+
+    With ``wrap``, components touching across the seam (column ``W − 1`` next to column 0,
+    diagonals included) are one object. Ids are ``1..count``.
+    """
+    mask = np.ascontiguousarray(mask, np.uint8)
+    count, ids = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+    count -= 1
+    if not wrap or count < 2 or mask.shape[1] < 2:
+        return ids, count
+    right, left = ids[:, -1], ids[:, 0]
+    pairs = [np.stack([right[max(0, -d):len(right) - max(0, d)],
+                       left[max(0, d):len(left) - max(0, -d)]], 1) for d in (-1, 0, 1)]
+    pairs = np.concatenate(pairs)
+    pairs = np.unique(pairs[(pairs[:, 0] > 0) & (pairs[:, 1] > 0)], axis=0)
+    if not len(pairs):
+        return ids, count
+    parent = np.arange(count + 1)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in pairs:
+        ra, rb = root(int(a)), root(int(b))
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([root(i) for i in range(count + 1)])
+    _, compact = np.unique(roots, return_inverse=True)  # root 0 (none) stays 0
+    return compact[ids].astype(np.int32), int(compact.max())
+
+
+def match_objects(truth_ids: np.ndarray, truth_count: int, pred_ids: np.ndarray,
+                  pred_count: int, iou_threshold: float = DEFAULT_IOU_THRESHOLD
+                  ) -> list[tuple[int, int, float]]:
+    """One-to-one ``(truth id, predicted id, IoU)`` matches with IoU ≥ ``iou_threshold``,
+    chosen greedily by decreasing IoU."""
+    if truth_count == 0 or pred_count == 0:
+        return []
+    both = (truth_ids > 0) & (pred_ids > 0)
+    width = pred_count + 1
+    overlap = np.bincount(truth_ids[both].astype(np.int64) * width + pred_ids[both],
+                          minlength=(truth_count + 1) * width).reshape(truth_count + 1, width)
+    truth_area = np.bincount(truth_ids.ravel(), minlength=truth_count + 1)
+    pred_area = np.bincount(pred_ids.ravel(), minlength=pred_count + 1)
+    iou = overlap / np.maximum(truth_area[:, None] + pred_area[None, :] - overlap, 1)
+    t, p = np.nonzero(iou[1:, 1:] >= iou_threshold)
+    order = np.argsort(-iou[t + 1, p + 1], kind="stable")
+    used_truth, used_pred, matches = set(), set(), []
+    for k in order:
+        a, b = int(t[k]) + 1, int(p[k]) + 1
+        if a not in used_truth and b not in used_pred:
+            used_truth.add(a)
+            used_pred.add(b)
+            matches.append((a, b, float(iou[a, b])))
+    return matches
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectScores:
+    """Object counts per class (arrays ``[C]``); add them over images, then read the rates."""
+
+    truth: np.ndarray
+    predicted: np.ndarray
+    matched: np.ndarray
+    class_names: tuple[str, ...] = CLASS_NAMES
+    classes: tuple[int, ...] = tuple(range(1, NUM_CLASSES))
+
+    @classmethod
+    def zeros(cls, num_classes: int = NUM_CLASSES, classes: Sequence[int] | None = None
+              ) -> "ObjectScores":
+        zero = np.zeros(num_classes, np.int64)
+        return cls(zero, zero, zero, CLASS_NAMES[:num_classes],
+                   tuple(range(1, num_classes)) if classes is None else tuple(classes))
+
+    def __add__(self, other: "ObjectScores") -> "ObjectScores":
+        return dataclasses.replace(self, truth=self.truth + other.truth,
+                                   predicted=self.predicted + other.predicted,
+                                   matched=self.matched + other.matched)
+
+    @property
+    def detection_rate(self) -> np.ndarray:
+        """Matched true objects / true objects, per class (nan without true objects)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.truth > 0, self.matched / self.truth, np.nan)
+
+    @property
+    def false_positive_rate(self) -> np.ndarray:
+        """Unmatched predicted objects / predicted objects (nan without predicted objects)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.predicted > 0, (self.predicted - self.matched) / self.predicted,
+                            np.nan)
+
+    def summary(self) -> dict:
+        """``{class name: {truth_objects, predicted_objects, detected, false_positives,
+        detection_rate, false_positive_rate}}`` for the object classes (JSON values)."""
+        detection, false_positive = self.detection_rate, self.false_positive_rate
+        return {self.class_names[c]: {
+            "truth_objects": int(self.truth[c]), "predicted_objects": int(self.predicted[c]),
+            "detected": int(self.matched[c]),
+            "false_positives": int(self.predicted[c] - self.matched[c]),
+            "detection_rate": _finite_or_none(detection[c]),
+            "false_positive_rate": _finite_or_none(false_positive[c])} for c in self.classes}
+
+
+def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
+                  iou_threshold: float = DEFAULT_IOU_THRESHOLD,
+                  ignore_index: int = IGNORE_INDEX, wrap: bool = True,
+                  classes: Iterable[int] | None = None) -> ObjectScores:
+    """Object counts of one label map (see the module docstring): ``pred``, ``label [H, W]``.
+
+    ``classes`` defaults to every class but background; ``wrap`` joins objects across the seam.
+    """
+    pred = np.asarray(pred)
+    label = np.asarray(label)
+    if pred.shape != label.shape or pred.ndim != 2:
+        raise ValueError(f"expected two label maps [H, W] of one shape, got {pred.shape} and "
+                         f"{label.shape}")
+    classes = tuple(range(1, num_classes)) if classes is None else tuple(classes)
+    annotated = label != ignore_index
+    truth, predicted, matched = (np.zeros(num_classes, np.int64) for _ in range(3))
+    for c in classes:
+        truth_ids, truth[c] = connected_objects(label == c, wrap=wrap)
+        pred_ids, predicted[c] = connected_objects((pred == c) & annotated, wrap=wrap)
+        matched[c] = len(match_objects(truth_ids, int(truth[c]), pred_ids, int(predicted[c]),
+                                       iou_threshold))
+    return ObjectScores(truth, predicted, matched, CLASS_NAMES[:num_classes], classes)
+
+
+# ---------------------------------------------------------------------- a whole dataset
+Predict = Callable[[np.ndarray], np.ndarray]
+
+
+def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *,
+             batch: int = 4, seam_px: int = 32, num_classes: int = NUM_CLASSES,
+             iou_threshold: float = DEFAULT_IOU_THRESHOLD, wrap: bool = True,
+             progress: Callable[[int], None] | None = None) -> dict:
+    """Score ``predict`` (``uint8 [B, H, W, 3]`` images → ``[B, H, W]`` labels) on
+    ``(image, label)`` pairs of one size.
+
+    Returns :func:`segmentation_scores` of all pixels, plus ``"seam"`` and ``"interior"``
+    (the columns within ``seam_px`` of the seam and the rest) and ``"objects"``
+    (:meth:`ObjectScores.summary`), ``"images"``, ``"seam_px"`` and ``"iou_threshold"``.
+    """
+    cm = np.zeros((num_classes, num_classes), np.int64)
+    cm_seam = cm.copy()
+    objects = ObjectScores.zeros(num_classes)
+    images = 0
+    seam = None
+    for chunk in _chunks(pairs, batch):
+        batch_images = np.stack([image for image, _ in chunk])
+        labels = np.stack([label for _, label in chunk])
+        predicted = np.asarray(predict(batch_images))
+        if seam is None:
+            seam = seam_columns(labels.shape[2], seam_px)
+        cm += confusion_matrix(predicted, labels, num_classes)
+        cm_seam += confusion_matrix(predicted[:, :, seam], labels[:, :, seam], num_classes)
+        for pred_map, label_map in zip(predicted, labels):
+            objects = objects + object_scores(pred_map, label_map, num_classes=num_classes,
+                                              iou_threshold=iou_threshold, wrap=wrap)
+        images += len(chunk)
+        if progress is not None:
+            progress(images)
+    return {**segmentation_scores(cm), "images": images, "seam_px": seam_px,
+            "iou_threshold": iou_threshold, "seam": segmentation_scores(cm_seam),
+            "interior": segmentation_scores(cm - cm_seam), "objects": objects.summary()}
+
+
+def _chunks(items: Iterable, size: int):
+    chunk = []
+    for item in items:
+        chunk.append(item)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+# ---------------------------------------------------------------------- tables
+def _cell(value: float | None, fmt: str, width: int) -> str:
+    return f"{'-':>{width}s}" if value is None else f"{value:{width}{fmt}}"
+
+
+def format_confusion_table(scores: Mapping, class_names: Sequence[str] = CLASS_NAMES) -> str:
+    """The paper's Table 2: the row-normalised confusion in %, then each class's IoU."""
+    abbreviations = [name[:6] for name in class_names]
+    lines = [f"{'class':12s}" + "".join(f"{a:>8s}" for a in abbreviations) + f"{'IoU':>8s}"]
+    for name, row in zip(class_names, scores["confusion_row_normalised"]):
+        cells = "".join(_cell(None if v is None else 100 * v, ".2f", 8) for v in row)
+        lines.append(f"{name:12s}{cells}{_cell(scores['per_class_iou'][name], '.3f', 8)}")
+    accuracy = scores["pixel_accuracy"]
+    lines.append(f"mean IoU {_cell(scores['mean_iou'], '.3f', 0)}, pixel accuracy "
+                 f"{_cell(None if accuracy is None else 100 * accuracy, '.2f', 0)} % over "
+                 f"{scores['pixels']} annotated pixels")
+    return "\n".join(lines)
+
+
+def format_object_table(objects: Mapping[str, Mapping]) -> str:
+    """Per class: true and predicted objects, detection rate and false-positive rate (%)."""
+    lines = [f"{'class':12s}{'true':>7s}{'found':>7s}{'predicted':>11s}{'detection %':>13s}"
+             f"{'false pos. %':>14s}"]
+    for name, row in objects.items():
+        detection = row["detection_rate"]
+        false_positive = row["false_positive_rate"]
+        lines.append(f"{name:12s}{row['truth_objects']:7d}{row['detected']:7d}"
+                     f"{row['predicted_objects']:11d}"
+                     f"{_cell(None if detection is None else 100 * detection, '.1f', 13)}"
+                     f"{_cell(None if false_positive is None else 100 * false_positive, '.1f', 14)}")
+    return "\n".join(lines)
