@@ -41,3 +41,26 @@ tracking:
 stitch:
   # mosaics longer than this many metres are written in sections (mosaic-000.png, ...)
   section_m: 25.0
+
+# Observations (objects in the label map) and the HTML inspection report (SPEC §6).
+report:
+  # square opening (erode, then dilate) applied to each area class before objects are counted, removing specks (px; 1 = off; cracks are thinner than it and are only closed)
+  opening_px: 3
+  # square closing applied to every class, joining fragments of one object a pixel or two apart (px; 1 = off)
+  closing_px: 3
+  # objects smaller than this wall area are dropped (cm2)
+  min_area_cm2: 1.0
+  # an object longer than this along the pipe is a continuous defect (m; German practice: 0.30)
+  continuous_m: 0.3
+  # an observation this close to a joint along the pipe is flagged at_joint (m)
+  joint_distance_m: 0.05
+  # size of the longer side of each observation's thumbnail in report.html (px)
+  thumbnail_px: 160
+  # wall shown around an observation in its thumbnail (m)
+  thumbnail_margin_m: 0.05
+  # columns of the mosaic as shown in report.html (the mosaic is shrunk by a whole factor to about this)
+  mosaic_cols: 400
+  # report.html embeds the mosaic as tiles of this many displayed rows (long pipes load and scroll smoothly)
+  tile_rows: 1024
+  # JPEG quality of the mosaic tiles and thumbnails
+  jpeg_quality: 80

@@ -183,12 +183,40 @@ class TrackingConfig(Section):
 
 
 @dataclasses.dataclass(frozen=True)
+class ReportConfig(Section):
+    """Observations (objects in the label map) and the HTML inspection report (SPEC §6)."""
+
+    opening_px: int = option(3, "square opening (erode, then dilate) applied to each area "
+                                "class before objects are counted, removing specks (px; 1 = "
+                                "off; cracks are thinner than it and are only closed)", ge=1)
+    closing_px: int = option(3, "square closing applied to every class, joining fragments of "
+                                "one object a pixel or two apart (px; 1 = off)", ge=1)
+    min_area_cm2: float = option(1.0, "objects smaller than this wall area are dropped (cm2)",
+                                 ge=0)
+    continuous_m: float = option(0.30, "an object longer than this along the pipe is a "
+                                       "continuous defect (m; German practice: 0.30)", gt=0)
+    joint_distance_m: float = option(0.05, "an observation this close to a joint along the "
+                                           "pipe is flagged at_joint (m)", ge=0)
+    thumbnail_px: int = option(160, "size of the longer side of each observation's "
+                                    "thumbnail in report.html (px)", gt=0)
+    thumbnail_margin_m: float = option(0.05, "wall shown around an observation in its "
+                                             "thumbnail (m)", ge=0)
+    mosaic_cols: int = option(400, "columns of the mosaic as shown in report.html (the "
+                                   "mosaic is shrunk by a whole factor to about this)", gt=0)
+    tile_rows: int = option(1024, "report.html embeds the mosaic as tiles of this many "
+                                  "displayed rows (long pipes load and scroll smoothly)", gt=0)
+    jpeg_quality: int = option(80, "JPEG quality of the mosaic tiles and thumbnails", ge=1,
+                               le=100)
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """The whole configuration: one field per stage section."""
 
     unroll: UnrollConfig = dataclasses.field(default_factory=UnrollConfig)
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     stitch: StitchConfig = dataclasses.field(default_factory=StitchConfig)
+    report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
 
 
 def _sections() -> dict[str, type]:

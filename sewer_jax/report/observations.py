@@ -1,0 +1,374 @@
+"""Observations: the objects of a label map as an inspection engineer records them (SPEC §6).
+
+A label map (SPEC §5 class per mosaic pixel, 255 = not annotated) becomes one
+:class:`Observation` per connected object of a class:
+
+1. **Clean-up, per class.** A square *opening* (``report.opening_px``) removes specks a
+   segmentation leaves; cracks are thinner than any useful element, so they are only *closed*.
+   A square *closing* (``report.closing_px``) joins fragments a pixel or two apart. Both run on
+   the map padded by wrap-around along the columns, so the seam at the crown is no edge.
+2. **Wrap-aware connected components** (8-connected, ``cv2.connectedComponentsWithStats``);
+   components touching column 0 and column ``cols − 1`` in neighbouring rows are one object
+   (union–find over the few labels on the seam). Objects below ``report.min_area_cm2`` go.
+   A long mosaic read with :func:`sewer_jax.io.read_mosaic` is one array, so an object across
+   a section boundary is one object.
+3. **Measures**, with the grid of SPEC §2 (:class:`sewer_jax.geometry.WallGrid`): row ``i``
+   covers ``z0 + (i ± ½) · mm_per_px``, so ``z_start_m``/``z_end_m`` are the outer edges of
+   the object's first and last rows and ``length_m = z_end_m − z_start_m``. The clock arc is
+   the shortest clockwise arc holding every occupied column (the complement of the largest
+   circular gap), so an object over the crown reads 11 → 1, never 1 → 11; its ends are the
+   clock angles of the first and last occupied column (``clock_from_deg``/``clock_to_deg``,
+   exact), and ``clock_from``/``clock_to`` are those rounded to the **nearest whole hour**
+   (1–12, 12 for 0), as engineers record them; 11:40 is 12. An object all around (a joint)
+   reads 12 → 12. ``area_cm2`` is the pixel count times the square pixel's area (the wall is
+   unrolled without distortion). ``continuous`` is ``length_m > report.continuous_m``;
+   ``at_joint`` marks an observation whose z-range comes within ``report.joint_distance_m``
+   of a joint's; ``confidence`` is the mean segmentation confidence over the object.
+4. **Codes** from the class and the geometry: :mod:`sewer_jax.report.codes`.
+
+The morphology and labelling are OpenCV on NumPy (connected components are a sequential graph
+problem with no good array formulation); everything per pixel is vectorised, Python loops run
+over objects only.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io as _text_io
+import math
+from os import PathLike
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from sewer_jax.config import Config, ReportConfig
+from sewer_jax.geometry import WallGrid, clock_hour
+from sewer_jax.io import atomic_write_json, atomic_write_text
+from sewer_jax.report.codes import Geometry, assign_codes
+from sewer_jax.synth.wall.spec import CLASS_NAMES
+
+NOT_ANNOTATED = 255
+#: Classes thinner than a morphological opening would keep: closed, never opened.
+THIN_CLASSES = frozenset({"crack"})
+
+#: SPEC §6 columns, in order, then the extras this module adds.
+SPEC_COLUMNS = ("id", "class", "code_en13508", "code_pacp", "z_start_m", "z_end_m", "length_m",
+                "clock_from", "clock_to", "area_cm2", "continuous", "confidence")
+EXTRA_COLUMNS = ("at_joint", "clock_from_deg", "clock_to_deg", "description", "crack_width_mm",
+                 "row_start", "row_end", "col_start", "col_span")
+OBSERVATIONS_FORMAT = "sewer-jax/observations@1"
+
+
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """One object of one class (SPEC §6); pixel fields locate it in the mosaic.
+
+    ``row_start..row_end`` (inclusive) are its mosaic rows; its columns are ``col_start``,
+    ``col_start + 1``, … ``col_span`` of them, modulo ``cols`` (the span may run over the seam).
+    """
+
+    id: int
+    class_name: str
+    code_en13508: str
+    code_pacp: str
+    z_start_m: float
+    z_end_m: float
+    length_m: float
+    clock_from: int
+    clock_to: int
+    area_cm2: float
+    continuous: bool
+    confidence: float | None
+    at_joint: bool
+    clock_from_deg: float
+    clock_to_deg: float
+    description: str
+    crack_width_mm: float | None
+    row_start: int
+    row_end: int
+    col_start: int
+    col_span: int
+
+    def as_record(self) -> dict[str, Any]:
+        """The SPEC §6 columns (``class`` for ``class_name``) followed by the extras."""
+        record = dataclasses.asdict(self)
+        record["class"] = record.pop("class_name")
+        return {key: record[key] for key in (*SPEC_COLUMNS, *EXTRA_COLUMNS)}
+
+
+# ---------------------------------------------------------------------- clean-up, components
+def _square(size: int) -> np.ndarray:
+    return np.ones((size, size), np.uint8)
+
+
+def clean_mask(mask: np.ndarray, *, opening_px: int, closing_px: int) -> np.ndarray:
+    """Opening then closing with square elements, wrapping around the columns (bool map)."""
+    pad = max(opening_px, closing_px)
+    if pad <= 1:
+        return mask.astype(bool)
+    cols = mask.shape[1]
+    padded = np.pad(mask.astype(np.uint8), ((0, 0), (pad, pad)), mode="wrap")
+    if opening_px > 1:
+        padded = cv2.morphologyEx(padded, cv2.MORPH_OPEN, _square(opening_px))
+    if closing_px > 1:
+        # Rows beyond the map are background: closing must not grow objects out of it.
+        padded = np.pad(padded, ((pad, pad), (0, 0)))
+        padded = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, _square(closing_px))[pad:-pad]
+    return padded[:, pad:pad + cols].astype(bool)
+
+
+def _find(parent: dict[int, int], a: int) -> int:
+    while parent.get(a, a) != a:
+        a = parent[a]
+    return a
+
+
+def _seam_merges(labels: np.ndarray, count: int) -> np.ndarray:
+    """Lookup ``raw label → object label`` joining components that meet across the seam."""
+    first, last = labels[:, 0], labels[:, -1]
+    pairs = []
+    for shift in (-1, 0, 1):  # 8-connectivity: the row above, the same row, the row below
+        other = np.roll(last, shift)
+        valid = (first > 0) & (other > 0)
+        if shift == -1:
+            valid[-1] = False
+        elif shift == 1:
+            valid[0] = False
+        pairs.append(np.stack([first[valid], other[valid]], axis=1))
+    pairs = np.unique(np.concatenate(pairs), axis=0)
+    parent: dict[int, int] = {}
+    for a, b in pairs:
+        root_a, root_b = _find(parent, int(a)), _find(parent, int(b))
+        if root_a != root_b:
+            parent[max(root_a, root_b)] = min(root_a, root_b)
+    lookup = np.arange(count, dtype=np.int32)
+    for label in parent:
+        lookup[label] = _find(parent, label)
+    return lookup
+
+
+def wrap_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """8-connected components of a bool map whose column ``cols−1`` neighbours column 0.
+
+    Returns ``(ids int32 [R, C], n)``: 0 = background, objects ``1..n``.
+    """
+    count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8,
+                                            ltype=cv2.CV_32S)
+    lookup = _seam_merges(labels, count)
+    _, dense = np.unique(lookup, return_inverse=True)  # consecutive ids, background stays 0
+    ids = dense.astype(np.int32)[labels]
+    return ids, int(dense.max())
+
+
+# ---------------------------------------------------------------------- measuring one object
+def occupied_arc(columns: np.ndarray, cols: int) -> tuple[int, int]:
+    """``(start column, span)`` of the shortest clockwise arc holding every column given.
+
+    The arc is the complement of the largest circular gap; ``span == cols`` when none.
+    """
+    occupied = np.zeros(cols, bool)
+    occupied[columns] = True
+    taken = np.flatnonzero(occupied)
+    if taken.size == cols:
+        return 0, cols
+    gaps = np.diff(np.concatenate([taken, taken[:1] + cols])) - 1  # gap after each taken col
+    widest = int(np.argmax(gaps))
+    start = int(taken[(widest + 1) % taken.size])
+    return start, cols - int(gaps[widest])
+
+
+def _skeleton_length_px(crop: np.ndarray) -> int:
+    from skimage.morphology import skeletonize
+
+    return max(1, int(np.count_nonzero(skeletonize(crop))))
+
+
+def _hour(theta_rad: float) -> int:
+    """Nearest whole clock hour, 1–12 (SPEC §1; 12 for 0)."""
+    hour = int(round(float(clock_hour(theta_rad)))) % 12
+    return 12 if hour == 0 else hour
+
+
+@dataclasses.dataclass(frozen=True)
+class _Measured:
+    class_name: str
+    row_start: int
+    row_end: int
+    col_start: int
+    col_span: int
+    area_px: int
+    confidence: float | None
+    z_arc_correlation: float
+    crack_width_mm: float | None
+
+
+def _measure(class_name: str, rows: np.ndarray, cols_: np.ndarray, conf: np.ndarray | None,
+             grid: WallGrid) -> _Measured:
+    start, span = occupied_arc(cols_, grid.cols)
+    along = (cols_ - start) % grid.cols  # column offset within the arc: unwrapped
+    row_start, row_end = int(rows.min()), int(rows.max())
+    correlation = 0.0
+    if np.ptp(rows) > 0 and np.ptp(along) > 0:
+        correlation = float(np.corrcoef(rows, along)[0, 1])
+    width_mm = None
+    if class_name in THIN_CLASSES:
+        crop = np.zeros((row_end - row_start + 1, span), bool)
+        crop[rows - row_start, along] = True
+        width_mm = rows.size / _skeleton_length_px(crop) * grid.mm_per_px
+    return _Measured(class_name=class_name, row_start=row_start, row_end=row_end,
+                     col_start=start, col_span=span, area_px=int(rows.size),
+                     confidence=None if conf is None else float(conf.mean()),
+                     z_arc_correlation=correlation, crack_width_mm=width_mm)
+
+
+def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarray | None,
+                      grid: WallGrid, cfg: ReportConfig) -> list[_Measured]:
+    name = CLASS_NAMES[class_index]
+    mask = labels == class_index
+    if not mask.any():
+        return []
+    opening = 1 if name in THIN_CLASSES else cfg.opening_px
+    mask = clean_mask(mask, opening_px=opening, closing_px=cfg.closing_px)
+    ids, count = wrap_components(mask)
+    rows, cols_ = np.nonzero(ids)
+    object_of = ids[rows, cols_]
+    order = np.argsort(object_of, kind="stable")
+    rows, cols_, object_of = rows[order], cols_[order], object_of[order]
+    bounds = np.searchsorted(object_of, np.arange(1, count + 2))
+    conf = None if confidence is None else confidence[rows, cols_]
+    min_px = cfg.min_area_cm2 * 100.0 / grid.mm_per_px ** 2
+    measured = []
+    for k in range(count):
+        lo, hi = bounds[k], bounds[k + 1]
+        if hi - lo == 0 or hi - lo < min_px:
+            continue
+        measured.append(_measure(name, rows[lo:hi], cols_[lo:hi],
+                                 None if conf is None else conf[lo:hi], grid))
+    return measured
+
+
+# ---------------------------------------------------------------------- observations
+def _report_config(config: Config | ReportConfig | None) -> ReportConfig:
+    if config is None:
+        return ReportConfig()
+    return config.report if isinstance(config, Config) else config
+
+
+def _check_inputs(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid) -> None:
+    if labels.ndim != 2 or labels.dtype != np.uint8:
+        raise ValueError(f"labels must be a uint8 [rows, cols] map, got {labels.dtype} "
+                         f"{labels.shape}")
+    if labels.shape != (grid.rows, grid.cols):
+        raise ValueError(f"labels of shape {labels.shape} do not match the grid "
+                         f"({grid.rows} x {grid.cols})")
+    if confidence is not None and confidence.shape != labels.shape:
+        raise ValueError(f"confidence of shape {confidence.shape} does not match the labels "
+                         f"{labels.shape}")
+
+
+def _z_edges(grid: WallGrid, row_start: int, row_end: int) -> tuple[float, float]:
+    _, z = grid.coords_of(np.array([row_start - 0.5, row_end + 0.5]), np.zeros(2))
+    return float(z[0]), float(z[1])
+
+
+def _interval_gap(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Distance between two closed intervals (0 when they overlap)."""
+    return max(0.0, max(a[0], b[0]) - min(a[1], b[1]))
+
+
+def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid, *,
+                         config: Config | ReportConfig | None = None) -> list[Observation]:
+    """Every object of every class in ``labels`` (SPEC §5 indices), sorted along the pipe.
+
+    Args:
+        labels: ``uint8 [rows, cols]`` class per pixel on ``grid`` (255 = not annotated).
+        confidence: ``float [rows, cols]`` segmentation confidence in ``[0, 1]``, or None.
+        grid: the label map's wall grid (e.g. from :func:`sewer_jax.io.read_mosaic`).
+        config: the ``report`` section (or the whole :class:`~sewer_jax.config.Config`).
+
+    Ids run 1, 2, … in order of ``z_start_m`` (then clock position).
+    """
+    labels = np.asarray(labels)
+    confidence = None if confidence is None else np.asarray(confidence, np.float32)
+    _check_inputs(labels, confidence, grid)
+    cfg = _report_config(config)
+    measured = [m for index in range(1, len(CLASS_NAMES))
+                for m in _objects_of_class(index, labels, confidence, grid, cfg)]
+    z_ranges = [_z_edges(grid, m.row_start, m.row_end) for m in measured]
+    joints = [z for m, z in zip(measured, z_ranges) if m.class_name == "joint"]
+    z_first, z_last = _z_edges(grid, 0, grid.rows - 1)
+    drafts = []
+    for m, (z_start, z_end) in zip(measured, z_ranges):
+        theta, _ = grid.coords_of(np.zeros(2),
+                                  np.array([m.col_start, m.col_start + m.col_span - 1]))
+        theta_from, theta_to = float(theta[0]), float(theta[1])
+        full_ring = m.col_span == grid.cols
+        if full_ring:  # all around: read from the crown, 12 → 12
+            theta_from = theta_to = 0.0
+        at_joint = m.class_name != "joint" and any(
+            _interval_gap((z_start, z_end), joint) <= cfg.joint_distance_m for joint in joints)
+        area_cm2 = m.area_px * grid.mm_per_px ** 2 / 100.0
+        geometry = Geometry(
+            length_m=z_end - z_start, arc_m=m.col_span * grid.mm_per_px / 1000.0,
+            arc_from_deg=math.degrees(theta_from), arc_to_deg=math.degrees(theta_to),
+            full_ring=full_ring, area_cm2=area_cm2, at_joint=at_joint,
+            nearer_start=(z_start + z_end) / 2 - z_first < z_last - (z_start + z_end) / 2,
+            z_arc_correlation=m.z_arc_correlation, crack_width_mm=m.crack_width_mm)
+        codes = assign_codes(m.class_name, geometry)
+        drafts.append(dict(
+            class_name=m.class_name, code_en13508=codes.en13508, code_pacp=codes.pacp,
+            z_start_m=z_start, z_end_m=z_end, length_m=z_end - z_start,
+            clock_from=_hour(theta_from), clock_to=_hour(theta_to), area_cm2=area_cm2,
+            continuous=(z_end - z_start) > cfg.continuous_m, confidence=m.confidence,
+            at_joint=at_joint, clock_from_deg=round(math.degrees(theta_from) % 360.0, 3),
+            clock_to_deg=round(math.degrees(theta_to) % 360.0, 3),
+            description=codes.description, crack_width_mm=m.crack_width_mm,
+            row_start=m.row_start, row_end=m.row_end, col_start=m.col_start,
+            col_span=m.col_span))
+    drafts.sort(key=lambda d: (d["z_start_m"], d["clock_from_deg"], d["class_name"]))
+    return [Observation(id=k + 1, **d) for k, d in enumerate(drafts)]
+
+
+# ---------------------------------------------------------------------- writing
+def _csv_value(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:.4f}"
+    return str(value)
+
+
+def observations_csv(observations: Sequence[Observation]) -> str:
+    """The CSV text: SPEC §6 columns first, then the extras; empty cells for unknowns."""
+    buffer = _text_io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow((*SPEC_COLUMNS, *EXTRA_COLUMNS))
+    for obs in observations:
+        writer.writerow(_csv_value(v) for v in obs.as_record().values())
+    return buffer.getvalue()
+
+
+def write_observations(out_dir: str | PathLike, observations: Sequence[Observation], *,
+                       grid: WallGrid | None = None) -> tuple[Path, Path]:
+    """Write ``observations.csv`` and ``observations.json`` (atomically) to ``out_dir``.
+
+    The JSON holds ``{"format", "columns", "grid"?, "observations": [...]}`` with the same
+    records as the CSV (null for unknowns); ``grid`` (the label map's sidecar keys) is
+    recorded when given, so the pixel fields can be read back against the mosaic.
+    """
+    out_dir = Path(out_dir)
+    document: dict[str, Any] = {"format": OBSERVATIONS_FORMAT,
+                                "columns": [*SPEC_COLUMNS, *EXTRA_COLUMNS]}
+    if grid is not None:
+        document["grid"] = {"mm_per_px": grid.mm_per_px, "z0_m": float(grid.z0_m),
+                            "theta0_deg": grid.theta0_deg, "rows": grid.rows,
+                            "cols": grid.cols}
+    document["observations"] = [obs.as_record() for obs in observations]
+    csv_path = atomic_write_text(out_dir / "observations.csv", observations_csv(observations))
+    json_path = atomic_write_json(out_dir / "observations.json", document)
+    return csv_path, json_path
