@@ -148,6 +148,20 @@ def cmd_evaluate_poses(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from sewer_jax.report.run import report_run
+
+    result = report_run(args.run_dir, inspection_dir=args.inspection, config=_config(args))
+    counts: dict[str, int] = {}
+    for obs in result.observations:
+        counts[obs.class_name] = counts.get(obs.class_name, 0) + 1
+    for path in (result.observations_csv, result.observations_json, result.report_html):
+        print(f"wrote {path}")
+    per_class = ", ".join(f"{name} {n}" for name, n in counts.items()) or "none"
+    print(f"{len(result.observations)} observations ({per_class}) in {result.seconds:.1f} s")
+    return 0
+
+
 def cmd_info(args) -> int:
     from sewer_jax import io
 
@@ -249,6 +263,18 @@ def build_parser() -> argparse.ArgumentParser:
                           help="also print the numbers as one JSON object (last line)")
     _add_config_options(evaluate)
     evaluate.set_defaults(run=cmd_evaluate_poses)
+
+    report = commands.add_parser(
+        "report", help="observations (CSV/JSON) and report.html from a run folder",
+        description="Find the objects of labels.png (wrap-aware, cleaned up), code them "
+                    "(EN 13508-2, PACP) and write observations.csv, observations.json and a "
+                    "self-contained report.html into RUN_DIR.")
+    report.add_argument("run_dir", metavar="RUN_DIR", type=Path,
+                        help="run folder with mosaic.png/json and labels.png/json")
+    report.add_argument("--inspection", metavar="INSPECTION", type=Path,
+                        help="the inspection folder, for the pipe and frame summary")
+    _add_config_options(report)
+    report.set_defaults(run=cmd_report)
 
     info = commands.add_parser("info", help="validate an inspection folder and summarise it")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)

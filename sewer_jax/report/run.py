@@ -1,0 +1,149 @@
+"""``sewer-jax report RUN_DIR``: observations and report.html from a run folder's files.
+
+Reads ``mosaic.png/json`` and ``labels.png/json`` (either SPEC §4 layout, sections joined into
+one array, so objects across a section boundary are one object), ``confidence.png/json`` when
+present (uint8 → ``/255``, uint16 → ``/65535``), ``poses.csv`` / ``path.png`` /
+``tracking.json`` when present, and optionally the inspection folder for the pipe and frame
+summary. Writes ``observations.csv``, ``observations.json`` and ``report.html`` into RUN_DIR.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from os import PathLike
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from sewer_jax import io
+from sewer_jax.config import Config
+from sewer_jax.errors import InputError
+from sewer_jax.geometry import WallGrid
+from sewer_jax.io._common import read_json_object
+from sewer_jax.report.html import write_report
+from sewer_jax.report.observations import Observation, extract_observations, write_observations
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportResult:
+    observations: list[Observation]
+    observations_csv: Path
+    observations_json: Path
+    report_html: Path
+    seconds: float
+
+
+def _same_grid(a: WallGrid, b: WallGrid) -> bool:
+    return (a.rows, a.cols) == (b.rows, b.cols) and math.isclose(
+        a.mm_per_px, b.mm_per_px, rel_tol=1e-6) and math.isclose(
+        float(a.z0_m), float(b.z0_m), abs_tol=1e-6) and a.theta0_deg == b.theta0_deg
+
+
+def _read_map(run_dir: Path, stem: str, mosaic_grid: WallGrid) -> np.ndarray:
+    """A single-channel map on the mosaic's grid; InputError naming the file otherwise."""
+    index = run_dir / f"{stem}.json"
+    array, grid, _ = io.read_mosaic(run_dir, stem, unchanged=True)
+    if array.ndim != 2:
+        raise InputError(f"expected a single-channel {stem} map, got shape {array.shape}",
+                         file=index)
+    if not _same_grid(grid, mosaic_grid):
+        raise InputError(f"{stem} grid ({grid.rows} x {grid.cols}, z0_m={float(grid.z0_m)}) "
+                         f"differs from the mosaic's ({mosaic_grid.rows} x {mosaic_grid.cols}, "
+                         f"z0_m={float(mosaic_grid.z0_m)})", file=index, key="rows")
+    return array
+
+
+def read_labels(run_dir: Path, grid: WallGrid) -> np.ndarray:
+    if not (run_dir / "labels.json").is_file():
+        raise InputError("no label map: segment the mosaic first (labels.png + labels.json)",
+                         file=run_dir / "labels.json")
+    labels = _read_map(run_dir, "labels", grid)
+    if labels.dtype != np.uint8:
+        raise InputError(f"labels must be 8-bit class indices, got {labels.dtype}",
+                         file=run_dir / "labels.json")
+    return labels
+
+
+def read_confidence(run_dir: Path, grid: WallGrid) -> np.ndarray | None:
+    """``confidence.png`` scaled to ``[0, 1]``, or None when the run has none."""
+    if not (run_dir / "confidence.json").is_file():
+        return None
+    raw = _read_map(run_dir, "confidence", grid)
+    return raw.astype(np.float32) / float(np.iinfo(raw.dtype).max)
+
+
+def _summary(run_dir: Path, grid: WallGrid, meta: Mapping[str, Any],
+             inspection_dir: Path | None) -> dict[str, Any]:
+    summary: dict[str, Any] = {"run": str(run_dir)}
+    frames = None
+    if inspection_dir is not None:
+        inspection = io.load_inspection(inspection_dir)
+        summary["pipe"] = f"DN{inspection.diameter_mm:g}" + (
+            f" {inspection.material}" if inspection.material else "")
+        summary["inspection"] = str(inspection.root)
+        frames = inspection.frame_count
+        summary["frame spacing"] = f"{inspection.spacing_mm:g} mm"
+    else:
+        summary["pipe"] = f"DN{float(meta['diameter_mm']):g}"
+    if frames is None and (run_dir / "poses.csv").is_file():
+        frames = len(io.read_poses_csv(run_dir / "poses.csv"))
+    summary["frames"] = "unknown" if frames is None else frames
+    summary["inspected length"] = f"{grid.rows * grid.m_per_px:.2f} m"
+    return summary
+
+
+def _path_plot(run_dir: Path) -> Path | None:
+    """``path.png`` of the run; drawn from ``poses.csv`` when only that is there."""
+    path_png = run_dir / "path.png"
+    if not path_png.is_file() and (run_dir / "poses.csv").is_file():
+        from sewer_jax.plots import plot_path
+
+        plot_path(path_png, io.read_poses_csv(run_dir / "poses.csv"), title="camera path")
+    return path_png if path_png.is_file() else None
+
+
+def _recorded_timings(run_dir: Path) -> dict[str, float]:
+    tracking = run_dir / "tracking.json"
+    if tracking.is_file():
+        seconds = read_json_object(tracking).get("seconds")
+        if isinstance(seconds, (int, float)) and math.isfinite(seconds):
+            return {"pose estimation": float(seconds)}
+    return {}
+
+
+def _model_info(labels_meta: Mapping[str, Any]) -> dict[str, Any] | None:
+    model = labels_meta.get("model")
+    if isinstance(model, Mapping):
+        return dict(model)
+    return None if model is None else {"model": model}
+
+
+def report_run(run_dir: str | PathLike, *, inspection_dir: str | PathLike | None = None,
+               config: Config | None = None) -> ReportResult:
+    """Observations and report.html for the run in ``run_dir`` (see the module doc)."""
+    started = time.perf_counter()
+    config = config or Config()
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise InputError("run folder not found", file=run_dir)
+    mosaic, grid, meta = io.read_mosaic(run_dir)
+    labels = read_labels(run_dir, grid)
+    confidence = read_confidence(run_dir, grid)
+    observations = extract_observations(labels, confidence, grid, config=config)
+    csv_path, json_path = write_observations(run_dir, observations, grid=grid)
+    observed = time.perf_counter()
+    labels_meta = read_json_object(run_dir / "labels.json")
+    timings = {**_recorded_timings(run_dir), "observations": observed - started}
+    html_path = write_report(
+        run_dir, inspection_summary=_summary(run_dir, grid, meta,
+                                             None if inspection_dir is None
+                                             else Path(inspection_dir)),
+        mosaic_rgb=mosaic, labels=labels, grid=grid, observations=observations,
+        path_png=_path_plot(run_dir), timings=timings, model_info=_model_info(labels_meta),
+        config=config)
+    return ReportResult(observations=observations, observations_csv=csv_path,
+                        observations_json=json_path, report_html=html_path,
+                        seconds=time.perf_counter() - started)
