@@ -193,6 +193,9 @@ class ReportConfig(Section):
                                 "one object a pixel or two apart (px; 1 = off)", ge=1)
     min_area_cm2: float = option(1.0, "objects smaller than this wall area are dropped (cm2)",
                                  ge=0)
+    group_distance_m: float = option(0.02, "pixels of one class closer than this are one "
+                                           "object (m; pieces of a connection cut by a root, "
+                                           "strands of one root, a broken crack)", ge=0)
     continuous_m: float = option(0.30, "an object longer than this along the pipe is a "
                                        "continuous defect (m; German practice: 0.30)", gt=0)
     joint_distance_m: float = option(0.05, "an observation this close to a joint along the "

@@ -235,3 +235,30 @@ def test_bad_inputs_raise_clear_errors():
         extract_observations(np.zeros((11, COLS), np.uint8), None, grid)
     with pytest.raises(ValueError, match="confidence"):
         extract_observations(np.zeros((10, COLS), np.uint8), np.zeros((10, 5)), grid)
+
+
+def test_fragments_closer_than_the_group_distance_are_one_object():
+    labels = np.zeros((400, COLS), np.uint8)
+    labels[100:140, 500:530] = CONNECTION
+    labels[100:140, 540:570] = CONNECTION   # 10 mm gap (a root across the opening): merged
+    labels[100:140, 630:660] = CONNECTION   # 60 mm further: a second connection
+    labels[300:340, 1190:] = CONNECTION     # 15 mm gap over the seam: merged
+    labels[300:340, 5:20] = CONNECTION
+    observations = extract_observations(labels, None, grid_of(400))
+    spans = sorted((o.col_start, o.col_span) for o in observations)
+    assert spans == [(500, 70), (630, 30), (1190, 30)]
+    merged = next(o for o in observations if o.col_start == 500)
+    assert merged.area_cm2 == pytest.approx(40 * 60 / 100.0)  # its own pixels, not the gap
+    apart = extract_observations(labels, None, grid_of(400),
+                                 config=ReportConfig(group_distance_m=0.0))
+    assert len(apart) == 5
+
+
+def test_row_bands_cover_occupied_rows_with_margin():
+    from sewer_jax.report.observations import _row_bands
+
+    present = np.zeros(100, bool)
+    present[[10, 12, 40, 99]] = True
+    assert _row_bands(present, 3) == [(7, 16), (37, 44), (96, 100)]
+    assert _row_bands(present, 15) == [(0, 56), (84, 100)]
+    assert _row_bands(np.zeros(5, bool), 3) == []

@@ -9,7 +9,11 @@ A label map (SPEC §5 class per mosaic pixel, 255 = not annotated) becomes one
    the map padded by wrap-around along the columns, so the seam at the crown is no edge.
 2. **Wrap-aware connected components** (8-connected, ``cv2.connectedComponentsWithStats``);
    components touching column 0 and column ``cols − 1`` in neighbouring rows are one object
-   (union–find over the few labels on the seam). Objects below ``report.min_area_cm2`` go.
+   (union–find over the few labels on the seam). Pixels of one class closer than
+   ``report.group_distance_m`` are one object (components of the mask dilated by half that
+   distance; the object keeps only its own pixels): a connection's opening cut in two by a
+   root, the strands of one root, the pieces of a crack. Objects below
+   ``report.min_area_cm2`` go.
    A long mosaic read with :func:`sewer_jax.io.read_mosaic` is one array, so an object across
    a section boundary is one object.
 3. **Measures**, with the grid of SPEC §2 (:class:`sewer_jax.geometry.WallGrid`): row ``i``
@@ -104,20 +108,36 @@ def _square(size: int) -> np.ndarray:
     return np.ones((size, size), np.uint8)
 
 
+def _wrap_padded(mask: np.ndarray, pad: int, operation) -> np.ndarray:
+    """``operation`` on ``mask`` padded by ``pad`` columns of wrap-around and ``pad`` rows of
+    background (nothing lies beyond the map's ends), cropped back."""
+    padded = np.pad(mask.astype(np.uint8), ((0, 0), (pad, pad)), mode="wrap")
+    padded = np.pad(padded, ((pad, pad), (0, 0)))
+    return operation(padded)[pad:-pad, pad:-pad].astype(bool)
+
+
 def clean_mask(mask: np.ndarray, *, opening_px: int, closing_px: int) -> np.ndarray:
     """Opening then closing with square elements, wrapping around the columns (bool map)."""
-    pad = max(opening_px, closing_px)
-    if pad <= 1:
+    if max(opening_px, closing_px) <= 1:
         return mask.astype(bool)
-    cols = mask.shape[1]
-    padded = np.pad(mask.astype(np.uint8), ((0, 0), (pad, pad)), mode="wrap")
-    if opening_px > 1:
-        padded = cv2.morphologyEx(padded, cv2.MORPH_OPEN, _square(opening_px))
-    if closing_px > 1:
-        # Rows beyond the map are background: closing must not grow objects out of it.
-        padded = np.pad(padded, ((pad, pad), (0, 0)))
-        padded = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, _square(closing_px))[pad:-pad]
-    return padded[:, pad:pad + cols].astype(bool)
+
+    def open_close(image: np.ndarray) -> np.ndarray:
+        if opening_px > 1:
+            image = cv2.morphologyEx(image, cv2.MORPH_OPEN, _square(opening_px))
+        if closing_px > 1:
+            image = cv2.morphologyEx(image, cv2.MORPH_CLOSE, _square(closing_px))
+        return image
+
+    return _wrap_padded(mask, max(opening_px, closing_px), open_close)
+
+
+def grouping_mask(mask: np.ndarray, group_px: int) -> np.ndarray:
+    """``mask`` dilated by ``group_px`` (wrap-aware): pixels whose dilations touch, i.e. closer
+    than about ``2 · group_px``, fall into one component and so into one object."""
+    if group_px <= 0:
+        return mask.astype(bool)
+    element = _square(2 * group_px + 1)
+    return _wrap_padded(mask, group_px + 1, lambda image: cv2.dilate(image, element))
 
 
 def _find(parent: dict[int, int], a: int) -> int:
@@ -150,17 +170,35 @@ def _seam_merges(labels: np.ndarray, count: int) -> np.ndarray:
     return lookup
 
 
+def _components(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """cv2's raw component labels and a lookup ``raw → object`` (1..n, seam merged), n."""
+    count, raw = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8,
+                                         ltype=cv2.CV_32S)
+    _, dense = np.unique(_seam_merges(raw, count), return_inverse=True)  # 0 stays 0
+    return raw, dense.astype(np.int32), int(dense.max())
+
+
 def wrap_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     """8-connected components of a bool map whose column ``cols−1`` neighbours column 0.
 
     Returns ``(ids int32 [R, C], n)``: 0 = background, objects ``1..n``.
     """
-    count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8,
-                                            ltype=cv2.CV_32S)
-    lookup = _seam_merges(labels, count)
-    _, dense = np.unique(lookup, return_inverse=True)  # consecutive ids, background stays 0
-    ids = dense.astype(np.int32)[labels]
-    return ids, int(dense.max())
+    raw, lookup, count = _components(mask)
+    return lookup[raw], count
+
+
+def _row_bands(present: np.ndarray, margin: int) -> list[tuple[int, int]]:
+    """Row ranges ``[r0, r1)`` covering every ``present`` row with ``margin`` rows around it;
+    runs closer than that are one band. Pixels in different bands never meet, not even after
+    a clean-up whose elements are at most ``margin`` rows tall, so bands are independent."""
+    rows = np.flatnonzero(present)
+    if rows.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(rows) > 2 * margin)
+    starts = np.concatenate([rows[:1], rows[breaks + 1]])
+    ends = np.concatenate([rows[breaks], rows[-1:]])
+    return [(max(0, int(a) - margin), min(present.size, int(b) + margin + 1))
+            for a, b in zip(starts, ends)]
 
 
 # ---------------------------------------------------------------------- measuring one object
@@ -226,27 +264,30 @@ def _measure(class_name: str, rows: np.ndarray, cols_: np.ndarray, conf: np.ndar
 
 def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarray | None,
                       grid: WallGrid, cfg: ReportConfig) -> list[_Measured]:
+    """Clean-up, components and measures of one class, band by band (only rows it occupies:
+    a long pipe is mostly background for every class)."""
     name = CLASS_NAMES[class_index]
     mask = labels == class_index
-    if not mask.any():
-        return []
     opening = 1 if name in THIN_CLASSES else cfg.opening_px
-    mask = clean_mask(mask, opening_px=opening, closing_px=cfg.closing_px)
-    ids, count = wrap_components(mask)
-    rows, cols_ = np.nonzero(ids)
-    object_of = ids[rows, cols_]
-    order = np.argsort(object_of, kind="stable")
-    rows, cols_, object_of = rows[order], cols_[order], object_of[order]
-    bounds = np.searchsorted(object_of, np.arange(1, count + 2))
-    conf = None if confidence is None else confidence[rows, cols_]
     min_px = cfg.min_area_cm2 * 100.0 / grid.mm_per_px ** 2
     measured = []
-    for k in range(count):
-        lo, hi = bounds[k], bounds[k + 1]
-        if hi - lo == 0 or hi - lo < min_px:
-            continue
-        measured.append(_measure(name, rows[lo:hi], cols_[lo:hi],
-                                 None if conf is None else conf[lo:hi], grid))
+    group_px = int(round(cfg.group_distance_m / 2 / grid.m_per_px))
+    margin = max(opening, cfg.closing_px, 2 * group_px) + 1
+    for r0, r1 in _row_bands(mask.any(axis=1), margin):
+        band = clean_mask(mask[r0:r1], opening_px=opening, closing_px=cfg.closing_px)
+        raw, lookup, count = _components(grouping_mask(band, group_px))
+        rows, cols_ = np.nonzero(band)
+        object_of = lookup[raw[rows, cols_]]
+        order = np.argsort(object_of, kind="stable")
+        rows, cols_, object_of = rows[order] + r0, cols_[order], object_of[order]
+        bounds = np.searchsorted(object_of, np.arange(1, count + 2))
+        conf = None if confidence is None else confidence[rows, cols_]
+        for k in range(count):
+            lo, hi = bounds[k], bounds[k + 1]
+            if hi - lo == 0 or hi - lo < min_px:
+                continue
+            measured.append(_measure(name, rows[lo:hi], cols_[lo:hi],
+                                     None if conf is None else conf[lo:hi], grid))
     return measured
 
 
