@@ -108,6 +108,8 @@ def _rows_in_window(rows: int, half: int) -> np.ndarray:
 @functools.partial(jax.jit, static_argnames=("window", "min_std"))
 def _preprocess(rgb: jax.Array, window: int, min_std: float) -> jax.Array:
     x = rgb_to_ycbcr(rgb)                              # [..., H, W, 3]
+    # Centred first: the running sums and E[x²] − E[x]² then lose far fewer float32 digits.
+    x = x - jnp.mean(x, axis=(-3, -2), keepdims=True)
     rows, cols = x.shape[-3], x.shape[-2]
     row_half = min(window // 2, rows - 1)
     col_half = min(window // 2, (cols - 1) // 2)       # the box must not meet itself round the pipe

@@ -1,0 +1,304 @@
+"""Segmenting a whole mosaic: overlapping chunks along the pipe, at the scale the model learnt.
+
+**Scale.** The model was trained on 600 × 1200 chunks shrunk to 256 × 512 (the whole
+circumference is 512 network columns). A mosaic of any length is therefore cut along the pipe
+into tiles of ``tile_rows`` (600) rows × all columns, and every tile goes through exactly the
+training pipeline (:mod:`sewer_jax.segment.data`): area resize to ``net_cols`` (512) columns and
+``tile_rows · net_cols / cols`` rows (256; rounded to a multiple of the model's total stride),
+YCbCr + local contrast normalisation, the network. The logits are then interpolated back to
+the mosaic grid (bilinear; the column interpolation wraps round the pipe), and the label is
+their argmax; the **confidence** is the winning class's softmax probability.
+
+**Along the pipe** tiles overlap by ``overlap_rows`` (150): each keeps only its centre
+``tile_rows − overlap_rows`` rows, so every kept pixel has at least ``overlap_rows / 2`` rows
+(32 network rows — as much as the normalisation window reaches) of real context on both
+sides, and no pixel is decided at a tile edge. The mosaic's first and last rows get that
+context mirrored (``numpy.pad(mode='symmetric')``), and the last tile is padded the same way,
+so any length works. **Around the pipe** there is no tiling at all: a tile is the whole
+circumference, and the model's circular padding, the wrapped normalisation window and the
+wrapped interpolation make column 0 and column ``cols − 1`` neighbours everywhere.
+
+**Speed.** Tiles are batched (``batch`` per call, the last batch padded to the same static
+shape); one jitted function runs normalisation, network, interpolation, softmax and argmax; a
+background thread cuts and resizes the next batch meanwhile. A Flax NNX model is split into
+its graph and weights, so the weights are arguments of the compiled function (not constants
+folded into it), and evaluated with running batch-norm statistics.
+
+**Files** (:func:`segment_run`, SPEC §4–5): ``labels.png`` (class index per mosaic pixel) and
+``overlay.png`` (the mosaic with the classes in their SPEC §5 colours, ``overlay_alpha`` over
+each labelled pixel; background untouched) and ``confidence.png`` (``round(255 · confidence)``,
+uint8, for the report), each with a SPEC §2 sidecar and in the mosaic's sections.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from os import PathLike
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sewer_jax import io
+from sewer_jax.segment.data import (DEFAULT_MIN_STD, DEFAULT_WINDOW, NET_SIZE, preprocess,
+                                    prefetched, resize_image)
+from sewer_jax.synth.wall.spec import CLASS_COLOURS, CLASS_NAMES
+
+DEFAULT_TILE_ROWS = 600
+DEFAULT_OVERLAP_ROWS = 150
+DEFAULT_BATCH = 4
+DEFAULT_OVERLAY_ALPHA = 0.6
+
+
+# ---------------------------------------------------------------------- the compiled stage
+def _pure_apply(model) -> tuple[Callable[[Any, jax.Array], jax.Array], Any]:
+    """``(apply(weights, x) → logits, weights)`` for an NNX module or any plain callable."""
+    from flax import nnx
+
+    if isinstance(model, nnx.Module):
+        graphdef, state = nnx.split(model)
+
+        def apply(weights, x):
+            module = nnx.merge(graphdef, weights)
+            module.eval()  # running batch-norm statistics, whatever mode the caller left
+            return module(x)
+        return apply, state
+    return (lambda _, x: model(x)), None
+
+
+def _interpolation(out_len: int, in_len: int, start: int, count: int, *, wrap: bool
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear taps ``(i0, i1, w1)`` for outputs ``start..start+count`` of an ``out_len``
+    axis resampled from ``in_len`` samples (pixel centres aligned, as cv2.resize does)."""
+    x = (np.arange(start, start + count) + 0.5) * (in_len / out_len) - 0.5
+    if not wrap:
+        x = np.clip(x, 0, in_len - 1)
+    i0 = np.floor(x).astype(np.int32)
+    w1 = (x - i0).astype(np.float32)
+    i1 = i0 + 1
+    if wrap:
+        i0, i1 = i0 % in_len, i1 % in_len
+    else:
+        i1 = np.minimum(i1, in_len - 1)
+    return i0, i1, w1
+
+
+def _resample(values: jax.Array, taps, axis: int) -> jax.Array:
+    i0, i1, w1 = (jnp.asarray(t) for t in taps)
+    shape = [1] * values.ndim
+    shape[axis] = -1
+    w1 = w1.reshape(shape)
+    return jnp.take(values, i0, axis=axis) * (1 - w1) + jnp.take(values, i1, axis=axis) * w1
+
+
+class Segmenter:
+    """A model with the segmentation pipeline compiled around it (reuse it across calls).
+
+    ``model`` maps preprocessed ``float32 [B, H, W, 3]`` to logits ``[B, H, W, classes]``
+    (an :class:`~sewer_jax.segment.frrn.FRRN` or any callable); ``total_stride`` (the model's
+    attribute if it has one) is what network rows and columns must be multiples of.
+    """
+
+    def __init__(self, model, *, window: int = DEFAULT_WINDOW, min_std: float = DEFAULT_MIN_STD,
+                 net_cols: int = NET_SIZE[1]):
+        self.model = model
+        self.total_stride = int(getattr(model, "total_stride", 1))
+        if net_cols % self.total_stride:
+            raise ValueError(f"net_cols={net_cols} is not a multiple of the model's total "
+                             f"stride {self.total_stride}")
+        self.net_cols = net_cols
+        self.window, self.min_std = window, min_std
+        apply, self._weights = _pure_apply(model)
+        self._compiled = jax.jit(functools.partial(self._segment, apply),
+                                 static_argnames=("out_size", "keep"))
+
+    def net_rows(self, rows: int, cols: int) -> int:
+        """Network rows of a ``rows × cols`` tile: the training scale, stride-aligned."""
+        s = self.total_stride
+        return max(s, round(rows * self.net_cols / cols / s) * s)
+
+    def _segment(self, apply, weights, tiles, *, out_size, keep):
+        logits = apply(weights, preprocess(tiles, self.window, self.min_std))
+        net_rows, net_cols = logits.shape[1:3]
+        rows = _interpolation(out_size[0], net_rows, keep[0], keep[1], wrap=False)
+        cols = _interpolation(out_size[1], net_cols, 0, out_size[1], wrap=True)
+        logits = _resample(_resample(logits.astype(jnp.float32), rows, axis=1), cols, axis=2)
+        probabilities = jax.nn.softmax(logits, axis=-1)
+        return (jnp.argmax(logits, axis=-1).astype(jnp.uint8),
+                jnp.max(probabilities, axis=-1))
+
+    def segment_tiles(self, tiles: np.ndarray, out_size: Sequence[int],
+                      keep: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Network-sized ``uint8 [B, h, w, 3]`` tiles → labels and confidence on an
+        ``out_size = (rows, cols)`` grid, rows ``keep = (start, count)`` of it only."""
+        keep = (0, out_size[0]) if keep is None else keep
+        labels, confidence = self._compiled(self._weights, jnp.asarray(tiles),
+                                            out_size=tuple(map(int, out_size)),
+                                            keep=tuple(map(int, keep)))
+        return np.asarray(labels), np.asarray(confidence)
+
+    def predict_chunks(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whole chunks ``uint8 [B, H, W, 3]`` (e.g. a dataset's 600 × 1200) → labels
+        ``uint8 [B, H, W]`` and confidence ``float32 [B, H, W]``, like training saw them."""
+        rows, cols = images.shape[1:3]
+        size = (self.net_rows(rows, cols), self.net_cols)
+        tiles = np.stack([resize_image(image, size) for image in images])
+        return self.segment_tiles(tiles, (rows, cols))
+
+
+def as_segmenter(model, **options) -> Segmenter:
+    """``model`` itself if it is a :class:`Segmenter`, otherwise one built around it."""
+    return model if isinstance(model, Segmenter) else Segmenter(model, **options)
+
+
+# ---------------------------------------------------------------------- tiles along the pipe
+@dataclasses.dataclass(frozen=True)
+class TilePlan:
+    """Where the tiles of a ``rows``-row mosaic lie: tile ``k`` covers rows
+    ``[k·stride − margin, k·stride − margin + tile_rows)`` and keeps ``[k·stride, (k+1)·stride)``.
+    """
+
+    rows: int
+    tile_rows: int
+    overlap_rows: int
+
+    @property
+    def stride(self) -> int:
+        return self.tile_rows - self.overlap_rows
+
+    @property
+    def margin(self) -> int:
+        return self.overlap_rows // 2
+
+    @property
+    def count(self) -> int:
+        return max(1, math.ceil(self.rows / self.stride))
+
+    @property
+    def padding(self) -> tuple[int, int]:
+        """Mirrored rows before the first and after the last mosaic row."""
+        return self.margin, self.count * self.stride + self.tile_rows - self.stride \
+            - self.margin - self.rows
+
+
+def plan_tiles(rows: int, tile_rows: int, overlap_rows: int) -> TilePlan:
+    if rows < 1:
+        raise ValueError(f"the mosaic has no rows ({rows})")
+    if not 0 <= overlap_rows < tile_rows:
+        raise ValueError(f"overlap_rows must lie in 0..tile_rows-1, got {overlap_rows} with "
+                         f"tile_rows={tile_rows}")
+    return TilePlan(rows, tile_rows, overlap_rows)
+
+
+def segment_mosaic(model, mosaic_rgb: np.ndarray, *, tile_rows: int = DEFAULT_TILE_ROWS,
+                   overlap_rows: int = DEFAULT_OVERLAP_ROWS, batch: int = DEFAULT_BATCH,
+                   window: int = DEFAULT_WINDOW, min_std: float = DEFAULT_MIN_STD,
+                   net_cols: int = NET_SIZE[1], progress: Callable[[int, int], None] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Labels ``uint8 [R, C]`` and confidence ``float32 [R, C]`` of a ``uint8 [R, C, 3]`` mosaic.
+
+    ``model``: a model (see :class:`Segmenter`) or a Segmenter (compiled once, reused).
+    ``tile_rows``/``overlap_rows`` are mosaic rows; ``batch`` tiles go through the network at
+    once. ``window``/``min_std``/``net_cols`` must be what the model was trained with.
+    """
+    mosaic_rgb = np.asarray(mosaic_rgb)
+    if mosaic_rgb.ndim != 3 or mosaic_rgb.shape[2] != 3 or mosaic_rgb.dtype != np.uint8:
+        raise ValueError(f"expected a uint8 RGB mosaic [R, C, 3], got {mosaic_rgb.shape} "
+                         f"{mosaic_rgb.dtype}")
+    if batch < 1:
+        raise ValueError(f"batch must be at least 1, got {batch}")
+    segmenter = as_segmenter(model, window=window, min_std=min_std, net_cols=net_cols)
+    rows, cols = mosaic_rgb.shape[:2]
+    plan = plan_tiles(rows, tile_rows, overlap_rows)
+    padded = np.pad(mosaic_rgb, (plan.padding, (0, 0), (0, 0)), mode="symmetric")
+    net_size = (segmenter.net_rows(tile_rows, cols), segmenter.net_cols)
+    labels = np.empty((plan.count * plan.stride, cols), np.uint8)
+    confidence = np.empty((plan.count * plan.stride, cols), np.float32)
+
+    def tile_batches():
+        for first in range(0, plan.count, batch):
+            ks = list(range(first, min(first + batch, plan.count)))
+            tiles = [resize_image(padded[k * plan.stride:k * plan.stride + tile_rows], net_size)
+                     for k in ks]
+            tiles += tiles[-1:] * (batch - len(ks))  # one static shape for the last batch too
+            yield ks, np.stack(tiles)
+
+    for ks, tiles in prefetched(tile_batches, depth=2):
+        tile_labels, tile_confidence = segmenter.segment_tiles(
+            tiles, (tile_rows, cols), keep=(plan.margin, plan.stride))
+        for i, k in enumerate(ks):
+            labels[k * plan.stride:(k + 1) * plan.stride] = tile_labels[i]
+            confidence[k * plan.stride:(k + 1) * plan.stride] = tile_confidence[i]
+        if progress is not None:
+            progress(ks[-1] + 1, plan.count)
+    return labels[:rows], confidence[:rows]
+
+
+# ---------------------------------------------------------------------- a run folder
+def overlay(mosaic_rgb: np.ndarray, labels: np.ndarray, alpha: float = DEFAULT_OVERLAY_ALPHA
+            ) -> np.ndarray:
+    """The mosaic with every non-background pixel tinted ``alpha`` towards its class colour."""
+    colours = CLASS_COLOURS[np.minimum(labels, len(CLASS_COLOURS) - 1)].astype(np.float32)
+    tint = ((labels > 0) & (labels < len(CLASS_COLOURS)))[..., None] * np.float32(alpha)
+    out = mosaic_rgb.astype(np.float32) * (1 - tint) + colours * tint
+    return np.round(out).astype(np.uint8)
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmentResult:
+    labels: np.ndarray          # uint8 [R, C]
+    confidence: np.ndarray      # float32 [R, C]
+    files: list[Path]
+    checkpoint: Path | None     # None: a model was passed in
+    seconds: float              # segmentation alone (no file reading or writing)
+
+
+def _section_rows(meta: dict) -> int | None:
+    sections = meta.get("sections")
+    return int(sections[0]["rows"]) if sections else None
+
+
+def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = None, *,
+                model=None, tile_rows: int = DEFAULT_TILE_ROWS,
+                overlap_rows: int = DEFAULT_OVERLAP_ROWS, batch: int = DEFAULT_BATCH,
+                overlay_alpha: float = DEFAULT_OVERLAY_ALPHA,
+                progress: Callable[[int, int], None] | None = None) -> SegmentResult:
+    """Segment ``run_dir/mosaic.json`` (any layout) and write labels, overlay and confidence
+    beside it, in the mosaic's sections.
+
+    The model is ``model`` if given (a model or :class:`Segmenter`), else loaded from
+    ``checkpoint``, else the shipped checkpoint.
+    """
+    run_dir = Path(run_dir)
+    mosaic, grid, meta = io.read_mosaic(run_dir)
+    if model is None:
+        from sewer_jax.segment.checkpoint import load_model, shipped_checkpoint
+
+        checkpoint = Path(checkpoint) if checkpoint is not None else shipped_checkpoint()
+        model, _ = load_model(checkpoint)
+    else:
+        checkpoint = None
+    started = time.perf_counter()
+    labels, confidence = segment_mosaic(model, mosaic, tile_rows=tile_rows,
+                                        overlap_rows=overlap_rows, batch=batch,
+                                        progress=progress)
+    seconds = time.perf_counter() - started
+    diameter_mm = float(meta["diameter_mm"])
+    section_rows = _section_rows(meta)
+    about = {"classes": list(CLASS_NAMES), "colours": CLASS_COLOURS.tolist(),
+             "checkpoint": None if checkpoint is None else str(checkpoint)}
+
+    def write(stem: str, array: np.ndarray, **extra) -> list[Path]:
+        return io.write_mosaic(run_dir, array, grid, diameter_mm, stem=stem,
+                               section_rows=section_rows, extra={**about, **extra})
+
+    files = write("labels", labels)
+    files += write("overlay", overlay(mosaic, labels, overlay_alpha), overlay_alpha=overlay_alpha)
+    files += write("confidence", np.round(confidence * 255).astype(np.uint8),
+                   confidence="softmax probability of the label = value / 255")
+    return SegmentResult(labels, confidence, files, checkpoint, seconds)

@@ -1,0 +1,144 @@
+"""Inference on whole mosaics: tiling along the pipe is invisible, the seam is no seam, and the
+run folder gets labels, overlay and confidence in the mosaic's sections."""
+
+from __future__ import annotations
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from sewer_jax import io
+from sewer_jax.geometry import WallGrid
+from sewer_jax.segment import data, infer
+from sewer_jax.synth.wall.spec import CLASS_COLOURS
+
+CLASS_WEIGHTS = np.array([[1.5, -0.5, 0.2, 0.0], [-1.0, 1.0, 0.8, 0.1], [0.3, 0.9, -1.2, 0.2]],
+                         np.float32)
+
+
+def per_pixel_model(x):
+    """A 'network' whose logits at a pixel depend on that pixel's input only."""
+    return x @ jnp.asarray(CLASS_WEIGHTS) + jnp.array([0.0, 0.1, -0.1, 0.2])
+
+
+@pytest.fixture(scope="module")
+def segmenter():
+    # 256 network columns and a 31-pixel window: the tiles' 75-row margins are 16 network
+    # rows, as far as the window reaches, so each kept row is normalised as in one piece.
+    return infer.Segmenter(per_pixel_model, net_cols=256, window=31)
+
+
+def textured_mosaic(rows, cols=1200, seed=0):
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0, 1, (rows, cols, 3)).astype(np.float32)
+    smooth = cv2.GaussianBlur(noise, (0, 0), 6) * 400
+    ramp = np.linspace(0, 60, rows, dtype=np.float32)[:, None, None]  # flash fall-off
+    return np.clip(110 + smooth + ramp, 0, 255).astype(np.uint8)
+
+
+def test_tiles_along_the_pipe_are_invisible(segmenter):
+    mosaic = textured_mosaic(1000)
+    labels, confidence = infer.segment_mosaic(segmenter, mosaic, tile_rows=600,
+                                              overlap_rows=150, batch=2)
+    assert labels.shape == confidence.shape == (1000, 1200)
+    assert labels.dtype == np.uint8 and confidence.dtype == np.float32
+
+    # The same pipeline on the whole (mirror-padded) mosaic in one piece: one resize, one
+    # normalisation, one model call, bilinear interpolation back with the columns wrapped.
+    top, bottom = infer.plan_tiles(1000, 600, 150).padding
+    padded = np.pad(mosaic, ((top, bottom), (0, 0), (0, 0)), mode="symmetric")
+    net = data.resize_image(padded, (padded.shape[0] * 256 // 1200, 256))
+    logits = np.asarray(per_pixel_model(data.preprocess(net, window=31)))
+    rows = (np.arange(top, top + 1000) + 0.5) * net.shape[0] / padded.shape[0] - 0.5
+    cols = (np.arange(1200) + 0.5) * 256 / 1200 - 0.5
+    grid = np.stack(np.meshgrid(rows, cols, indexing="ij"))
+    whole = np.stack([map_coordinates(logits[..., c], grid, order=1, mode="grid-wrap")
+                      for c in range(4)], -1)
+    probabilities = np.exp(whole - whole.max(-1, keepdims=True))
+    probabilities /= probabilities.sum(-1, keepdims=True)
+    assert (labels == whole.argmax(-1)).mean() > 0.999
+    np.testing.assert_allclose(confidence, probabilities.max(-1), atol=1e-4)
+    assert len(np.unique(labels)) >= 3  # the test pattern exercises several classes
+
+
+@pytest.mark.parametrize("rows", [1, 37, 451, 1351])
+def test_any_length_gives_what_a_chunk_gives(segmenter, rows):
+    # A wall that is the same along the pipe: every tile, the mirrored ends and the padded
+    # tail must all give the labels of one training-sized chunk of it.
+    ring = textured_mosaic(1, seed=3)
+    mosaic = np.repeat(ring, rows, axis=0)
+    labels, confidence = infer.segment_mosaic(segmenter, mosaic, batch=3)
+    chunk_labels, chunk_confidence = segmenter.predict_chunks(np.repeat(ring, 600, 0)[None])
+    assert labels.shape == (rows, 1200)
+    np.testing.assert_array_equal(labels, np.broadcast_to(chunk_labels[0, :1], labels.shape))
+    np.testing.assert_allclose(confidence, np.broadcast_to(chunk_confidence[0, :1],
+                                                           labels.shape), atol=1e-5)
+
+
+def random_frrn(**options):
+    """A small FRRN with He-normal kernels, built without its initialisers: they compile one
+    XLA program per kernel shape, which costs tens of seconds on a busy 2-core machine."""
+    import jax
+    from flax import nnx
+
+    frrn = pytest.importorskip("sewer_jax.segment.frrn")
+    graphdef, shapes = nnx.split(nnx.eval_shape(lambda: frrn.FRRN(**options, rngs=nnx.Rngs(0))))
+    rng = np.random.default_rng(0)
+
+    def fill(path, shape):
+        name = path[-2].key  # the variable's name: kernel, bias, scale, mean, var
+        if name == "kernel":
+            fan_in = np.prod(shape.shape[:-1])
+            return jnp.asarray(rng.normal(0, np.sqrt(2 / fan_in), shape.shape), shape.dtype)
+        return jnp.full(shape.shape, 1.0 if name in ("scale", "var") else 0.0, shape.dtype)
+    return nnx.merge(graphdef, jax.tree_util.tree_map_with_path(fill, shapes))
+
+
+def test_the_seam_is_no_seam_for_a_wrapping_frrn():
+    model = random_frrn(base_filters=4, residual_filters=4, frrus_per_level=1, wrap=True)
+    segmenter = infer.Segmenter(model, net_cols=128, window=15)
+    mosaic = np.random.default_rng(0).integers(0, 256, (400, 300, 3)).astype(np.uint8)
+    # 75 mosaic columns are 32 network columns: a whole number of the FRRN's stride (16),
+    # so turning the pipe by them must turn the labels with it, the seam included.
+    options = dict(tile_rows=150, overlap_rows=38, batch=2)
+    labels, confidence = infer.segment_mosaic(segmenter, mosaic, **options)
+    turned, turned_confidence = infer.segment_mosaic(segmenter, np.roll(mosaic, 75, 1),
+                                                     **options)
+    assert (np.roll(labels, 75, axis=1) == turned).mean() > 0.995
+    np.testing.assert_allclose(np.roll(confidence, 75, axis=1), turned_confidence, atol=0.02)
+
+
+def test_bad_tiling_is_refused(segmenter):
+    with pytest.raises(ValueError, match="overlap_rows"):
+        infer.segment_mosaic(segmenter, np.zeros((10, 1200, 3), np.uint8), tile_rows=100,
+                             overlap_rows=100)
+    with pytest.raises(ValueError, match="uint8 RGB mosaic"):
+        infer.segment_mosaic(segmenter, np.zeros((10, 1200), np.uint8))
+
+
+def test_overlay_tints_labelled_pixels_only():
+    mosaic = np.full((2, 3, 3), 100, np.uint8)
+    labels = np.array([[0, 1, 4], [8, 0, 3]], np.uint8)
+    out = infer.overlay(mosaic, labels, alpha=0.5)
+    np.testing.assert_array_equal(out[0, 0], [100, 100, 100])
+    np.testing.assert_array_equal(out[0, 1], np.round(0.5 * 100 + 0.5 * CLASS_COLOURS[1]))
+    np.testing.assert_array_equal(out[1, 0], np.round(0.5 * 100 + 0.5 * CLASS_COLOURS[8]))
+
+
+def test_segment_run_follows_the_mosaic_sections(tmp_path, segmenter):
+    mosaic = textured_mosaic(700, seed=5)
+    grid = WallGrid.for_pipe(300.0, rows=700, z0_m=1.25)
+    io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=300)
+    result = infer.segment_run(tmp_path, model=segmenter, batch=2)
+    assert result.labels.shape == (700, 1200) and result.checkpoint is None
+    labels, label_grid, meta = io.read_mosaic(tmp_path, "labels", unchanged=True)
+    np.testing.assert_array_equal(labels, result.labels)
+    assert label_grid == grid and [s["rows"] for s in meta["sections"]] == [300, 300, 100]
+    assert meta["classes"][4] == "crack" and (tmp_path / "labels-002.png").is_file()
+    painted, _, _ = io.read_mosaic(tmp_path, "overlay")
+    np.testing.assert_array_equal(painted, infer.overlay(mosaic, result.labels))
+    confidence, _, meta = io.read_mosaic(tmp_path, "confidence", unchanged=True)
+    np.testing.assert_allclose(confidence / 255, result.confidence, atol=0.5 / 255 + 1e-6)
+    assert "value / 255" in meta["confidence"]
