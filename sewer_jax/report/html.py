@@ -152,7 +152,7 @@ table{border-collapse:collapse;font-size:.9em} td,th{border:1px solid #ccc;paddi
 th{background:#eee;text-align:left} td.num{text-align:right;font-variant-numeric:tabular-nums}
 .swatch{display:inline-block;width:1em;height:1em;border:1px solid #444;vertical-align:middle}
 #layout{display:flex;gap:1.5em;align-items:flex-start;flex-wrap:wrap}
-#viewer{height:80vh;overflow-y:auto;border:1px solid #888;background:#111;position:relative}
+#viewer{height:min(80vh,900px);overflow-y:auto;border:1px solid #888;background:#111;position:relative}
 #viewer-inner{display:flex}
 #ruler{position:relative;width:60px;margin-top:18px;color:#ddd;font-size:.75em}
 .tick{position:absolute;right:.3em;border-top:1px solid #aaa;width:100%;text-align:right}
@@ -192,6 +192,8 @@ _SCRIPT = """
     function(e){e.preventDefault();show(m.dataset.obs);
       var row=document.getElementById('obs-'+m.dataset.obs);
       if(row){row.scrollIntoView({block:'center'});}});});
+  // report.html?obs=12 opens the viewer at observation 12 (a link an engineer can share).
+  var wanted=/[?&]obs=(\d+)/.exec(location.search); if(wanted){show(wanted[1]);}
   document.body.setAttribute('data-ready','1');
 })();
 """

@@ -136,7 +136,7 @@ def report_run(run_dir: str | PathLike, *, inspection_dir: str | PathLike | None
     csv_path, json_path = write_observations(run_dir, observations, grid=grid)
     observed = time.perf_counter()
     labels_meta = read_json_object(run_dir / "labels.json")
-    timings = {**_recorded_timings(run_dir), "observations": observed - started}
+    timings = {**_recorded_timings(run_dir), "reading + observations": observed - started}
     html_path = write_report(
         run_dir, inspection_summary=_summary(run_dir, grid, meta,
                                              None if inspection_dir is None
