@@ -204,6 +204,11 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
                          text=True, timeout=60).stdout
     assert 'data-ready="1"' in dom  # the inline script ran to its end without an error
     assert dom.count('class="marker') >= len(observations)
+    target = observations[-1].id
+    dom = subprocess.run([*base, "--dump-dom", f"{html_path.as_uri()}?obs={target}"],
+                         capture_output=True, text=True, timeout=60).stdout
+    assert f'id="obs-{target}" class="current"' in dom  # ?obs=N selects that observation
+    assert f'data-obs="{target}" title=' in dom and 'class="marker current"' in dom
     shot = tmp_path / "shot.png"
     subprocess.run([*base, "--window-size=1200,900", f"--screenshot={shot}",
                     html_path.as_uri()], capture_output=True, timeout=60)

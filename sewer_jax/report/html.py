@@ -170,7 +170,7 @@ tr.current{background:#ffd}
 img.thumb{display:block}
 """
 
-_SCRIPT = """
+_SCRIPT = r"""
 (function(){
   var viewer=document.getElementById('viewer');
   document.getElementById('overlay-toggle').addEventListener('change',function(e){
