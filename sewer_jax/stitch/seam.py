@@ -48,23 +48,28 @@ def _jump_cost(height: int, beta: float) -> jax.Array:
 
 
 def _forward(cost: jax.Array, jump: jax.Array, start: jax.Array):
-    """DP from column 0 (initial costs ``start[h]``) → (final costs ``[h]``, backpointers
-    ``[cols − 1, h]``)."""
+    """DP from column 0 (initial costs ``start[h]``) → (final costs ``[h]``, the costs of
+    every column ``[cols − 1, h]`` before the last, for the backtracking).
+
+    Only minima are taken here; the argmin is recomputed along the one winning path in
+    :func:`_backtrack` (an argmin per state and column is what makes the DP slow on CPU).
+    """
 
     def step(w, column_cost):
-        total = jump + w[None, :]
-        came_from = jnp.argmin(total, axis=1)
-        return column_cost + jnp.min(total, axis=1), came_from
+        return column_cost + jnp.min(jump + w[None, :], axis=1), w
 
     return jax.lax.scan(step, start, cost[:, 1:].T)
 
 
-def _backtrack(last_row: jax.Array, came_from: jax.Array) -> jax.Array:
-    def step(row, pointers):
-        previous = pointers[row]
+def _backtrack(last_row: jax.Array, history: jax.Array, jump: jax.Array) -> jax.Array:
+    """The rows of the path ending at ``last_row``: at each column, the predecessor that
+    achieved the minimum (``history[v]`` = the costs at column ``v``)."""
+
+    def step(row, w):
+        previous = jnp.argmin(jump[row] + w)
         return previous, row
 
-    first, rows = jax.lax.scan(step, last_row, came_from, reverse=True)
+    first, rows = jax.lax.scan(step, last_row, history, reverse=True)
     return jnp.concatenate([first[None], rows])
 
 
@@ -91,21 +96,21 @@ def optimal_seam(difference: jax.Array, alpha: float = 1.0, beta: float = 0.5, *
     cost = alpha * difference.astype(jnp.float32)
     jump = _jump_cost(height, beta)
     if not wrap:
-        final, came_from = _forward(cost, jump, cost[:, 0])
-        return _backtrack(jnp.argmin(final), came_from).astype(jnp.int32)
+        final, history = _forward(cost, jump, cost[:, 0])
+        return _backtrack(jnp.argmin(final), history, jump).astype(jnp.int32)
 
     candidates = jnp.arange(height)
 
     def closed_from(first_row):
         start = jnp.where(candidates == first_row, cost[:, 0], jnp.inf)
-        final, came_from = _forward(cost, jump, start)
+        final, history = _forward(cost, jump, start)
         closing = final + jump[first_row]  # jump[r, u] = β (r − u)² / h: last column → first
         last_row = jnp.argmin(closing)
-        return closing[last_row], last_row, came_from
+        return closing[last_row], last_row, history
 
-    totals, last_rows, pointers = jax.vmap(closed_from)(candidates)
+    totals, last_rows, histories = jax.vmap(closed_from)(candidates)
     best = jnp.argmin(totals)
-    return _backtrack(last_rows[best], pointers[best]).astype(jnp.int32)
+    return _backtrack(last_rows[best], histories[best], jump).astype(jnp.int32)
 
 
 def straight_seam(height: int, cols: int) -> jax.Array:
