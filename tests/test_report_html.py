@@ -190,6 +190,22 @@ def test_cli_report_without_labels_is_one_clear_error(tmp_path, capsys):
     assert code == 2 and "labels.json" in err and "Traceback" not in err
     assert main(["report", str(tmp_path / "missing")]) == 2
     assert "run folder not found" in capsys.readouterr().err
+    _, labels, grid = planted_run()
+    labels[5, 5] = 17
+    io.write_mosaic(run_dir, labels, grid, DIAMETER_MM, stem="labels")
+    assert main(["report", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "labels.json" in err and "[17]" in err and "not SPEC" in err
+
+
+def test_report_without_observations(tmp_path):
+    mosaic, _, grid = planted_run(rows=300)
+    path = write_report(tmp_path, inspection_summary={"pipe": "DN300"}, mosaic_rgb=mosaic,
+                        labels=np.zeros((grid.rows, grid.cols), np.uint8), grid=grid,
+                        observations=[], path_png=None, timings=None, model_info=None)
+    text = path.read_text(encoding="utf-8")
+    check_html(text)
+    assert "No observations." in text and "No camera path plot" in text
 
 
 def _chromium() -> str | None:

@@ -24,7 +24,9 @@ from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
 from sewer_jax.io._common import read_json_object
 from sewer_jax.report.html import write_report
-from sewer_jax.report.observations import Observation, extract_observations, write_observations
+from sewer_jax.report.observations import (NOT_ANNOTATED, Observation, extract_observations,
+                                            write_observations)
+from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +65,11 @@ def read_labels(run_dir: Path, grid: WallGrid) -> np.ndarray:
     labels = _read_map(run_dir, "labels", grid)
     if labels.dtype != np.uint8:
         raise InputError(f"labels must be 8-bit class indices, got {labels.dtype}",
+                         file=run_dir / "labels.json")
+    unknown = np.setdiff1d(np.unique(labels), [*range(len(CLASS_NAMES)), NOT_ANNOTATED])
+    if unknown.size:
+        raise InputError(f"class indices {unknown.tolist()[:5]} are not SPEC §5 classes "
+                         f"(0..{len(CLASS_NAMES) - 1}, 255 = not annotated)",
                          file=run_dir / "labels.json")
     return labels
 
