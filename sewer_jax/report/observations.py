@@ -7,7 +7,7 @@ A label map (SPEC §5 class per mosaic pixel, 255 = not annotated) becomes one
    segmentation leaves; cracks are thinner than any useful element, so they are only *closed*.
    A square *closing* (``report.closing_px``) joins fragments a pixel or two apart. Both run on
    the map padded by wrap-around along the columns, so the seam at the crown is no edge.
-2. **Wrap-aware connected components** (8-connected, ``cv2.connectedComponentsWithStats``);
+2. **Wrap-aware connected components** (8-connected, ``cv2.connectedComponents``);
    components touching column 0 and column ``cols − 1`` in neighbouring rows are one object
    (union–find over the few labels on the seam). Pixels of one class closer than
    ``report.group_distance_m`` are one object (components of the mask dilated by half that
@@ -31,8 +31,11 @@ A label map (SPEC §5 class per mosaic pixel, 255 = not annotated) becomes one
 4. **Codes** from the class and the geometry: :mod:`sewer_jax.report.codes`.
 
 The morphology and labelling are OpenCV on NumPy (connected components are a sequential graph
-problem with no good array formulation); everything per pixel is vectorised, Python loops run
-over objects only.
+problem with no good array formulation); everything per pixel is vectorised. Each class is
+processed only in the row bands it occupies (a long pipe is mostly background for every
+class; bands further apart than the clean-up and grouping reach are independent), so Python
+loops run over bands and objects, never over pixels. A crack's width is its area over its
+skeleton length (``skimage.morphology.skeletonize``).
 """
 
 from __future__ import annotations
