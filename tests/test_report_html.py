@@ -183,6 +183,35 @@ def test_cli_report_writes_observations_and_report(tmp_path, capsys):
     assert "hand-made" in text and "5 observations" in out
 
 
+def write_inspection(root, *, frames=3, diameter_mm=DIAMETER_MM):
+    """A minimal SPEC §3 inspection folder (tiny black frames)."""
+    (root / "frames").mkdir(parents=True)
+    io.atomic_write_json(root / "inspection.json", {
+        "format": "sewer-jax/inspection@1",
+        "camera": {"model": "equidistant", "width": 64, "height": 64, "cx": 31.5, "cy": 31.5,
+                   "circle_diameter_px": 62.5, "fov_deg": 185.0},
+        "pipe": {"diameter_mm": diameter_mm, "material": "stoneware"},
+        "frames": {"pattern": "frames/{index:05d}.jpg", "count": frames, "spacing_mm": 50.0}})
+    for k in range(frames):
+        io.write_image(root / "frames" / f"{k:05d}.jpg", np.zeros((64, 64, 3), np.uint8))
+    return root
+
+
+def test_cli_report_summarises_the_inspection_and_recorded_timings(tmp_path, capsys):
+    run_dir = make_run_dir(tmp_path / "run", with_poses=False)
+    io.atomic_write_json(run_dir / "tracking.json", {"frames": 3, "seconds": 42.5})
+    inspection = write_inspection(tmp_path / "inspection")
+    assert main(["report", str(run_dir), "--inspection", str(inspection)]) == 0
+    text = (run_dir / "report.html").read_text(encoding="utf-8")
+    for needle in ("DN300 stoneware", "<th>frames</th><td>3</td>", "50 mm",
+                   "<th>time: pose estimation</th><td>42.5 s</td>", "No camera path plot"):
+        assert needle in text, needle
+    capsys.readouterr()
+    (inspection / "frames" / "00001.jpg").unlink()
+    assert main(["report", str(run_dir), "--inspection", str(inspection)]) == 2
+    assert "00001.jpg" in capsys.readouterr().err
+
+
 def test_cli_report_without_labels_is_one_clear_error(tmp_path, capsys):
     run_dir = make_run_dir(tmp_path / "run", with_labels=False, with_poses=False)
     code = main(["report", str(run_dir)])
