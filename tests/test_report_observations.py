@@ -262,3 +262,17 @@ def test_row_bands_cover_occupied_rows_with_margin():
     assert _row_bands(present, 3) == [(7, 16), (37, 44), (96, 100)]
     assert _row_bands(present, 15) == [(0, 56), (84, 100)]
     assert _row_bands(np.zeros(5, bool), 3) == []
+
+
+def test_clock_positions_follow_theta0():
+    grid = WallGrid.for_pipe(DIAMETER_MM, rows=200, z0_m=Z0, cols=COLS, theta0_deg=90.0)
+    labels = np.zeros((200, COLS), np.uint8)
+    labels[50:90, 0:101] = OBSTACLE            # column 0 is 3 o'clock: 90 -> 120 degrees
+    labels[120:160, 1100:] = SPALLING          # 60 -> 90 degrees, up to the seam
+    labels[120:160, :3] = SPALLING             # ... and over it
+    observations = {o.class_name: o for o in extract_observations(labels, None, grid)}
+    obstacle, spalling = observations["obstacle"], observations["spalling"]
+    assert (obstacle.clock_from_deg, obstacle.clock_to_deg) == (90.0, 120.0)
+    assert (obstacle.clock_from, obstacle.clock_to) == (3, 4)
+    assert spalling.clock_from_deg == pytest.approx(60.0) and spalling.clock_to_deg == pytest.approx(90.6)
+    assert (spalling.clock_from, spalling.clock_to) == (2, 3)
