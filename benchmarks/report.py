@@ -14,6 +14,7 @@ found per class against the objects the wall was painted with.
 from __future__ import annotations
 
 import argparse
+import importlib
 import time
 from collections import Counter
 from pathlib import Path
@@ -54,7 +55,7 @@ def main() -> None:
     rgb, labels, grid, painted = paint(args.length_m, args.seed)
     paint_s = time.perf_counter() - started
     config = Config()
-    import skimage.morphology  # noqa: F401 - imported once per process (0.7 s), not timed
+    importlib.import_module("skimage.morphology")  # imported once per process (0.7 s): not timed
     extract_observations(labels[:2000], None, WallGrid(  # warm-up: JAX dispatch
         rows=2000, cols=grid.cols, mm_per_px=grid.mm_per_px, z0_m=float(grid.z0_m)))
     started = time.perf_counter()

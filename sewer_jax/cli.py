@@ -55,11 +55,21 @@ def _config(args):
     return load_config(args.config, args.overrides)
 
 
+def _with_stitch_flags(config, args):
+    """``--no-lighting`` / ``--no-seam`` / ``--no-poisson`` switch stitching steps off."""
+    import dataclasses
+
+    off = {step: False for step in ("lighting", "seam", "poisson")
+           if getattr(args, f"no_{step}", False)}
+    return dataclasses.replace(config, stitch=dataclasses.replace(config.stitch, **off)) \
+        if off else config
+
+
 def cmd_unroll(args) -> int:
     from sewer_jax import io
     from sewer_jax.pipeline import resolve_poses, run_unroll
 
-    config = _config(args)
+    config = _with_stitch_flags(_config(args), args)
     inspection = io.load_inspection(args.inspection)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     poses, source = resolve_poses(inspection, args.poses, config, args.out,
@@ -196,14 +206,19 @@ def build_parser() -> argparse.ArgumentParser:
     unroll = commands.add_parser(
         "unroll", help="unroll an inspection into poses.csv and a mosaic",
         description="Unroll every frame of INSPECTION onto the pipe wall and write poses.csv "
-                    "plus the plain mosaic (mosaic.png + mosaic.json; sections past "
-                    "stitch.section_m).")
+                    "plus the stitched mosaic (lighting-corrected, optimal seams, Poisson "
+                    "blending; mosaic.png + mosaic.json; sections past stitch.section_m).")
     unroll.add_argument("inspection", metavar="INSPECTION", type=Path,
                         help="inspection folder (or its inspection.json)")
     unroll.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
     unroll.add_argument("--poses", metavar="axis|FILE", default="axis",
                         help="'axis' (camera on the pipe axis, the commercial assumption) or a "
                              "poses.csv, e.g. INSPECTION/truth/poses.csv (default: axis)")
+    for step, what in (("lighting", "the per-frame lighting correction"),
+                       ("seam", "the optimal seam (cut straight at the band boundary)"),
+                       ("poisson", "the Poisson blending of the seams")):
+        unroll.add_argument(f"--no-{step}", action="store_true",
+                            help=f"switch off {what} (stitch.{step}=false), for comparison")
     _add_config_options(unroll)
     unroll.set_defaults(run=cmd_unroll)
 

@@ -33,7 +33,7 @@ from sewer_jax.config import Config, ReportConfig
 from sewer_jax.geometry import WallGrid
 from sewer_jax.io import atomic_write_text, encode_image
 from sewer_jax.io._common import read_bytes
-from sewer_jax.report.observations import NOT_ANNOTATED, Observation
+from sewer_jax.report.observations import NOT_ANNOTATED, Observation, report_config
 from sewer_jax.synth.wall.spec import CLASS_COLOURS, CLASS_NAMES
 
 REPORT_NAME = "report.html"
@@ -338,7 +338,7 @@ def render_report(*, inspection_summary: Mapping[str, Any], mosaic_rgb: np.ndarr
                   model_info: Mapping[str, Any] | None = None,
                   config: Config | ReportConfig | None = None) -> str:
     """The report as one HTML string (see the module doc)."""
-    cfg = (config.report if isinstance(config, Config) else config) or ReportConfig()
+    cfg = report_config(config)
     mosaic_rgb, labels = np.asarray(mosaic_rgb), np.asarray(labels)
     for name, array in (("mosaic_rgb", mosaic_rgb), ("labels", labels)):
         if array.shape[:2] != (grid.rows, grid.cols):

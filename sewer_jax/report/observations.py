@@ -295,7 +295,8 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
 
 
 # ---------------------------------------------------------------------- observations
-def _report_config(config: Config | ReportConfig | None) -> ReportConfig:
+def report_config(config: Config | ReportConfig | None) -> ReportConfig:
+    """The ``report`` section from a whole Config, the section itself, or the defaults."""
     if config is None:
         return ReportConfig()
     return config.report if isinstance(config, Config) else config
@@ -338,7 +339,7 @@ def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid
     labels = np.asarray(labels)
     confidence = None if confidence is None else np.asarray(confidence, np.float32)
     _check_inputs(labels, confidence, grid)
-    cfg = _report_config(config)
+    cfg = report_config(config)
     measured = [m for index in range(1, len(CLASS_NAMES))
                 for m in _objects_of_class(index, labels, confidence, grid, cfg)]
     z_ranges = [_z_edges(grid, m.row_start, m.row_end) for m in measured]
