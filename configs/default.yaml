@@ -41,6 +41,28 @@ tracking:
 stitch:
   # mosaics longer than this many metres are written in sections (mosaic-000.png, ...)
   section_m: 25.0
+  # remove each frame's lighting falloff before stitching (per-column robust linear fit, the paper's step 1)
+  lighting: true
+  # cut consecutive frames along the optimal (dynamic programming) seam instead of a straight row
+  seam: true
+  # Poisson-blend a thin band around each seam
+  poisson: true
+  # rows each frame extends beyond its band on either side; the seam is searched in these 2 * overlap_px rows
+  overlap_px: 12
+  # Gaussian low-pass (pixels) before the lighting fit; strong, so spots and joints barely move the fit
+  light_sigma_px: 8.0
+  # fraction of each column's pixels (smallest residuals) kept by every refit of the robust lighting line
+  light_keep: 0.7
+  # refits of the lighting line, trimming the largest residuals each time
+  light_iterations: 3
+  # seam cost weight of the grey difference |I_n - I_n+1|/255
+  seam_alpha: 1.0
+  # seam cost weight of the squared row jump between neighbouring columns (divided by the overlap height)
+  seam_beta: 0.5
+  # rows on each side of the seam solved by Poisson blending
+  poisson_band_px: 4
+  # conjugate-gradient iterations of the Poisson solve
+  poisson_iterations: 60
 
 # Observations (objects in the label map) and the HTML inspection report (SPEC §6).
 report:

@@ -172,6 +172,27 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_evaluate_mosaic(args) -> int:
+    import json
+
+    from sewer_jax import io
+    from sewer_jax.stitch.quality import evaluate_run
+
+    config = _config(args)
+    inspection = io.load_inspection(args.inspection)
+    results = evaluate_run(args.run_dir, inspection, config, progress=_progress("stitch"),
+                           log=lambda line: print(line, file=sys.stderr))
+    print(f"{'':22s}" + "".join(f"{label[-16:]:>17s}" for label in results))
+    for name, key in (("fidelity (NCC)", "fidelity"), ("seam ripple / wall", "seam_ripple"),
+                      ("ghosting", "ghosting")):
+        print(f"{name:22s}" + "".join(f"{getattr(q, key):17.3f}" for q in results.values()))
+    print(f"{'shift rows, cols':22s}" + "".join(f"{f'{q.shift_rows:+d}, {q.shift_cols:+d}':>17s}"
+                                             for q in results.values()))
+    if args.json:
+        print(json.dumps({label: q.as_dict() for label, q in results.items()}))
+    return 0
+
+
 def cmd_info(args) -> int:
     from sewer_jax import io
 
@@ -290,6 +311,22 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the inspection folder, for the pipe and frame summary")
     _add_config_options(report)
     report.set_defaults(run=cmd_report)
+
+    quality = commands.add_parser(
+        "evaluate-mosaic", help="mosaic quality against a synthetic inspection's true wall",
+        description="Fidelity (NCC of the texture against the true wall, gauge-aligned), seam "
+                    "ripple (row brightness the true wall does not explain, relative to the "
+                    "wall's own) and ghosting (fidelity lost at the hand-overs) of RUN_DIR's "
+                    "mosaic, beside the same stitching with the true poses and with the axis "
+                    "assumption (made once under RUN_DIR/evaluate/).")
+    quality.add_argument("run_dir", metavar="RUN_DIR", type=Path,
+                         help="output folder of 'sewer-jax unroll'")
+    quality.add_argument("inspection", metavar="INSPECTION", type=Path,
+                         help="the synthetic inspection it was made from")
+    quality.add_argument("--json", action="store_true",
+                         help="also print the numbers as one JSON object (last line)")
+    _add_config_options(quality)
+    quality.set_defaults(run=cmd_evaluate_mosaic)
 
     info = commands.add_parser("info", help="validate an inspection folder and summarise it")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)

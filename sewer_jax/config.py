@@ -161,6 +161,31 @@ class StitchConfig(Section):
 
     section_m: float = option(25.0, "mosaics longer than this many metres are written in "
                                     "sections (mosaic-000.png, ...)", gt=0)
+    lighting: bool = option(True, "remove each frame's lighting falloff before stitching "
+                                  "(per-column robust linear fit, the paper's step 1)")
+    seam: bool = option(True, "cut consecutive frames along the optimal (dynamic programming) "
+                              "seam instead of a straight row")
+    poisson: bool = option(True, "Poisson-blend a thin band around each seam")
+    overlap_px: int = option(12, "rows each frame extends beyond its band on either side; "
+                                 "the seam is searched in these 2 * overlap_px rows", gt=1)
+    light_sigma_px: float = option(8.0, "Gaussian low-pass (pixels) before the lighting fit; "
+                                        "strong, so spots and joints barely move the fit", gt=0)
+    light_keep: float = option(0.7, "fraction of each column's pixels (smallest residuals) "
+                                    "kept by every refit of the robust lighting line",
+                               gt=0, le=1)
+    light_iterations: int = option(3, "refits of the lighting line, trimming the largest "
+                                      "residuals each time", gt=0)
+    light_degree: int = option(1, "degree of the per-column lighting fit along the pipe "
+                                  "(1 = the paper's line; 2 also takes the falloff's "
+                                  "curvature)", ge=1, le=3)
+    seam_alpha: float = option(1.0, "seam cost weight of the grey difference |I_n - I_n+1|/255",
+                               ge=0)
+    seam_beta: float = option(0.5, "seam cost weight of the squared row jump between "
+                                   "neighbouring columns (divided by the overlap height)", ge=0)
+    poisson_band_px: int = option(4, "rows on each side of the seam solved by Poisson blending",
+                                  gt=0)
+    poisson_iterations: int = option(60, "conjugate-gradient iterations of the Poisson solve",
+                                     gt=0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -142,3 +142,68 @@ def test_segment_run_follows_the_mosaic_sections(tmp_path, segmenter):
     confidence, _, meta = io.read_mosaic(tmp_path, "confidence", unchanged=True)
     np.testing.assert_allclose(confidence / 255, result.confidence, atol=0.5 / 255 + 1e-6)
     assert "value / 255" in meta["confidence"]
+
+
+# ---------------------------------------------------------------------- the command line
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    checkpoint = pytest.importorskip("sewer_jax.segment.checkpoint")
+    options = dict(base_filters=4, residual_filters=4, frrus_per_level=1, wrap=True)
+    path = tmp_path_factory.mktemp("model") / "tiny.frrn"
+    # Trained at 32 x 64 from 75 x 150 chunks, with a 15-pixel window: inference must use
+    # exactly these, read from the checkpoint.
+    checkpoint.save_model(path, random_frrn(**options), {
+        "model": options, "input_size": [32, 64],
+        "preprocessing": {"colour": "ycbcr", "window": 15, "min_std": 0.05}})
+    return path
+
+
+def test_load_segmenter_takes_the_training_settings(tiny_checkpoint):
+    segmenter, meta, path = infer.load_segmenter(tiny_checkpoint)
+    assert path == tiny_checkpoint and meta["input_size"] == [32, 64]
+    assert (segmenter.net_cols, segmenter.window, segmenter.min_std) == (64, 15, 0.05)
+    assert segmenter.net_rows(75, 150) == 32 and segmenter.total_stride == 16
+
+
+def test_cli_evaluate_segmentation_and_segment(tmp_path, tiny_checkpoint, capsys):
+    import json
+
+    from sewer_jax.cli import main
+
+    rng = np.random.default_rng(4)
+    dataset = tmp_path / "dataset"
+    for k in range(3):
+        image = textured_mosaic(75, cols=150, seed=k)
+        io.write_image(dataset / "test" / "images" / f"{k:06d}.png", image)
+        io.write_image(dataset / "test" / "labels" / f"{k:06d}.png",
+                       rng.integers(0, 9, (75, 150)).astype(np.uint8))
+    io.atomic_write_json(dataset / "dataset.json", {
+        "format": data.FORMAT, "classes": list(infer.CLASS_NAMES), "chunk": [75, 150]})
+    assert main(["evaluate-segmentation", str(dataset), "--checkpoint", str(tiny_checkpoint),
+                 "--json", "--set", "segment.seam_px=8"]) == 0
+    out = capsys.readouterr().out
+    scores = json.loads(out.strip().splitlines()[-1])
+    segmenter, _, _ = infer.load_segmenter(tiny_checkpoint)
+    direct = infer.evaluate_dataset(segmenter, data.SegmentationDataset(dataset, "test"),
+                                    seam_px=8)
+    assert scores["mean_iou"] == pytest.approx(direct["mean_iou"])
+    assert scores["per_class_iou"] == pytest.approx(direct["per_class_iou"])
+    assert scores["split"] == "test" and scores["images"] == 3 and scores["seam_px"] == 8
+    assert "background" in out and "false pos." in out
+
+    run = tmp_path / "run"
+    mosaic = textured_mosaic(200, cols=150, seed=9)
+    io.write_mosaic(run, mosaic, WallGrid.for_pipe(300.0, rows=200, cols=150), 300.0)
+    assert main(["segment", str(run), "--checkpoint", str(tiny_checkpoint),
+                 "--set", "segment.chunk_rows=75", "--set", "segment.overlap_rows=30"]) == 0
+    labels, _, meta = io.read_mosaic(run, "labels", unchanged=True)
+    expected, _ = infer.segment_mosaic(segmenter, mosaic, tile_rows=75, overlap_rows=30)
+    np.testing.assert_array_equal(labels, expected)
+    assert meta["checkpoint"] == str(tiny_checkpoint)
+    assert (run / "overlay.png").is_file() and (run / "confidence.png").is_file()
+
+    (tmp_path / "empty").mkdir()
+    capsys.readouterr()
+    assert main(["segment", str(tmp_path / "empty"), "--checkpoint",
+                 str(tiny_checkpoint)]) == 2
+    assert "mosaic.json: file not found" in capsys.readouterr().err

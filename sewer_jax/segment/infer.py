@@ -56,19 +56,27 @@ DEFAULT_OVERLAY_ALPHA = 0.6
 
 
 # ---------------------------------------------------------------------- the compiled stage
-def _pure_apply(model) -> tuple[Callable[[Any, jax.Array], jax.Array], Any]:
-    """``(apply(weights, x) → logits, weights)`` for an NNX module or any plain callable."""
+def _split_model(model) -> tuple[Any, Any]:
+    """``(static part, weights)``: an NNX module's graph and state, or a callable and None.
+
+    The static part is hashable and equal for models of one architecture, so every Segmenter
+    of that architecture shares one compiled program per shape.
+    """
     from flax import nnx
 
     if isinstance(model, nnx.Module):
-        graphdef, state = nnx.split(model)
+        return nnx.split(model)
+    return model, None
 
-        def apply(weights, x):
-            module = nnx.merge(graphdef, weights)
-            module.eval()  # running batch-norm statistics, whatever mode the caller left
-            return module(x)
-        return apply, state
-    return (lambda _, x: model(x)), None
+
+def _apply(static, weights, x: jax.Array) -> jax.Array:
+    if weights is None:
+        return static(x)
+    from flax import nnx
+
+    module = nnx.merge(static, weights)
+    module.eval()  # running batch-norm statistics, whatever mode the caller left it in
+    return module(x)
 
 
 def _interpolation(out_len: int, in_len: int, start: int, count: int, *, wrap: bool
@@ -96,6 +104,18 @@ def _resample(values: jax.Array, taps, axis: int) -> jax.Array:
     return jnp.take(values, i0, axis=axis) * (1 - w1) + jnp.take(values, i1, axis=axis) * w1
 
 
+@functools.partial(jax.jit, static_argnames=("static", "window", "min_std", "out_size", "keep"))
+def _segment_tiles(static, weights, tiles, *, window, min_std, out_size, keep):
+    """Normalise, run the model, interpolate the kept rows' logits to ``out_size``, decide."""
+    logits = _apply(static, weights, preprocess(tiles, window, min_std))
+    net_rows, net_cols = logits.shape[1:3]
+    rows = _interpolation(out_size[0], net_rows, keep[0], keep[1], wrap=False)
+    cols = _interpolation(out_size[1], net_cols, 0, out_size[1], wrap=True)
+    logits = _resample(_resample(logits.astype(jnp.float32), rows, axis=1), cols, axis=2)
+    probabilities = jax.nn.softmax(logits, axis=-1)
+    return jnp.argmax(logits, axis=-1).astype(jnp.uint8), jnp.max(probabilities, axis=-1)
+
+
 class Segmenter:
     """A model with the segmentation pipeline compiled around it (reuse it across calls).
 
@@ -113,33 +133,21 @@ class Segmenter:
                              f"stride {self.total_stride}")
         self.net_cols = net_cols
         self.window, self.min_std = window, min_std
-        apply, self._weights = _pure_apply(model)
-        self._compiled = jax.jit(functools.partial(self._segment, apply),
-                                 static_argnames=("out_size", "keep"))
+        self._static, self._weights = _split_model(model)
 
     def net_rows(self, rows: int, cols: int) -> int:
         """Network rows of a ``rows × cols`` tile: the training scale, stride-aligned."""
         s = self.total_stride
         return max(s, round(rows * self.net_cols / cols / s) * s)
 
-    def _segment(self, apply, weights, tiles, *, out_size, keep):
-        logits = apply(weights, preprocess(tiles, self.window, self.min_std))
-        net_rows, net_cols = logits.shape[1:3]
-        rows = _interpolation(out_size[0], net_rows, keep[0], keep[1], wrap=False)
-        cols = _interpolation(out_size[1], net_cols, 0, out_size[1], wrap=True)
-        logits = _resample(_resample(logits.astype(jnp.float32), rows, axis=1), cols, axis=2)
-        probabilities = jax.nn.softmax(logits, axis=-1)
-        return (jnp.argmax(logits, axis=-1).astype(jnp.uint8),
-                jnp.max(probabilities, axis=-1))
-
     def segment_tiles(self, tiles: np.ndarray, out_size: Sequence[int],
                       keep: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Network-sized ``uint8 [B, h, w, 3]`` tiles → labels and confidence on an
         ``out_size = (rows, cols)`` grid, rows ``keep = (start, count)`` of it only."""
         keep = (0, out_size[0]) if keep is None else keep
-        labels, confidence = self._compiled(self._weights, jnp.asarray(tiles),
-                                            out_size=tuple(map(int, out_size)),
-                                            keep=tuple(map(int, keep)))
+        labels, confidence = _segment_tiles(
+            self._static, self._weights, jnp.asarray(tiles), window=self.window,
+            min_std=self.min_std, out_size=tuple(map(int, out_size)), keep=tuple(map(int, keep)))
         return np.asarray(labels), np.asarray(confidence)
 
     def predict_chunks(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,6 +162,37 @@ class Segmenter:
 def as_segmenter(model, **options) -> Segmenter:
     """``model`` itself if it is a :class:`Segmenter`, otherwise one built around it."""
     return model if isinstance(model, Segmenter) else Segmenter(model, **options)
+
+
+def load_segmenter(checkpoint: str | PathLike | None = None) -> tuple[Segmenter, dict, Path]:
+    """The model of ``checkpoint`` (default: the shipped one) with the input size and
+    preprocessing it was trained with (its metadata) → ``(segmenter, meta, path)``."""
+    from sewer_jax.segment.checkpoint import load_model, shipped_checkpoint
+
+    path = Path(checkpoint) if checkpoint is not None else shipped_checkpoint()
+    model, meta = load_model(path)
+    settings = meta.get("preprocessing") or {}
+    net_cols = int((meta.get("input_size") or NET_SIZE)[1])
+    segmenter = Segmenter(model, window=int(settings.get("window", DEFAULT_WINDOW)),
+                          min_std=float(settings.get("min_std", DEFAULT_MIN_STD)),
+                          net_cols=net_cols)
+    return segmenter, meta, path
+
+
+def evaluate_dataset(model, dataset, *, batch: int = DEFAULT_BATCH, seam_px: int = 32,
+                     iou_threshold: float = 0.3, progress: Callable[[int, int], None] | None = None
+                     ) -> dict:
+    """:func:`sewer_jax.segment.metrics.evaluate` of ``model`` (or a Segmenter) on every chunk
+    of ``dataset`` (a :class:`~sewer_jax.segment.data.SegmentationDataset`), each chunk
+    segmented whole at the training scale; chunks are read ahead in a background thread."""
+    from sewer_jax.segment.metrics import evaluate
+
+    segmenter = as_segmenter(model)
+    total = len(dataset)
+    return evaluate(prefetched(lambda: (dataset[i] for i in range(total)), depth=2 * batch),
+                    lambda images: segmenter.predict_chunks(images)[0], batch=batch,
+                    seam_px=seam_px, iou_threshold=iou_threshold,
+                    progress=None if progress is None else (lambda done: progress(done, total)))
 
 
 # ---------------------------------------------------------------------- tiles along the pipe
@@ -277,10 +316,7 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     run_dir = Path(run_dir)
     mosaic, grid, meta = io.read_mosaic(run_dir)
     if model is None:
-        from sewer_jax.segment.checkpoint import load_model, shipped_checkpoint
-
-        checkpoint = Path(checkpoint) if checkpoint is not None else shipped_checkpoint()
-        model, _ = load_model(checkpoint)
+        model, _, checkpoint = load_segmenter(checkpoint)
     else:
         checkpoint = None
     started = time.perf_counter()

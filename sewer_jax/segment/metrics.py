@@ -259,6 +259,7 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
     """Score ``predict`` (``uint8 [B, H, W, 3]`` images → ``[B, H, W]`` labels) on
     ``(image, label)`` pairs of one size.
 
+    Consecutive pairs of one image size are predicted together, up to ``batch`` at a time.
     Returns :func:`segmentation_scores` of all pixels, plus ``"seam"`` and ``"interior"``
     (the columns within ``seam_px`` of the seam and the rest) and ``"objects"``
     (:meth:`ObjectScores.summary`), ``"images"``, ``"seam_px"`` and ``"iou_threshold"``.
@@ -267,13 +268,11 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
     cm_seam = cm.copy()
     objects = ObjectScores.zeros(num_classes)
     images = 0
-    seam = None
     for chunk in _chunks(pairs, batch):
         batch_images = np.stack([image for image, _ in chunk])
         labels = np.stack([label for _, label in chunk])
         predicted = np.asarray(predict(batch_images))
-        if seam is None:
-            seam = seam_columns(labels.shape[2], seam_px)
+        seam = seam_columns(labels.shape[2], seam_px)
         cm += confusion_matrix(predicted, labels, num_classes)
         cm_seam += confusion_matrix(predicted[:, :, seam], labels[:, :, seam], num_classes)
         for pred_map, label_map in zip(predicted, labels):
@@ -287,9 +286,13 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
             "interior": segmentation_scores(cm - cm_seam), "objects": objects.summary()}
 
 
-def _chunks(items: Iterable, size: int):
-    chunk = []
+def _chunks(items: Iterable[tuple[np.ndarray, np.ndarray]], size: int):
+    """Lists of up to ``size`` consecutive pairs whose images have one shape (a batch)."""
+    chunk: list = []
     for item in items:
+        if chunk and item[0].shape != chunk[0][0].shape:
+            yield chunk
+            chunk = []
         chunk.append(item)
         if len(chunk) == size:
             yield chunk
