@@ -14,7 +14,6 @@ from sewer_jax import __version__, io
 from sewer_jax.config import Config
 from sewer_jax.errors import InputError
 from sewer_jax.geometry import Pose, axis_poses
-from sewer_jax.stitch import plain_mosaic
 
 Progress = Callable[[int, int], None]
 
@@ -87,23 +86,38 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
 
 def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, config: Config, *,
                poses_source: str = "", progress: Progress | None = None) -> UnrollResult:
-    """Write ``poses.csv`` and the plain mosaic (``mosaic.png`` + ``mosaic.json``) to ``out_dir``."""
+    """Write ``poses.csv`` and the stitched mosaic (``mosaic.png`` + ``mosaic.json``, sections
+    past ``stitch.section_m``) to ``out_dir``.
+
+    The stitching steps (lighting, seam, Poisson) follow ``config.stitch``; with all three
+    off the mosaic is the plain straight cut. The sidecar records the steps and the hand-over
+    rows (``frame_rows``) for :mod:`sewer_jax.stitch.quality`.
+    """
+    from sewer_jax.config import config_to_dict
+    from sewer_jax.stitch.mosaic import stitched_mosaic
+
     started = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = config.unroll
-    mosaic, seen, grid = plain_mosaic(
-        inspection.frames, inspection.camera, poses, inspection.diameter_mm, cols=cfg.cols,
-        lookahead_m=cfg.lookahead_m, last_band_m=inspection.spacing_mm / 1000.0,
+    mosaic, seen, plan, _ = stitched_mosaic(
+        inspection.frames, inspection.camera, poses, inspection.diameter_mm, config.stitch,
+        cols=cfg.cols, lookahead_m=cfg.lookahead_m, last_band_m=inspection.spacing_mm / 1000.0,
         theta0_deg=cfg.theta0_deg, batch_frames=cfg.batch_frames,
         margin_px=cfg.interpolation_margin_px, progress=progress)
+    grid = plan.grid
     poses_csv = out_dir / "poses.csv"
     io.write_poses_csv(poses_csv, poses)
     section_rows = io.rows_per_section(grid, config.stitch.section_m)
+    steps = config.stitch
     files = io.write_mosaic(
         out_dir, mosaic, grid, inspection.diameter_mm, section_rows=section_rows,
-        extra={"kind": "plain", "poses": poses_source, "frames": inspection.frame_count,
-               "inspection": str(inspection.root), "lookahead_m": cfg.lookahead_m,
+        extra={"kind": "stitched" if (steps.lighting or steps.seam or steps.poisson)
+               else "plain",
+               "poses": poses_source, "frames": inspection.frame_count,
+               "frames_used": int(plan.frames.size), "inspection": str(inspection.root),
+               "lookahead_m": cfg.lookahead_m, "stitch": config_to_dict(config)["stitch"],
+               "frame_rows": plan.bounds[1:-1].tolist(),
                "seen_fraction": float(seen.mean()), "sewer_jax_version": __version__})
     return UnrollResult(out_dir=out_dir, poses_csv=poses_csv, mosaic_files=files,
                         rows=grid.rows, cols=grid.cols, seconds=time.perf_counter() - started,

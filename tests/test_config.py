@@ -207,7 +207,7 @@ def test_config_to_dict_and_dump_round_trip(tmp_path):
     cfg = load_config(overrides=["unroll.cols=640", "unroll.theta0_deg=-7.5",
                                  "stitch.section_m=0.001"])
     as_dict = config_to_dict(cfg)
-    assert as_dict["unroll"]["cols"] == 640 and as_dict["stitch"] == {"section_m": 0.001}
+    assert as_dict["unroll"]["cols"] == 640 and as_dict["stitch"]["section_m"] == 0.001
     assert json.loads(json.dumps(as_dict)) == as_dict
     for comments in (True, False):
         text = dump_config_yaml(cfg, comments=comments)

@@ -1,0 +1,138 @@
+"""The stitched mosaic on a small synthetic inspection: the straight-cut limit equals the plain
+mosaic, the stream does not depend on its batch size, stitching removes the seams' ripple and
+keeps the texture, and the files and the CLI (unroll flags, evaluate-mosaic) work."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from sewer_jax import io
+from sewer_jax.cli import main
+from sewer_jax.config import Config, StitchConfig
+from sewer_jax.geometry import axis_poses
+from sewer_jax.pipeline import run_unroll
+from sewer_jax.stitch import mosaic_quality, plain_mosaic, plan_mosaic, stitched_mosaic
+from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+
+STRAIGHT = StitchConfig(lighting=False, seam=False, poisson=False)
+
+
+@pytest.fixture(scope="module")
+def inspection(tmp_path_factory):
+    root = write_synthetic_inspection(tmp_path_factory.mktemp("stitch") / "inspection",
+                                      SynthSpec(frames=10, seed=3, preset="paper", size_px=256))
+    return io.load_inspection(root)
+
+
+@pytest.fixture(scope="module")
+def truth(inspection):
+    wall, grid, _ = io.read_mosaic(inspection.truth_dir, stem="wall")
+    return io.read_poses_csv(inspection.truth_dir / "poses.csv"), wall, grid
+
+
+def stitch(inspection, poses, settings, **kwargs):
+    return stitched_mosaic(inspection.frames, inspection.camera, poses, inspection.diameter_mm,
+                           settings, last_band_m=inspection.spacing_mm / 1000.0, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def straight(inspection, truth):
+    return stitch(inspection, truth[0], STRAIGHT)
+
+
+@pytest.fixture(scope="module")
+def stitched(inspection, truth):
+    return stitch(inspection, truth[0], StitchConfig())
+
+
+def quality(result, truth):
+    mosaic, _, plan, _ = result
+    return mosaic_quality(mosaic, plan.grid, truth[1], truth[2], plan.bounds[1:-1])
+
+
+def test_plan_keeps_advancing_frames_and_skips_stops():
+    z = np.array([0.0, 0.05, 0.05, 0.052, 0.10, 0.15])  # a stop after frame 1
+    plan = plan_mosaic(z, 300.0, cols=1200, lookahead_m=0.05, last_band_m=0.05, overlap_px=12)
+    np.testing.assert_array_equal(plan.frames, [0, 1, 4, 5])
+    assert np.all(np.diff(plan.bounds) >= 2 * 12)
+    assert plan.grid.rows == plan.bounds[-1] and plan.grid.z0_m == pytest.approx(0.05)
+
+
+def test_straight_cut_is_the_plain_mosaic(inspection, truth, straight):
+    mosaic, seen, plan, _ = straight
+    assert plan.frames.size == inspection.frame_count  # every frame advanced enough
+    plain, plain_seen, grid = plain_mosaic(inspection.frames, inspection.camera, truth[0],
+                                           inspection.diameter_mm,
+                                           last_band_m=inspection.spacing_mm / 1000.0)
+    assert grid == plan.grid
+    difference = np.abs(mosaic.astype(np.int16) - plain)
+    # The same rows from the same frames; only float32 rounding of the window origins differs.
+    assert difference.mean() < 0.05 and difference.max() <= 2
+    np.testing.assert_array_equal(seen, plain_seen)
+
+
+def test_stream_does_not_depend_on_the_batch_size(inspection, truth, stitched):
+    mosaic, _, _, seams = stitched
+    other, _, _, other_seams = stitch(inspection, truth[0], StitchConfig(), batch_frames=3)
+    assert np.abs(mosaic.astype(np.int16) - other).mean() < 0.05
+    assert np.mean(np.concatenate(seams) == np.concatenate(other_seams)) > 0.99
+
+
+def test_stitching_removes_the_seams_and_keeps_the_texture(inspection, truth, straight,
+                                                           stitched):
+    plain, enhanced = quality(straight, truth), quality(stitched, truth)
+    assert plain.seam_ripple > 1.0  # lighting jumps at every hand-over
+    assert enhanced.seam_ripple < 0.6 * plain.seam_ripple
+    assert enhanced.fidelity > plain.fidelity and enhanced.fidelity > 0.5
+    assert abs(enhanced.ghosting) < 0.2
+    _, _, plan, seams = stitched
+    # Every seam stays within its overlap (2 x overlap_px rows around the boundary).
+    for boundary, seam in zip(plan.bounds[1:-1], seams):
+        assert np.all(np.abs(seam - boundary) <= plan.overlap)
+    axis = stitch(inspection, axis_poses(inspection.frame_count,
+                                         inspection.spacing_mm / 1000.0), StitchConfig())
+    assert quality(axis, truth).fidelity < 0.5 * enhanced.fidelity
+
+
+def test_run_unroll_writes_sections_with_the_steps_recorded(inspection, truth, stitched,
+                                                            tmp_path):
+    config = dataclasses.replace(Config(), stitch=StitchConfig(section_m=0.2))
+    result = run_unroll(inspection, truth[0], tmp_path, config, poses_source="truth")
+    mosaic, grid, meta = io.read_mosaic(tmp_path)
+    assert len(meta["sections"]) == int(np.ceil(grid.rows / io.rows_per_section(grid, 0.2)))
+    np.testing.assert_array_equal(mosaic, stitched[0])
+    assert meta["kind"] == "stitched" and meta["stitch"]["seam"] is True
+    assert meta["frame_rows"] == stitched[2].bounds[1:-1].tolist()
+    assert result.rows == grid.rows and (tmp_path / "poses.csv").is_file()
+
+
+def test_cli_unroll_flags_and_evaluate_mosaic(inspection, tmp_path, capsys):
+    run = tmp_path / "run"
+    truth_csv = str(inspection.truth_dir / "poses.csv")
+    assert main(["unroll", str(inspection.root), "--out", str(run), "--poses", truth_csv,
+                 "--no-lighting", "--no-seam", "--no-poisson"]) == 0
+    _, _, meta = io.read_mosaic(run)
+    assert meta["kind"] == "plain" and meta["stitch"]["lighting"] is False
+    capsys.readouterr()
+    assert main(["evaluate-mosaic", str(run), str(inspection.root), "--json"]) == 0
+    out = capsys.readouterr().out
+    numbers = json.loads(out.strip().splitlines()[-1])
+    assert list(numbers) == [truth_csv, "true poses", "axis"]
+    assert "fidelity (NCC)" in out and "seam ripple / wall" in out
+    # The run used the true poses: the same mosaic as the reference made with them.
+    assert numbers[truth_csv] == numbers["true poses"]
+    assert numbers["axis"]["fidelity"] < 0.5 * numbers["true poses"]["fidelity"]
+    assert (run / "evaluate" / "axis" / "mosaic.json").is_file()
+
+
+def test_evaluate_mosaic_needs_a_synthetic_inspection(inspection, tmp_path, capsys):
+    real = tmp_path / "real"
+    real.mkdir()
+    (real / "inspection.json").write_text((inspection.root / "inspection.json").read_text())
+    (real / "frames").symlink_to(inspection.root / "frames")
+    assert main(["evaluate-mosaic", str(tmp_path), str(real)]) == 2
+    assert "no truth/ folder" in capsys.readouterr().err
