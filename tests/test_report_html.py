@@ -152,6 +152,10 @@ def test_thumbnail_of_an_object_across_the_seam_shows_both_sides():
     outline = np.all(thumb == colour, axis=2)
     assert outline.any()
     assert outline[:, : thumb.shape[1] // 2].any() and outline[:, thumb.shape[1] // 2:].any()
+    crack = next(o for o in observations if o.class_name == "crack")  # 1 px wide, 500 long
+    thumb = thumbnail(mosaic, labels, crack, grid, cfg)
+    assert max(thumb.shape[:2]) == cfg.thumbnail_px
+    assert np.all(thumb == CLASS_COLOURS[CRACK], axis=2).sum() >= cfg.thumbnail_px
 
 
 def make_run_dir(path, *, with_labels=True, with_poses=True):

@@ -137,7 +137,9 @@ def thumbnail(mosaic: np.ndarray, labels: np.ndarray, obs: Observation, grid: Wa
     scale = cfg.thumbnail_px / max(crop.shape[:2])
     size = (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale)))
     small = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
-    small_mask = cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+    # Area-weighted, then any coverage: a 1-px crack shrunk tenfold still gets its outline.
+    small_mask = (cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+                  > 0).astype(np.uint8)
     contours, _ = cv2.findContours(small_mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     colour = tuple(int(c) for c in CLASS_COLOURS[CLASS_NAMES.index(obs.class_name)])
     cv2.drawContours(small, contours, -1, colour, 1)
