@@ -43,7 +43,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io as _text_io
-import math
 from os import PathLike
 from pathlib import Path
 from typing import Any, Sequence
@@ -227,10 +226,10 @@ def _skeleton_length_px(crop: np.ndarray) -> int:
     return max(1, int(np.count_nonzero(skeletonize(crop))))
 
 
-def _hour(theta_rad: float) -> int:
-    """Nearest whole clock hour, 1–12 (SPEC §1; 12 for 0)."""
-    hour = int(round(float(clock_hour(theta_rad)))) % 12
-    return 12 if hour == 0 else hour
+def clock_hours(theta_rad: np.ndarray) -> np.ndarray:
+    """Nearest whole clock hour, 1–12 (SPEC §1; 12 for 0); a half hour rounds clockwise."""
+    hours = np.floor(np.asarray(clock_hour(np.asarray(theta_rad)), np.float64) + 0.5) % 12
+    return np.where(hours == 0, 12, hours).astype(int)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -314,14 +313,28 @@ def _check_inputs(labels: np.ndarray, confidence: np.ndarray | None, grid: WallG
                          f"{labels.shape}")
 
 
-def _z_edges(grid: WallGrid, row_start: int, row_end: int) -> tuple[float, float]:
-    _, z = grid.coords_of(np.array([row_start - 0.5, row_end + 0.5]), np.zeros(2))
-    return float(z[0]), float(z[1])
+def _wall_positions(measured: Sequence[_Measured], grid: WallGrid
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``z [n, 2]`` (outer edges of the first and last rows, m) and ``theta [n, 2]`` (clock
+    angles of the first and last columns, rad; 0 for a full ring) of every object, from the
+    grid in one vectorised call each."""
+    rows = np.array([(m.row_start - 0.5, m.row_end + 0.5) for m in measured], np.float64)
+    cols = np.array([(m.col_start, m.col_start + m.col_span - 1) for m in measured], np.float64)
+    _, z = grid.coords_of(rows, np.zeros_like(rows))
+    theta, _ = grid.coords_of(np.zeros_like(cols), cols)
+    full_ring = np.array([m.col_span == grid.cols for m in measured])
+    theta = np.where(full_ring[:, None], 0.0, np.asarray(theta, np.float64))
+    return np.asarray(z, np.float64).reshape(-1, 2), theta.reshape(-1, 2)
 
 
-def _interval_gap(a: tuple[float, float], b: tuple[float, float]) -> float:
-    """Distance between two closed intervals (0 when they overlap)."""
-    return max(0.0, max(a[0], b[0]) - min(a[1], b[1]))
+def _near_joint(z: np.ndarray, is_joint: np.ndarray, distance_m: float) -> np.ndarray:
+    """Objects (not joints) whose z-range comes within ``distance_m`` of a joint's."""
+    joints = z[is_joint]
+    if joints.size == 0:
+        return np.zeros(len(z), bool)
+    gap = np.maximum(z[:, None, 0], joints[None, :, 0]) - np.minimum(z[:, None, 1],
+                                                                     joints[None, :, 1])
+    return (gap <= distance_m).any(axis=1) & ~is_joint
 
 
 def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid, *,
@@ -342,37 +355,36 @@ def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid
     cfg = report_config(config)
     measured = [m for index in range(1, len(CLASS_NAMES))
                 for m in _objects_of_class(index, labels, confidence, grid, cfg)]
-    z_ranges = [_z_edges(grid, m.row_start, m.row_end) for m in measured]
-    joints = [z for m, z in zip(measured, z_ranges) if m.class_name == "joint"]
-    z_first, z_last = _z_edges(grid, 0, grid.rows - 1)
+    if not measured:
+        return []
+    z, theta = _wall_positions(measured, grid)
+    hours = clock_hours(theta)
+    degrees = np.round(np.degrees(theta) % 360.0, 3)
+    at_joint = _near_joint(z, np.array([m.class_name == "joint" for m in measured]),
+                           cfg.joint_distance_m)
+    # The inspected length's ends: outer edges of the map's first and last rows.
+    z_first = float(grid.z0_m) - grid.m_per_px / 2
+    z_last = z_first + grid.rows * grid.m_per_px
     drafts = []
-    for m, (z_start, z_end) in zip(measured, z_ranges):
-        theta, _ = grid.coords_of(np.zeros(2),
-                                  np.array([m.col_start, m.col_start + m.col_span - 1]))
-        theta_from, theta_to = float(theta[0]), float(theta[1])
-        full_ring = m.col_span == grid.cols
-        if full_ring:  # all around: read from the crown, 12 → 12
-            theta_from = theta_to = 0.0
-        at_joint = m.class_name != "joint" and any(
-            _interval_gap((z_start, z_end), joint) <= cfg.joint_distance_m for joint in joints)
+    for k, m in enumerate(measured):
+        z_start, z_end = float(z[k, 0]), float(z[k, 1])
         area_cm2 = m.area_px * grid.mm_per_px ** 2 / 100.0
         geometry = Geometry(
             length_m=z_end - z_start, arc_m=m.col_span * grid.mm_per_px / 1000.0,
-            arc_from_deg=math.degrees(theta_from), arc_to_deg=math.degrees(theta_to),
-            full_ring=full_ring, area_cm2=area_cm2, at_joint=at_joint,
+            arc_from_deg=float(degrees[k, 0]), arc_to_deg=float(degrees[k, 1]),
+            full_ring=m.col_span == grid.cols, area_cm2=area_cm2, at_joint=bool(at_joint[k]),
             nearer_start=(z_start + z_end) / 2 - z_first < z_last - (z_start + z_end) / 2,
             z_arc_correlation=m.z_arc_correlation, crack_width_mm=m.crack_width_mm)
         codes = assign_codes(m.class_name, geometry)
         drafts.append(dict(
             class_name=m.class_name, code_en13508=codes.en13508, code_pacp=codes.pacp,
             z_start_m=z_start, z_end_m=z_end, length_m=z_end - z_start,
-            clock_from=_hour(theta_from), clock_to=_hour(theta_to), area_cm2=area_cm2,
+            clock_from=int(hours[k, 0]), clock_to=int(hours[k, 1]), area_cm2=area_cm2,
             continuous=(z_end - z_start) > cfg.continuous_m, confidence=m.confidence,
-            at_joint=at_joint, clock_from_deg=round(math.degrees(theta_from) % 360.0, 3),
-            clock_to_deg=round(math.degrees(theta_to) % 360.0, 3),
-            description=codes.description, crack_width_mm=m.crack_width_mm,
-            row_start=m.row_start, row_end=m.row_end, col_start=m.col_start,
-            col_span=m.col_span))
+            at_joint=bool(at_joint[k]), clock_from_deg=float(degrees[k, 0]),
+            clock_to_deg=float(degrees[k, 1]), description=codes.description,
+            crack_width_mm=m.crack_width_mm, row_start=m.row_start, row_end=m.row_end,
+            col_start=m.col_start, col_span=m.col_span))
     drafts.sort(key=lambda d: (d["z_start_m"], d["clock_from_deg"], d["class_name"]))
     return [Observation(id=k + 1, **d) for k, d in enumerate(drafts)]
 
