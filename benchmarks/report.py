@@ -6,7 +6,10 @@ clean-up, wrap-aware components, measures, codes) and ``render_report`` (tiles, 
 thumbnails, HTML). Reports the HTML size (the issue asks < 20 MB for 100 m) and the objects
 found per class against the objects the wall was painted with.
 
-    python benchmarks/report.py [--length-m 100] [--json FILE] [--keep DIR]
+    python benchmarks/report.py [--length-m 100] [--salt P] [--json FILE] [--keep DIR]
+
+``--salt P`` sets a fraction ``P`` of the pixels to random classes first (a crude stand-in
+for a segmentation's specks) to show what the clean-up removes.
 
 ``--keep DIR`` also writes the run folder (mosaic, labels in sections, observations, report).
 """
@@ -47,6 +50,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--length-m", type=float, default=100.0)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--salt", type=float, default=0.0,
+                        help="fraction of pixels set to a random class before extraction")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--keep", type=Path, help="write the run folder here")
     args = parser.parse_args()
@@ -54,6 +59,10 @@ def main() -> None:
     started = time.perf_counter()
     rgb, labels, grid, painted = paint(args.length_m, args.seed)
     paint_s = time.perf_counter() - started
+    if args.salt > 0:
+        rng = np.random.default_rng(args.seed)
+        flipped = rng.random(labels.shape) < args.salt
+        labels[flipped] = rng.integers(1, 9, int(flipped.sum()), dtype=np.uint8)
     config = Config()
     importlib.import_module("skimage.morphology")  # imported once per process (0.7 s): not timed
     extract_observations(labels[:2000], None, WallGrid(  # warm-up: JAX dispatch
@@ -69,7 +78,7 @@ def main() -> None:
     render_s = time.perf_counter() - started
     found = Counter(o.class_name for o in observations)
     results = {
-        "length_m": args.length_m, "rows": grid.rows, "cols": grid.cols,
+        "length_m": args.length_m, "salt": args.salt, "rows": grid.rows, "cols": grid.cols,
         "paint_s": round(paint_s, 2), "extract_observations_s": round(extract_s, 2),
         "render_report_s": round(render_s, 2), "report_mb": round(len(text) / 1e6, 2),
         "observations": len(observations), "found_per_class": dict(found),
