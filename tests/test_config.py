@@ -87,7 +87,7 @@ def test_empty_file_and_sections(tmp_path, text):
 @pytest.mark.parametrize("text, key, message", [
     # Not the whole list of sections: it grows with every stage.
     ("unrol:\n  cols: 3\n", "unrol", "unknown section 'unrol'; known: "),
-    ("unrol:\n  cols: 3\n", "unrol", "stitch, tracking, unroll (did you mean 'unroll'?)"),
+    ("unrol:\n  cols: 3\n", "unrol", "unroll (did you mean 'unroll'?)"),
     ("unroll:\n  colz: 3\n", "unroll.colz", "unknown key in section 'unroll': 'colz'"),
     ("unroll:\n  colz: 3\n", "unroll.colz", "did you mean 'cols'?"),
     ("unroll:\n  cols: abc\n", "unroll.cols", "expected int, got str 'abc'"),
