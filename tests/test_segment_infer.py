@@ -77,27 +77,15 @@ def test_any_length_gives_what_a_chunk_gives(segmenter, rows):
                                                            labels.shape), atol=1e-5)
 
 
-def random_frrn(**options):
-    """A small FRRN with He-normal kernels, built without its initialisers: they compile one
-    XLA program per kernel shape, which costs tens of seconds on a busy 2-core machine."""
-    import jax
+def tiny_frrn(**options):
     from flax import nnx
 
     frrn = pytest.importorskip("sewer_jax.segment.frrn")
-    graphdef, shapes = nnx.split(nnx.eval_shape(lambda: frrn.FRRN(**options, rngs=nnx.Rngs(0))))
-    rng = np.random.default_rng(0)
-
-    def fill(path, shape):
-        name = path[-2].key  # the variable's name: kernel, bias, scale, mean, var
-        if name == "kernel":
-            fan_in = np.prod(shape.shape[:-1])
-            return jnp.asarray(rng.normal(0, np.sqrt(2 / fan_in), shape.shape), shape.dtype)
-        return jnp.full(shape.shape, 1.0 if name in ("scale", "var") else 0.0, shape.dtype)
-    return nnx.merge(graphdef, jax.tree_util.tree_map_with_path(fill, shapes))
+    return frrn.FRRN(**options, rngs=nnx.Rngs(0))
 
 
 def test_the_seam_is_no_seam_for_a_wrapping_frrn():
-    model = random_frrn(base_filters=4, residual_filters=4, frrus_per_level=1, wrap=True)
+    model = tiny_frrn(base_filters=4, residual_filters=4, frrus_per_level=1, wrap=True)
     segmenter = infer.Segmenter(model, net_cols=128, window=15)
     mosaic = np.random.default_rng(0).integers(0, 256, (400, 300, 3)).astype(np.uint8)
     # 75 mosaic columns are 32 network columns: a whole number of the FRRN's stride (16),
@@ -152,7 +140,7 @@ def tiny_checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "tiny.frrn"
     # Trained at 32 x 64 from 75 x 150 chunks, with a 15-pixel window: inference must use
     # exactly these, read from the checkpoint.
-    checkpoint.save_model(path, random_frrn(**options), {
+    checkpoint.save_model(path, tiny_frrn(**options), {
         "model": options, "input_size": [32, 64],
         "preprocessing": {"colour": "ycbcr", "window": 15, "min_std": 0.05}})
     return path
