@@ -84,7 +84,7 @@ def read_confidence(run_dir: Path, grid: WallGrid) -> np.ndarray | None:
 
 def _summary(run_dir: Path, grid: WallGrid, meta: Mapping[str, Any],
              inspection_dir: Path | None) -> dict[str, Any]:
-    summary: dict[str, Any] = {"run": str(run_dir)}
+    summary: dict[str, Any] = {"run": run_dir.resolve().name}  # report.html lives in it
     frames = None
     if inspection_dir is not None:
         inspection = io.load_inspection(inspection_dir)
