@@ -276,3 +276,25 @@ def test_clock_positions_follow_theta0():
     assert (obstacle.clock_from, obstacle.clock_to) == (3, 4)
     assert spalling.clock_from_deg == pytest.approx(60.0) and spalling.clock_to_deg == pytest.approx(90.6)
     assert (spalling.clock_from, spalling.clock_to) == (2, 3)
+
+
+def test_codes_from_geometry_alone():
+    from sewer_jax.report.codes import Geometry, assign_codes
+
+    def geometry(**changes):
+        base = dict(length_m=0.1, arc_m=0.01, arc_from_deg=80.0, arc_to_deg=100.0,
+                    full_ring=False, area_cm2=5.0, at_joint=False, nearer_start=True,
+                    crack_width_mm=2.0)
+        return Geometry(**{**base, **changes})
+
+    assert assign_codes("crack", geometry(crack_width_mm=0.5)).en13508 == "BABAA"
+    assert assign_codes("crack", geometry(crack_width_mm=8.0)).en13508 == "BABCA"
+    assert assign_codes("root", geometry(area_cm2=150.0)).en13508 == "BBAC"
+    assert assign_codes("root", geometry(area_cm2=150.0)).pacp == "RMB"
+    assert assign_codes("residue", geometry()).en13508 == "BBB"  # at 3 o'clock: attached
+    assert assign_codes("residue", geometry(arc_from_deg=170.0, arc_to_deg=190.0)).pacp == "DSZ"
+    assert assign_codes("shaft", geometry(nearer_start=False)).en13508 == "BCE"
+    assert (assign_codes("spalling", geometry()).en13508,
+            assign_codes("obstacle", geometry()).pacp) == ("BAF", "OBZ")
+    with pytest.raises(ValueError, match="background"):
+        assign_codes("background", geometry())
