@@ -188,6 +188,7 @@ def test_cli_evaluate_segmentation_and_segment(tmp_path, tiny_checkpoint, capsys
     expected, _ = infer.segment_mosaic(segmenter, mosaic, tile_rows=75, overlap_rows=30)
     np.testing.assert_array_equal(labels, expected)
     assert meta["checkpoint"] == str(tiny_checkpoint)
+    assert meta["model"]["base_filters"] == 4 and meta["model"]["input_size"] == "32x64"
     assert (run / "overlay.png").is_file() and (run / "confidence.png").is_file()
 
     (tmp_path / "empty").mkdir()

@@ -297,6 +297,16 @@ class SegmentResult:
     seconds: float              # segmentation alone (no file reading or writing)
 
 
+def model_summary(checkpoint: Path | None, meta: dict, seconds: float) -> dict:
+    """``labels.json``'s ``model``: what report.html shows about the segmentation (flat)."""
+    training = meta.get("training") or {}
+    summary = {"network": "FRRN", "checkpoint": checkpoint.name if checkpoint else "(given)",
+               **{key: value for key, value in (meta.get("model") or {}).items()},
+               "input_size": "x".join(map(str, meta.get("input_size") or NET_SIZE)),
+               "training_steps": training.get("steps"), "segmentation_s": round(seconds, 1)}
+    return {key: value for key, value in summary.items() if value is not None}
+
+
 def _section_rows(meta: dict) -> int | None:
     sections = meta.get("sections")
     return int(sections[0]["rows"]) if sections else None
@@ -316,9 +326,9 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     run_dir = Path(run_dir)
     mosaic, grid, meta = io.read_mosaic(run_dir)
     if model is None:
-        model, _, checkpoint = load_segmenter(checkpoint)
+        model, model_meta, checkpoint = load_segmenter(checkpoint)
     else:
-        checkpoint = None
+        model_meta, checkpoint = {}, None
     started = time.perf_counter()
     labels, confidence = segment_mosaic(model, mosaic, tile_rows=tile_rows,
                                         overlap_rows=overlap_rows, batch=batch,
@@ -327,7 +337,8 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     diameter_mm = float(meta["diameter_mm"])
     section_rows = _section_rows(meta)
     about = {"classes": list(CLASS_NAMES), "colours": CLASS_COLOURS.tolist(),
-             "checkpoint": None if checkpoint is None else str(checkpoint)}
+             "checkpoint": None if checkpoint is None else str(checkpoint),
+             "model": model_summary(checkpoint, model_meta, seconds)}
 
     def write(stem: str, array: np.ndarray, **extra) -> list[Path]:
         return io.write_mosaic(run_dir, array, grid, diameter_mm, stem=stem,
