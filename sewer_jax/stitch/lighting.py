@@ -90,12 +90,27 @@ def _evaluate(coeffs: jax.Array, u: jax.Array) -> jax.Array:
     return sum(coeffs[k][None, :] * u ** k for k in range(coeffs.shape[0]))
 
 
-def _masked_quantile(values: jax.Array, valid: jax.Array, q: float) -> jax.Array:
-    """Per-column ``q``-quantile (nearest rank) of ``values[rows, cols]`` over ``valid``."""
-    ranked = jnp.sort(jnp.where(valid, values, jnp.inf), axis=0)
+def _masked_quantile(values: jax.Array, valid: jax.Array, q: float,
+                     steps: int = 14) -> jax.Array:
+    """Per-column ``q``-quantile of ``values[rows, cols]`` over ``valid``, by bisection.
+
+    Bisection on the value (``steps`` halvings of each column's range: 255 grey levels to
+    0.016) instead of a sort: XLA:CPU sorts a column at a time, about 10 ms for a 96×1200
+    window, while a counting step is one compare and sum.
+    """
     count = valid.sum(0)
-    rank = jnp.clip(jnp.ceil(q * count).astype(jnp.int32) - 1, 0, values.shape[0] - 1)
-    return jnp.take_along_axis(ranked, rank[None, :], axis=0)[0]
+    target = jnp.maximum(jnp.ceil(q * count), 1.0)
+    low = jnp.min(jnp.where(valid, values, jnp.inf), axis=0)
+    high = jnp.max(jnp.where(valid, values, -jnp.inf), axis=0)
+    low, high = jnp.where(count > 0, low, 0.0), jnp.where(count > 0, high, 0.0)
+
+    def halve(_, bounds):
+        low, high = bounds
+        middle = 0.5 * (low + high)
+        enough = (valid & (values <= middle[None, :])).sum(0) >= target
+        return jnp.where(enough, low, middle), jnp.where(enough, middle, high)
+
+    return jax.lax.fori_loop(0, steps, halve, (low, high))[1]
 
 
 def lighting_model(image: jax.Array, valid: jax.Array, *, sigma: float = 8.0, keep: float = 0.7,

@@ -125,29 +125,50 @@ def _hand_over(previous, previous_valid, current, current_valid, offset, overlap
     return _to_uint8(blended), cut(prev_valid, cur_valid, seam), seam
 
 
-@functools.partial(jax.jit, static_argnames=("settings", "overlap", "margin_px"))
-def stitch_batch(images: jax.Array, camera: FisheyeCamera, poses: Pose, grids: WallGrid, radius,
-                 carried: jax.Array, carried_valid: jax.Array, offsets: jax.Array, *,
-                 settings: StitchConfig, overlap: int, margin_px: float = 1.0):
-    """One stream step: unroll ``images[B]`` on their windows ``grids`` (lighting-corrected if
-    enabled), then hand over from each window to the next, starting with the ``carried``
-    window of the previous step.
-
-    ``offsets[i]`` is the first shared row, in the earlier window of pair ``i``. Returns
-    ``(windows uint8 [B, W, cols, 3], valid [B, W, cols], blended uint8 [B, 2 overlap, cols,
-    3], blended_valid, seams int32 [B, cols], corrected float32 last window)``.
-    """
+@functools.partial(jax.jit, static_argnames=("settings", "margin_px"))
+def unroll_windows(images: jax.Array, camera: FisheyeCamera, poses: Pose, grids: WallGrid,
+                   radius, *, settings: StitchConfig, margin_px: float = 1.0):
+    """Unroll ``images[B]`` on their windows ``grids``, lighting-corrected if enabled →
+    ``(values float32 [B, W, cols, 3], valid [B, W, cols])``."""
     values, valid = sample_wall_batch(images, camera, poses, grids, radius, margin_px)
     if settings.lighting:
         values = jax.vmap(lambda image, mask: correct_lighting(
             image, mask, sigma=settings.light_sigma_px, keep=settings.light_keep,
             iterations=settings.light_iterations, degree=settings.light_degree))(values, valid)
+    return values, valid
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "overlap"))
+def hand_over_batch(values: jax.Array, valid: jax.Array, carried: jax.Array,
+                    carried_valid: jax.Array, offsets: jax.Array, *, settings: StitchConfig,
+                    overlap: int):
+    """Hand over from each window to the next, starting with the ``carried`` window of the
+    previous step. ``offsets[i]`` is the first shared row in the earlier window of pair ``i``.
+
+    Returns ``(windows uint8 [B, W, cols, 3], blended uint8 [B, 2 overlap, cols, 3],
+    blended_valid, seams int32 [B, cols])``.
+    """
     earlier = jnp.concatenate([carried[None], values[:-1]])
     earlier_valid = jnp.concatenate([carried_valid[None], valid[:-1]])
     blended, blended_valid, seams = jax.vmap(
         lambda a, av, b, bv, o: _hand_over(a, av, b, bv, o, overlap, settings)
     )(earlier, earlier_valid, values, valid, offsets)
-    return _to_uint8(values), valid, blended, blended_valid, seams, values
+    return _to_uint8(values), blended, blended_valid, seams
+
+
+def stitch_batch(images: jax.Array, camera: FisheyeCamera, poses: Pose, grids: WallGrid, radius,
+                 carried: jax.Array, carried_valid: jax.Array, offsets: jax.Array, *,
+                 settings: StitchConfig, overlap: int, margin_px: float = 1.0):
+    """One stream step: :func:`unroll_windows`, then :func:`hand_over_batch`.
+
+    Two compiled programs rather than one: fused, XLA:CPU ran the step about 2x slower.
+    Returns ``(windows uint8, valid, blended uint8, blended_valid, seams, corrected float32)``.
+    """
+    values, valid = unroll_windows(images, camera, poses, grids, radius, settings=settings,
+                                   margin_px=margin_px)
+    windows, blended, blended_valid, seams = hand_over_batch(
+        values, valid, carried, carried_valid, offsets, settings=settings, overlap=overlap)
+    return windows, valid, blended, blended_valid, seams, values
 
 
 def stream_mosaic(frames: Sequence[np.ndarray], camera: FisheyeCamera, poses: Pose,
