@@ -90,3 +90,18 @@ report:
   tile_rows: 1024
   # JPEG quality of the mosaic tiles and thumbnails
   jpeg_quality: 80
+
+# Segmenting mosaics with the trained FRRN (sewer-jax segment, evaluate-segmentation).
+segment:
+  # mosaic rows per inference tile along the pipe (the training chunk's 600; a tile is the whole circumference)
+  chunk_rows: 600
+  # rows shared by neighbouring tiles; each keeps its centre, so every pixel has overlap_rows/2 rows of context
+  overlap_rows: 150
+  # tiles (or dataset chunks) per jitted network call
+  tiles_per_batch: 4
+  # opacity of the class colours in overlay.png
+  overlay_alpha: 0.6
+  # evaluate-segmentation also scores the columns this close to the seam (column 0 / cols-1) on their own (px; 0 = off)
+  seam_px: 32
+  # evaluate-segmentation: a predicted object detects a true one when their IoU is at least this
+  iou_threshold: 0.3

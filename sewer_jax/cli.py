@@ -193,6 +193,50 @@ def cmd_evaluate_mosaic(args) -> int:
     return 0
 
 
+def cmd_segment(args) -> int:
+    from sewer_jax.segment.infer import segment_run
+
+    cfg = _config(args).segment
+    result = segment_run(args.run_dir, args.checkpoint, tile_rows=cfg.chunk_rows,
+                         overlap_rows=cfg.overlap_rows, batch=cfg.tiles_per_batch,
+                         overlay_alpha=cfg.overlay_alpha, progress=_progress("segment", "tiles"))
+    for path in result.files:
+        print(f"wrote {path}")
+    rows, cols = result.labels.shape
+    print(f"labels {rows} x {cols} px in {result.seconds:.1f} s ({result.checkpoint.name}); "
+          f"mean confidence {float(result.confidence.mean()):.3f}")
+    return 0
+
+
+def cmd_evaluate_segmentation(args) -> int:
+    import json
+
+    from sewer_jax.segment.data import SegmentationDataset
+    from sewer_jax.segment.infer import evaluate_dataset, load_segmenter
+    from sewer_jax.segment.metrics import format_confusion_table, format_object_table
+
+    cfg = _config(args).segment
+    dataset = SegmentationDataset(args.dataset, args.split)
+    segmenter, _, checkpoint = load_segmenter(args.checkpoint)
+    scores = evaluate_dataset(segmenter, dataset, batch=cfg.tiles_per_batch,
+                              seam_px=cfg.seam_px, iou_threshold=cfg.iou_threshold,
+                              progress=_progress("evaluate", "chunks"))
+    print(f"{args.split}: {scores['images']} chunks of {args.dataset}, model {checkpoint}")
+    print(format_confusion_table(scores))
+    if scores["mean_iou_image_mean"] is not None:
+        print(f"mean IoU averaged per chunk (the paper's convention): "
+              f"{scores['mean_iou_image_mean']:.3f}")
+    if cfg.seam_px:
+        print(f"columns within {cfg.seam_px} px of the seam: mean IoU "
+              f"{scores['seam']['mean_iou']:.3f}; the rest: {scores['interior']['mean_iou']:.3f}")
+    print(f"objects (IoU >= {cfg.iou_threshold:g}):")
+    print(format_object_table(scores["objects"]))
+    if args.json:
+        print(json.dumps({"dataset": str(args.dataset), "split": args.split,
+                          "checkpoint": str(checkpoint), **scores}))
+    return 0
+
+
 def cmd_info(args) -> int:
     from sewer_jax import io
 
@@ -327,6 +371,34 @@ def build_parser() -> argparse.ArgumentParser:
                          help="also print the numbers as one JSON object (last line)")
     _add_config_options(quality)
     quality.set_defaults(run=cmd_evaluate_mosaic)
+
+    segment = commands.add_parser(
+        "segment", help="segment a run folder's mosaic (labels, overlay, confidence)",
+        description="Segment RUN_DIR/mosaic.png (or its sections) with the FRRN and write "
+                    "labels.png, overlay.png and confidence.png (+ sidecars) in the mosaic's "
+                    "sections (SPEC §4-5).")
+    segment.add_argument("run_dir", metavar="RUN_DIR", type=Path,
+                         help="run folder with mosaic.png/json (e.g. from sewer-jax unroll)")
+    segment.add_argument("--checkpoint", metavar="P", type=Path,
+                         help="model file (*.frrn; default: the model shipped with sewer-jax)")
+    _add_config_options(segment)
+    segment.set_defaults(run=cmd_segment)
+
+    evaluate_seg = commands.add_parser(
+        "evaluate-segmentation", help="score the FRRN on a segmentation dataset (SPEC §7)",
+        description="Segment every chunk of one split of DATASET and print the paper's "
+                    "row-normalised confusion table with per-class and mean IoU, the seam "
+                    "columns scored apart, and per-class object detection and false-positive "
+                    "rates.")
+    evaluate_seg.add_argument("dataset", metavar="DATASET", type=Path)
+    evaluate_seg.add_argument("--split", choices=("train", "val", "test", "all"), default="test",
+                              help="which chunks (default: test)")
+    evaluate_seg.add_argument("--checkpoint", metavar="P", type=Path,
+                              help="model file (*.frrn; default: the shipped model)")
+    evaluate_seg.add_argument("--json", action="store_true",
+                              help="also print every number as one JSON object (last line)")
+    _add_config_options(evaluate_seg)
+    evaluate_seg.set_defaults(run=cmd_evaluate_segmentation)
 
     info = commands.add_parser("info", help="validate an inspection folder and summarise it")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)

@@ -239,6 +239,24 @@ class ReportConfig(Section):
 
 
 @dataclasses.dataclass(frozen=True)
+class SegmentConfig(Section):
+    """Segmenting mosaics with the trained FRRN (sewer-jax segment, evaluate-segmentation)."""
+
+    chunk_rows: int = option(600, "mosaic rows per inference tile along the pipe (the "
+                                  "training chunk's 600; a tile is the whole circumference)",
+                             gt=0)
+    overlap_rows: int = option(150, "rows shared by neighbouring tiles; each keeps its centre, "
+                                    "so every pixel has overlap_rows/2 rows of context", ge=0)
+    tiles_per_batch: int = option(4, "tiles (or dataset chunks) per jitted network call",
+                                  gt=0)
+    overlay_alpha: float = option(0.6, "opacity of the class colours in overlay.png", ge=0, le=1)
+    seam_px: int = option(32, "evaluate-segmentation also scores the columns this close to the "
+                              "seam (column 0 / cols-1) on their own (px; 0 = off)", ge=0)
+    iou_threshold: float = option(0.3, "evaluate-segmentation: a predicted object detects a "
+                                       "true one when their IoU is at least this", gt=0, le=1)
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """The whole configuration: one field per stage section."""
 
@@ -246,6 +264,7 @@ class Config:
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     stitch: StitchConfig = dataclasses.field(default_factory=StitchConfig)
     report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
+    segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
 
 
 def _sections() -> dict[str, type]:

@@ -159,6 +159,24 @@ def test_evaluate_scores_the_seam_apart():
     assert set(result["objects"]) == {"joint", "connection"}
 
 
+def test_evaluate_averages_iou_per_image_like_the_paper():
+    # Image 0: class 1 perfect on a tiny patch; image 1: class 1 large and half missed.
+    labels = np.zeros((2, 10, 20), np.uint8)
+    labels[0, 0, 0] = 1
+    labels[1, :, :10] = 1
+    predicted = labels.copy()
+    predicted[1, :, 5:10] = 0
+    images = np.arange(2, dtype=np.uint8)[:, None, None, None] * np.ones((1, 10, 20, 3),
+                                                                         np.uint8)
+    result = metrics.evaluate(zip(images, labels), lambda b: predicted[b[:, 0, 0, 0]],
+                              num_classes=2, seam_px=0)
+    assert result["per_class_iou_image_mean"]["joint"] == pytest.approx((1.0 + 0.5) / 2)
+    assert result["per_class_iou"]["joint"] == pytest.approx(51 / 101)  # pooled pixels
+    background = ((199 / 199) + 100 / 150) / 2
+    assert result["per_class_iou_image_mean"]["background"] == pytest.approx(background)
+    assert result["mean_iou_image_mean"] == pytest.approx((background + 0.75) / 2)
+
+
 def test_tables_read_like_the_paper():
     cm = metrics.confusion_matrix(PRED, TRUTH)
     scores = metrics.segmentation_scores(cm)

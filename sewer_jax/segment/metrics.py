@@ -7,7 +7,7 @@ mean IoU over the classes that have one, pixel accuracy, and the confusion norma
 (each true class's pixels spread over the predictions, in % in the table) — the paper's
 Table 2. The paper averages IoU "over all images"; pooling the pixels of all images first (as
 here, and as Cityscapes and PASCAL VOC do) keeps images that barely show a class from
-dominating it.
+dominating it; :func:`evaluate` reports the per-image average too.
 
 **Seam.** Column ``W − 1`` neighbours column 0 (SPEC §2). A network that does not wrap sees the
 two sides of the seam only as image borders; :func:`seam_columns` picks the columns within
@@ -261,11 +261,16 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
 
     Consecutive pairs of one image size are predicted together, up to ``batch`` at a time.
     Returns :func:`segmentation_scores` of all pixels, plus ``"seam"`` and ``"interior"``
-    (the columns within ``seam_px`` of the seam and the rest) and ``"objects"``
-    (:meth:`ObjectScores.summary`), ``"images"``, ``"seam_px"`` and ``"iou_threshold"``.
+    (the columns within ``seam_px`` of the seam and the rest), ``"objects"``
+    (:meth:`ObjectScores.summary`), ``"per_class_iou_image_mean"`` and
+    ``"mean_iou_image_mean"`` (each image's IoU averaged over the images where the class is
+    present or predicted: the paper's Table 2 convention), ``"images"``, ``"seam_px"`` and
+    ``"iou_threshold"``.
     """
     cm = np.zeros((num_classes, num_classes), np.int64)
     cm_seam = cm.copy()
+    image_iou_sum = np.zeros(num_classes)
+    image_iou_count = np.zeros(num_classes, np.int64)
     objects = ObjectScores.zeros(num_classes)
     images = 0
     for chunk in _chunks(pairs, batch):
@@ -273,17 +278,27 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
         labels = np.stack([label for _, label in chunk])
         predicted = np.asarray(predict(batch_images))
         seam = seam_columns(labels.shape[2], seam_px)
-        cm += confusion_matrix(predicted, labels, num_classes)
         cm_seam += confusion_matrix(predicted[:, :, seam], labels[:, :, seam], num_classes)
         for pred_map, label_map in zip(predicted, labels):
+            image_cm = confusion_matrix(pred_map, label_map, num_classes)
+            cm += image_cm
+            iou = iou_from_confusion(image_cm)
+            image_iou_sum += np.nan_to_num(iou)
+            image_iou_count += np.isfinite(iou)
             objects = objects + object_scores(pred_map, label_map, num_classes=num_classes,
                                               iou_threshold=iou_threshold, wrap=wrap)
         images += len(chunk)
         if progress is not None:
             progress(images)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        image_mean = np.where(image_iou_count > 0, image_iou_sum / image_iou_count, np.nan)
+    defined = image_mean[np.isfinite(image_mean)]
     return {**segmentation_scores(cm), "images": images, "seam_px": seam_px,
             "iou_threshold": iou_threshold, "seam": segmentation_scores(cm_seam),
-            "interior": segmentation_scores(cm - cm_seam), "objects": objects.summary()}
+            "interior": segmentation_scores(cm - cm_seam), "objects": objects.summary(),
+            "per_class_iou_image_mean": {name: _finite_or_none(v) for name, v
+                                         in zip(CLASS_NAMES[:num_classes], image_mean)},
+            "mean_iou_image_mean": float(defined.mean()) if defined.size else None}
 
 
 def _chunks(items: Iterable[tuple[np.ndarray, np.ndarray]], size: int):
