@@ -75,7 +75,7 @@ def rgb_to_ycbcr(rgb: jax.Array) -> jax.Array:
 
 
 def _box_sum_wrapped(x: jax.Array, half: int, axis: int) -> jax.Array:
-    """Sum over ``2·half + 1`` neighbours along ``axis``, which wraps around (the circumference)."""
+    """Sum over ``2·half + 1`` neighbours along ``axis``, which wraps (the circumference)."""
     n = x.shape[axis]
     padded = jnp.concatenate([jax.lax.slice_in_dim(x, n - half, n, axis=axis), x,
                               jax.lax.slice_in_dim(x, 0, half, axis=axis)], axis=axis)

@@ -121,7 +121,8 @@ class Segmenter:
 
     ``model`` maps preprocessed ``float32 [B, H, W, 3]`` to logits ``[B, H, W, classes]``
     (an :class:`~sewer_jax.segment.frrn.FRRN` or any callable); ``total_stride`` (the model's
-    attribute if it has one) is what network rows and columns must be multiples of.
+    attribute if it has one) is what network rows and columns must be multiples of. An NNX
+    model's weights are taken when the Segmenter is made: make a new one after training more.
     """
 
     def __init__(self, model, *, window: int = DEFAULT_WINDOW, min_std: float = DEFAULT_MIN_STD,
@@ -198,9 +199,9 @@ def evaluate_dataset(model, dataset, *, batch: int = DEFAULT_BATCH, seam_px: int
 # ---------------------------------------------------------------------- tiles along the pipe
 @dataclasses.dataclass(frozen=True)
 class TilePlan:
-    """Where the tiles of a ``rows``-row mosaic lie: tile ``k`` covers rows
-    ``[k·stride − margin, k·stride − margin + tile_rows)`` and keeps ``[k·stride, (k+1)·stride)``.
-    """
+    """Where the tiles of a ``rows``-row mosaic lie: tile ``k`` covers the rows
+    ``[k·stride − margin, k·stride − margin + tile_rows)`` and keeps ``[k·stride,
+    (k+1)·stride)``."""
 
     rows: int
     tile_rows: int

@@ -339,11 +339,11 @@ def format_object_table(objects: Mapping[str, Mapping]) -> str:
     """Per class: true and predicted objects, detection rate and false-positive rate (%)."""
     lines = [f"{'class':12s}{'true':>7s}{'found':>7s}{'predicted':>11s}{'detection %':>13s}"
              f"{'false pos. %':>14s}"]
+    def percent(value: float | None, width: int) -> str:
+        return _cell(None if value is None else 100 * value, ".1f", width)
+
     for name, row in objects.items():
-        detection = row["detection_rate"]
-        false_positive = row["false_positive_rate"]
         lines.append(f"{name:12s}{row['truth_objects']:7d}{row['detected']:7d}"
-                     f"{row['predicted_objects']:11d}"
-                     f"{_cell(None if detection is None else 100 * detection, '.1f', 13)}"
-                     f"{_cell(None if false_positive is None else 100 * false_positive, '.1f', 14)}")
+                     f"{row['predicted_objects']:11d}{percent(row['detection_rate'], 13)}"
+                     f"{percent(row['false_positive_rate'], 14)}")
     return "\n".join(lines)
