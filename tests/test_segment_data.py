@@ -151,6 +151,9 @@ def test_bad_split_and_bad_label_maps_are_named(tmp_path):
     assert err.value.file.endswith("000001.png")
     with pytest.raises(InputError, match="single-channel"):
         train[4]
+    io.write_image(root / "train/labels/000000.png", np.full((12, 24), 12, np.uint8))
+    with pytest.raises(InputError, match=r"0..8 or 255 \(not annotated\), found \[12\]"):
+        train[0]
 
 
 # ---------------------------------------------------------------------- batches

@@ -228,6 +228,11 @@ class SegmentationDataset:
         if label.shape != image.shape[:2]:
             raise InputError(f"label map is {label.shape[0]}x{label.shape[1]} but its image "
                              f"is {image.shape[0]}x{image.shape[1]}", file=label_path)
+        unknown = np.setdiff1d(np.unique(label), [*range(len(CLASS_NAMES)), IGNORE_INDEX])
+        if unknown.size:
+            raise InputError(f"label values must be class indices 0..{len(CLASS_NAMES) - 1} or "
+                             f"{IGNORE_INDEX} (not annotated), found {unknown.tolist()}",
+                             file=label_path)
         return image, label
 
 
