@@ -106,6 +106,18 @@ def test_bad_tiling_is_refused(segmenter):
         infer.segment_mosaic(segmenter, np.zeros((10, 1200), np.uint8))
 
 
+@pytest.mark.parametrize("rows, tile_rows, overlap_rows", [(1, 600, 150), (37, 600, 150),
+                                                         (1351, 600, 150), (200, 75, 30),
+                                                         (451, 600, 0)])
+def test_tiles_mirror_the_ends_like_numpy_pad(rows, tile_rows, overlap_rows):
+    plan = infer.plan_tiles(rows, tile_rows, overlap_rows)
+    padded = np.pad(np.arange(rows), plan.padding, mode="symmetric")
+    for k in range(plan.count):
+        np.testing.assert_array_equal(plan.tile_row_indices(k),
+                                      padded[k * plan.stride:k * plan.stride + tile_rows])
+    assert plan.count * plan.stride >= rows > (plan.count - 1) * plan.stride
+
+
 def test_overlay_tints_labelled_pixels_only():
     mosaic = np.full((2, 3, 3), 100, np.uint8)
     labels = np.array([[0, 1, 4], [8, 0, 3]], np.uint8)
@@ -113,6 +125,9 @@ def test_overlay_tints_labelled_pixels_only():
     np.testing.assert_array_equal(out[0, 0], [100, 100, 100])
     np.testing.assert_array_equal(out[0, 1], np.round(0.5 * 100 + 0.5 * CLASS_COLOURS[1]))
     np.testing.assert_array_equal(out[1, 0], np.round(0.5 * 100 + 0.5 * CLASS_COLOURS[8]))
+    long_labels = np.tile(labels, (2500, 1))          # 5000 rows: more than one block
+    long_out = infer.overlay(np.tile(mosaic, (2500, 1, 1)), long_labels, alpha=0.5)
+    np.testing.assert_array_equal(long_out, np.tile(out, (2500, 1, 1)))
 
 
 def test_segment_run_follows_the_mosaic_sections(tmp_path, segmenter):

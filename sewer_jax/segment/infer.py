@@ -13,8 +13,9 @@ their argmax; the **confidence** is the winning class's softmax probability.
 ``tile_rows − overlap_rows`` rows, so every kept pixel has at least ``overlap_rows / 2`` rows
 (32 network rows — as much as the normalisation window reaches) of real context on both
 sides, and no pixel is decided at a tile edge. The mosaic's first and last rows get that
-context mirrored (``numpy.pad(mode='symmetric')``), and the last tile is padded the same way,
-so any length works. **Around the pipe** there is no tiling at all: a tile is the whole
+context mirrored (as ``numpy.pad(mode='symmetric')`` would; each tile gathers its own rows, so
+a 100 m mosaic is never copied whole), and the last tile is padded the same way, so any length
+works. **Around the pipe** there is no tiling at all: a tile is the whole
 circumference, and the model's circular padding, the wrapped normalisation window and the
 wrapped interpolation make column 0 and column ``cols − 1`` neighbours everywhere.
 
@@ -53,6 +54,7 @@ DEFAULT_TILE_ROWS = 600
 DEFAULT_OVERLAP_ROWS = 150
 DEFAULT_BATCH = 4
 DEFAULT_OVERLAY_ALPHA = 0.6
+_OVERLAY_BLOCK_ROWS = 4096
 
 
 # ---------------------------------------------------------------------- the compiled stage
@@ -225,6 +227,12 @@ class TilePlan:
         return self.margin, self.count * self.stride + self.tile_rows - self.stride \
             - self.margin - self.rows
 
+    def tile_row_indices(self, k: int) -> np.ndarray:
+        """Mosaic rows of tile ``k``, mirrored at both ends (``numpy.pad``'s 'symmetric')."""
+        rows = np.arange(self.tile_rows) + (k * self.stride - self.margin)
+        rows = np.mod(rows, 2 * self.rows)
+        return np.where(rows < self.rows, rows, 2 * self.rows - 1 - rows)
+
 
 def plan_tiles(rows: int, tile_rows: int, overlap_rows: int) -> TilePlan:
     if rows < 1:
@@ -255,7 +263,6 @@ def segment_mosaic(model, mosaic_rgb: np.ndarray, *, tile_rows: int = DEFAULT_TI
     segmenter = as_segmenter(model, window=window, min_std=min_std, net_cols=net_cols)
     rows, cols = mosaic_rgb.shape[:2]
     plan = plan_tiles(rows, tile_rows, overlap_rows)
-    padded = np.pad(mosaic_rgb, (plan.padding, (0, 0), (0, 0)), mode="symmetric")
     net_size = (segmenter.net_rows(tile_rows, cols), segmenter.net_cols)
     labels = np.empty((plan.count * plan.stride, cols), np.uint8)
     confidence = np.empty((plan.count * plan.stride, cols), np.float32)
@@ -263,8 +270,7 @@ def segment_mosaic(model, mosaic_rgb: np.ndarray, *, tile_rows: int = DEFAULT_TI
     def tile_batches():
         for first in range(0, plan.count, batch):
             ks = list(range(first, min(first + batch, plan.count)))
-            tiles = [resize_image(padded[k * plan.stride:k * plan.stride + tile_rows], net_size)
-                     for k in ks]
+            tiles = [resize_image(mosaic_rgb[plan.tile_row_indices(k)], net_size) for k in ks]
             tiles += tiles[-1:] * (batch - len(ks))  # one static shape for the last batch too
             yield ks, np.stack(tiles)
 
@@ -283,10 +289,15 @@ def segment_mosaic(model, mosaic_rgb: np.ndarray, *, tile_rows: int = DEFAULT_TI
 def overlay(mosaic_rgb: np.ndarray, labels: np.ndarray, alpha: float = DEFAULT_OVERLAY_ALPHA
             ) -> np.ndarray:
     """The mosaic with every non-background pixel tinted ``alpha`` towards its class colour."""
-    colours = CLASS_COLOURS[np.minimum(labels, len(CLASS_COLOURS) - 1)].astype(np.float32)
-    tint = ((labels > 0) & (labels < len(CLASS_COLOURS)))[..., None] * np.float32(alpha)
-    out = mosaic_rgb.astype(np.float32) * (1 - tint) + colours * tint
-    return np.round(out).astype(np.uint8)
+    out = np.empty_like(mosaic_rgb)
+    for row0 in range(0, len(labels), _OVERLAY_BLOCK_ROWS):  # bounded float temporaries
+        block = slice(row0, row0 + _OVERLAY_BLOCK_ROWS)
+        part = labels[block]
+        colours = CLASS_COLOURS[np.minimum(part, len(CLASS_COLOURS) - 1)].astype(np.float32)
+        tint = ((part > 0) & (part < len(CLASS_COLOURS)))[..., None] * np.float32(alpha)
+        mixed = mosaic_rgb[block].astype(np.float32) * (1 - tint) + colours * tint
+        out[block] = np.round(mixed).astype(np.uint8)
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
