@@ -187,3 +187,17 @@ def test_tables_read_like_the_paper():
     assert "mean IoU 0.700" in table and "81.82 %" in table
     objects = metrics.format_object_table(metrics.object_scores(PRED, TRUTH).summary())
     assert objects.splitlines()[1].split() == ["joint", "1", "1", "1", "100.0", "0.0"]
+
+
+def test_matches_are_one_to_one_with_the_true_iou():
+    rng = np.random.default_rng(7)
+    truth = rng.random((40, 60)) < 0.25
+    pred = truth ^ (rng.random((40, 60)) < 0.1)
+    truth_ids, nt = metrics.connected_objects(truth)
+    pred_ids, npred = metrics.connected_objects(pred)
+    matches = metrics.match_objects(truth_ids, nt, pred_ids, npred, 0.3)
+    assert matches and len({a for a, _, _ in matches}) == len({b for _, b, _ in matches}) \
+        == len(matches)
+    for a, b, iou in matches:
+        t, p = truth_ids == a, pred_ids == b
+        assert iou == pytest.approx((t & p).sum() / (t | p).sum()) and iou >= 0.3

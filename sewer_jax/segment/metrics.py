@@ -158,22 +158,25 @@ def match_objects(truth_ids: np.ndarray, truth_count: int, pred_ids: np.ndarray,
     chosen greedily by decreasing IoU."""
     if truth_count == 0 or pred_count == 0:
         return []
+    # Only overlapping pairs matter: count them sparsely (a noisy prediction can have tens of
+    # thousands of specks; a dense truth × prediction table would not fit).
     both = (truth_ids > 0) & (pred_ids > 0)
-    width = pred_count + 1
-    overlap = np.bincount(truth_ids[both].astype(np.int64) * width + pred_ids[both],
-                          minlength=(truth_count + 1) * width).reshape(truth_count + 1, width)
+    width = np.int64(pred_count + 1)
+    pairs, overlap = np.unique(truth_ids[both].astype(np.int64) * width + pred_ids[both],
+                               return_counts=True)
+    t, p = np.divmod(pairs, width)
     truth_area = np.bincount(truth_ids.ravel(), minlength=truth_count + 1)
     pred_area = np.bincount(pred_ids.ravel(), minlength=pred_count + 1)
-    iou = overlap / np.maximum(truth_area[:, None] + pred_area[None, :] - overlap, 1)
-    t, p = np.nonzero(iou[1:, 1:] >= iou_threshold)
-    order = np.argsort(-iou[t + 1, p + 1], kind="stable")
+    iou = overlap / (truth_area[t] + pred_area[p] - overlap)
+    candidates = np.nonzero(iou >= iou_threshold)[0]
+    order = candidates[np.argsort(-iou[candidates], kind="stable")]
     used_truth, used_pred, matches = set(), set(), []
     for k in order:
-        a, b = int(t[k]) + 1, int(p[k]) + 1
+        a, b = int(t[k]), int(p[k])
         if a not in used_truth and b not in used_pred:
             used_truth.add(a)
             used_pred.add(b)
-            matches.append((a, b, float(iou[a, b])))
+            matches.append((a, b, float(iou[k])))
     return matches
 
 
