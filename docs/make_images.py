@@ -1,7 +1,9 @@
-"""Regenerate the README pictures: ``python docs/make_images.py [DEMO_OUT]``.
+"""Regenerate the README pictures: ``python docs/make_images.py [DEMO_OUT] [STITCH_OUT]``.
 
 Run ``make demo`` first (or pass the folder of a ``sewer-jax demo --out`` run); the synthetic
-frames and wall strips are rendered here.
+frames and wall strips are rendered here. The stitching comparisons use a 40-frame paper-preset
+inspection and its mosaics under STITCH_OUT (default ``stitch-out``), made on the first run
+(pose estimation takes a few minutes) and reused after.
 """
 
 from __future__ import annotations
@@ -55,10 +57,62 @@ def synthetic_pictures() -> None:
                    quality=85)
 
 
-def main(demo_out: str = "demo-out") -> None:
+# The stitching pictures show 0.45 m of wall from the crown to 6 o'clock, with a connection.
+_STITCH_Z_M, _STITCH_ROWS, _STITCH_COLS = 0.68, 576, 600
+
+
+def _stitch_runs(work: Path) -> dict[str, Path]:
+    """Mosaics of one inspection: each pose source and each set of stitching steps."""
+    import dataclasses
+
+    from sewer_jax.config import Config, StitchConfig
+    from sewer_jax.pipeline import resolve_poses, run_unroll
+
+    inspection_dir = work / "inspection"
+    if not (inspection_dir / "inspection.json").is_file():
+        write_synthetic_inspection(inspection_dir, SynthSpec(frames=40, seed=7, preset="paper"))
+    inspection = io.load_inspection(inspection_dir)
+    truth = inspection_dir / "truth" / "poses.csv"
+    runs = {"axis": ("axis", StitchConfig()), "estimated": ("estimated", StitchConfig()),
+            "straight": (truth, StitchConfig(lighting=False, seam=False, poisson=False)),
+            "lighting": (truth, StitchConfig(seam=False, poisson=False)),
+            "stitched": (truth, StitchConfig())}
+    for name, (source, steps) in runs.items():
+        if not (work / name / "mosaic.json").is_file():
+            config = dataclasses.replace(Config(), stitch=steps)
+            poses, description = resolve_poses(inspection, source, config, work / name)
+            run_unroll(inspection, poses, work / name, config, poses_source=description)
+    return {name: work / name for name in runs} | {"truth": inspection_dir / "truth"}
+
+
+def _wall_crop(folder: Path, stem: str = "mosaic") -> np.ndarray:
+    image, grid, _ = io.read_mosaic(folder, stem=stem)
+    row = round((_STITCH_Z_M - float(grid.z0_m)) / grid.m_per_px)
+    return image[row:row + _STITCH_ROWS, :_STITCH_COLS]
+
+
+def stitching_pictures(work: Path) -> None:
+    from sewer_jax.demo import side_by_side
+
+    runs = _stitch_runs(work)
+    crops = {name: _wall_crop(path, "wall" if name == "truth" else "mosaic")
+             for name, path in runs.items()}
+    for name, panels in (
+            ("stitch_poses.jpg", [("axis assumption", crops["axis"]),
+                                  ("estimated poses", crops["estimated"]),
+                                  ("true wall", crops["truth"])]),
+            ("stitch_lighting.jpg", [("no lighting correction", crops["straight"]),
+                                     ("lighting corrected", crops["lighting"])]),
+            ("stitch_seams.jpg", [("straight cut", crops["lighting"]),
+                                  ("seam + Poisson", crops["stitched"])])):
+        io.write_image(HERE / name, side_by_side(panels, scale=0.6), quality=85)
+
+
+def main(demo_out: str = "demo-out", stitch_out: str = "stitch-out") -> None:
     HERE.mkdir(exist_ok=True)
     demo_pictures(Path(demo_out))
     synthetic_pictures()
+    stitching_pictures(Path(stitch_out))
     print(f"wrote the pictures in {HERE}")
 
 

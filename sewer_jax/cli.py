@@ -172,27 +172,6 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_evaluate_mosaic(args) -> int:
-    import json
-
-    from sewer_jax import io
-    from sewer_jax.stitch.quality import evaluate_run
-
-    config = _config(args)
-    inspection = io.load_inspection(args.inspection)
-    results = evaluate_run(args.run_dir, inspection, config, progress=_progress("stitch"),
-                           log=lambda line: print(line, file=sys.stderr))
-    print(f"{'':22s}" + "".join(f"{label[-16:]:>17s}" for label in results))
-    for name, key in (("fidelity (NCC)", "fidelity"), ("seam ripple / wall", "seam_ripple"),
-                      ("ghosting", "ghosting")):
-        print(f"{name:22s}" + "".join(f"{getattr(q, key):17.3f}" for q in results.values()))
-    print(f"{'shift rows, cols':22s}" + "".join(f"{f'{q.shift_rows:+d}, {q.shift_cols:+d}':>17s}"
-                                             for q in results.values()))
-    if args.json:
-        print(json.dumps({label: q.as_dict() for label, q in results.items()}))
-    return 0
-
-
 def cmd_segment(args) -> int:
     from sewer_jax.segment.infer import segment_run
 
@@ -234,6 +213,65 @@ def cmd_evaluate_segmentation(args) -> int:
     if args.json:
         print(json.dumps({"dataset": str(args.dataset), "split": args.split,
                           "checkpoint": str(checkpoint), **scores}))
+    return 0
+
+
+def cmd_evaluate_mosaic(args) -> int:
+    import json
+
+    from sewer_jax import io
+    from sewer_jax.stitch.quality import evaluate_run
+
+    config = _config(args)
+    inspection = io.load_inspection(args.inspection)
+    results = evaluate_run(args.run_dir, inspection, config, progress=_progress("stitch"),
+                           log=lambda line: print(line, file=sys.stderr))
+    print(f"{'':22s}" + "".join(f"{label[-16:]:>17s}" for label in results))
+    for name, key in (("fidelity (NCC)", "fidelity"), ("local fidelity", "local_fidelity"),
+                      ("seam ripple / wall", "seam_ripple"), ("ghosting", "ghosting")):
+        print(f"{name:22s}" + "".join(f"{getattr(q, key):17.3f}" for q in results.values()))
+    print(f"{'shift rows, cols':22s}" + "".join(f"{f'{q.shift_rows:+d}, {q.shift_cols:+d}':>17s}"
+                                             for q in results.values()))
+    if args.json:
+        print(json.dumps({label: q.as_dict() for label, q in results.items()}))
+    return 0
+
+
+def cmd_train(args) -> int:
+    from sewer_jax.segment import use_fast_cpu_kernels
+
+    use_fast_cpu_kernels()  # before JAX starts: XLA reads its flags once
+    from sewer_jax.config import dump_config_yaml
+    from sewer_jax.segment.train import train
+
+    config = _config(args)
+    out = args.out if args.out is not None else Path(config.train.out)
+    result = train(config.train, out, stop_after=args.steps_now,
+                   config_text=dump_config_yaml(config))
+    if result.step < config.train.steps:
+        print(f"stopped at step {result.step} of {config.train.steps} (checkpoint saved; "
+              f"run the same command to continue)")
+    if result.val is not None:
+        print(f"val mIoU {result.val['miou']:.3f} at step {result.step}")
+    print(f"wrote {result.model_file} (steps {result.resumed_from} -> {result.step} in "
+          f"{result.seconds:.0f} s)")
+    return 0
+
+
+def cmd_model_info(args) -> int:
+    from flax import nnx
+
+    from sewer_jax.segment.frrn import FRRN, layer_table, parameter_count
+    from sewer_jax.segment.train import model_kwargs
+
+    kwargs = model_kwargs(_config(args).train)
+    model = FRRN(**kwargs, rngs=nnx.Rngs(0))
+    print(f"FRRN {kwargs}, total stride {FRRN.total_stride}")
+    print(f"{'layer':40s} {'kind':10s} {'shape':>18s} {'params':>10s}")
+    for row in layer_table(model):
+        shape = "x".join(str(s) for s in row["shape"])
+        print(f"{row['path']:40s} {row['kind']:10s} {shape:>18s} {row['params']:10,d}")
+    print(f"parameters: {parameter_count(model):,}")
     return 0
 
 
@@ -356,22 +394,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_options(report)
     report.set_defaults(run=cmd_report)
 
-    quality = commands.add_parser(
-        "evaluate-mosaic", help="mosaic quality against a synthetic inspection's true wall",
-        description="Fidelity (NCC of the texture against the true wall, gauge-aligned), seam "
-                    "ripple (row brightness the true wall does not explain, relative to the "
-                    "wall's own) and ghosting (fidelity lost at the hand-overs) of RUN_DIR's "
-                    "mosaic, beside the same stitching with the true poses and with the axis "
-                    "assumption (made once under RUN_DIR/evaluate/).")
-    quality.add_argument("run_dir", metavar="RUN_DIR", type=Path,
-                         help="output folder of 'sewer-jax unroll'")
-    quality.add_argument("inspection", metavar="INSPECTION", type=Path,
-                         help="the synthetic inspection it was made from")
-    quality.add_argument("--json", action="store_true",
-                         help="also print the numbers as one JSON object (last line)")
-    _add_config_options(quality)
-    quality.set_defaults(run=cmd_evaluate_mosaic)
-
     segment = commands.add_parser(
         "segment", help="segment a run folder's mosaic (labels, overlay, confidence)",
         description="Segment RUN_DIR/mosaic.png (or its sections) with the FRRN and write "
@@ -399,6 +421,45 @@ def build_parser() -> argparse.ArgumentParser:
                               help="also print every number as one JSON object (last line)")
     _add_config_options(evaluate_seg)
     evaluate_seg.set_defaults(run=cmd_evaluate_segmentation)
+
+    quality = commands.add_parser(
+        "evaluate-mosaic", help="mosaic quality against a synthetic inspection's true wall",
+        description="Fidelity (NCC of the texture against the true wall, gauge-aligned; "
+                    "local: per 0.25 m, each with its own shift), seam "
+                    "ripple (row brightness the true wall does not explain, relative to the "
+                    "wall's own) and ghosting (fidelity lost at the hand-overs) of RUN_DIR's "
+                    "mosaic, beside the same stitching with the true poses and with the axis "
+                    "assumption (made once under RUN_DIR/evaluate/).")
+    quality.add_argument("run_dir", metavar="RUN_DIR", type=Path,
+                         help="output folder of 'sewer-jax unroll'")
+    quality.add_argument("inspection", metavar="INSPECTION", type=Path,
+                         help="the synthetic inspection it was made from")
+    quality.add_argument("--json", action="store_true",
+                         help="also print the numbers as one JSON object (last line)")
+    _add_config_options(quality)
+    quality.set_defaults(run=cmd_evaluate_mosaic)
+
+    train = commands.add_parser(
+        "train", help="train the segmentation network (FRRN) on a dataset",
+        description="Train the FRRN on the train split of train.dataset (SPEC §7) into "
+                    "train.out: orbax checkpoints, metrics.jsonl, val mIoU, model.frrn. "
+                    "Restarting the same command resumes from the newest checkpoint.")
+    train.add_argument("config", metavar="CONFIG", type=Path,
+                       help="YAML configuration with a train: section, e.g. "
+                            "configs/train_synthetic.yaml")
+    train.add_argument("--out", metavar="DIR", type=Path, help="run folder (default: train.out)")
+    train.add_argument("--steps-now", metavar="N", type=_int_at_least(1),
+                       help="stop after N more steps (with a checkpoint); run again to go on")
+    train.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                       dest="overrides", help="override one config value (repeatable)")
+    train.set_defaults(run=cmd_train)
+
+    model_info = commands.add_parser(
+        "model-info", help="print the segmentation network's layers and parameter count",
+        description="The FRRN that train.* (widths, FRRUs per level) describes: one row per "
+                    "convolution and batch norm, then the parameter count.")
+    _add_config_options(model_info)
+    model_info.set_defaults(run=cmd_model_info)
 
     info = commands.add_parser("info", help="validate an inspection folder and summarise it")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)

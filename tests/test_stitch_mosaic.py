@@ -13,7 +13,6 @@ import pytest
 from sewer_jax import io
 from sewer_jax.cli import main
 from sewer_jax.config import Config, StitchConfig
-from sewer_jax.geometry import axis_poses
 from sewer_jax.pipeline import run_unroll
 from sewer_jax.stitch import mosaic_quality, plain_mosaic, plan_mosaic, stitched_mosaic
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
@@ -51,7 +50,8 @@ def stitched(inspection, truth):
 
 def quality(result, truth):
     mosaic, _, plan, _ = result
-    return mosaic_quality(mosaic, plan.grid, truth[1], truth[2], plan.bounds[1:-1])
+    return mosaic_quality(mosaic, plan.grid, truth[1], truth[2], plan.bounds[1:-1],
+                          max_shift_px=2, local_shift_px=3)  # true poses: small searches do
 
 
 def test_plan_keeps_advancing_frames_and_skips_stops():
@@ -93,9 +93,7 @@ def test_stitching_removes_the_seams_and_keeps_the_texture(inspection, truth, st
     # Every seam stays within its overlap (2 x overlap_px rows around the boundary).
     for boundary, seam in zip(plan.bounds[1:-1], seams):
         assert np.all(np.abs(seam - boundary) <= plan.overlap)
-    axis = stitch(inspection, axis_poses(inspection.frame_count,
-                                         inspection.spacing_mm / 1000.0), StitchConfig())
-    assert quality(axis, truth).fidelity < 0.5 * enhanced.fidelity
+    assert enhanced.local_fidelity > 0.5  # (the axis assumption: test_cli_... below)
 
 
 def test_run_unroll_writes_sections_with_the_steps_recorded(inspection, truth, stitched,

@@ -16,6 +16,11 @@ JPEG; the true wall is the painted albedo, so only texture and relative brightne
   rendering's contrast). ``seam_ripple`` is that residual's standard deviation relative to
   the true wall's ripple (below 1: seams ripple less than the wall itself); ``ripple`` and
   ``truth_ripple`` are the two profiles' own ripples, for reference.
+- **local fidelity**: the same correlation in blocks of ``block_m`` (0.25 m) along the pipe,
+  each with its own shift search (``± local_shift_px`` rows): how faithful the mosaic is
+  locally, whatever the drift of the poses along the whole pipe (a path estimated a few
+  centimetres short over two metres misplaces the far end, which the global number counts
+  and this one does not).
 - **ghosting**: misregistered frames show doubled or broken texture where they hand over. It
   is the loss of fidelity in the rows around the hand-over rows relative to the rows between
   them: ``1 − NCC(near seams) / NCC(elsewhere)`` (0 = seams as faithful as the bands).
@@ -42,6 +47,7 @@ class MosaicQuality:
     """The quality numbers of one mosaic (see the module docstring)."""
 
     fidelity: float
+    local_fidelity: float
     seam_ripple: float
     ripple: float
     truth_ripple: float
@@ -115,6 +121,21 @@ def best_shift(mosaic_hp: np.ndarray, truth_hp: np.ndarray, seen: np.ndarray,
     return best
 
 
+def local_fidelity(mosaic_hp: np.ndarray, truth_hp: np.ndarray, seen: np.ndarray,
+                   block_rows: int, max_shift: int) -> float:
+    """Seen-weighted mean of the best-shift NCC of blocks of ``block_rows`` rows; ``truth_hp``
+    has ``max_shift`` extra rows on either side."""
+    scores, weights = [], []
+    for row0 in range(0, mosaic_hp.shape[0] - block_rows // 2, block_rows):
+        rows = slice(row0, min(row0 + block_rows, mosaic_hp.shape[0]))
+        window = truth_hp[row0: rows.stop + 2 * max_shift]
+        score, _, _ = best_shift(mosaic_hp[rows], window, seen[rows], max_shift)
+        if np.isfinite(score):
+            scores.append(score)
+            weights.append(float(seen[rows].sum()))
+    return float(np.average(scores, weights=weights)) if scores else float("nan")
+
+
 def row_ripple(image: np.ndarray, seen: np.ndarray, sigma_rows: float) -> np.ndarray:
     """The high-passed row-brightness profile, relative to the mean brightness ``[rows]``."""
     grey = _grey(image)
@@ -143,6 +164,7 @@ def seam_rows_mask(rows: int, hand_over_rows: np.ndarray, half_width: int) -> np
 def mosaic_quality(mosaic: np.ndarray, grid: WallGrid, truth: np.ndarray, truth_grid: WallGrid,
                    hand_over_rows: np.ndarray, *, seam_half_width: int = 12,
                    ripple_sigma_rows: float = 32.0, max_shift_px: int = 3,
+                   block_m: float = 0.25, local_shift_px: int = 8,
                    truth_file=None) -> MosaicQuality:
     """Fidelity, seam ripple and ghosting of ``mosaic`` (on ``grid``) against the true wall.
 
@@ -151,8 +173,14 @@ def mosaic_quality(mosaic: np.ndarray, grid: WallGrid, truth: np.ndarray, truth_
     as "near a seam" for ghosting.
     """
     seen = np.any(np.asarray(mosaic) > 0, axis=-1)
-    wall = truth_rows(truth, truth_grid, grid, max_shift_px, file=truth_file)
+    margin = max(max_shift_px, local_shift_px)
+    wall = truth_rows(truth, truth_grid, grid, margin, file=truth_file)
     mosaic_hp, wall_hp = high_pass(mosaic), high_pass(wall)
+    local = local_fidelity(mosaic_hp, wall_hp[margin - local_shift_px:
+                                              wall_hp.shape[0] - margin + local_shift_px],
+                           seen, max(1, round(block_m / grid.m_per_px)), local_shift_px)
+    wall, wall_hp = (x[margin - max_shift_px: x.shape[0] - margin + max_shift_px]
+                     for x in (wall, wall_hp))
     fidelity, dr, dc = best_shift(mosaic_hp, wall_hp, seen, max_shift_px)
     aligned = np.roll(wall_hp[max_shift_px + dr: max_shift_px + dr + grid.rows], -dc, axis=1)
     near = seam_rows_mask(grid.rows, hand_over_rows, seam_half_width)[:, None] & seen
@@ -164,7 +192,7 @@ def mosaic_quality(mosaic: np.ndarray, grid: WallGrid, truth: np.ndarray, truth_
     truth_profile = row_ripple(truth_aligned, np.ones(seen.shape, bool), ripple_sigma_rows)
     truth_ripple = float(np.std(truth_profile))
     seam_ripple = unexplained_ripple(profile, truth_profile) / max(truth_ripple, 1e-12)
-    return MosaicQuality(fidelity=fidelity, seam_ripple=seam_ripple,
+    return MosaicQuality(fidelity=fidelity, local_fidelity=local, seam_ripple=seam_ripple,
                          ripple=float(np.std(profile)), truth_ripple=truth_ripple,
                          ghosting=ghosting,
                          shift_rows=dr, shift_cols=dc, rows=grid.rows)
