@@ -105,3 +105,40 @@ segment:
   seam_px: 32
   # evaluate-segmentation: a predicted object detects a true one when their IoU is at least this
   iou_threshold: 0.3
+
+# Training the segmentation network (FRRN) on a SPEC §7 dataset: sewer-jax train.
+train:
+  # dataset folder (SPEC §7); trains on train/, evaluates on val/
+  dataset: ''
+  # run folder: checkpoints/, metrics.jsonl, model.frrn
+  out: runs/frrn
+  # optimiser steps in all (a resumed run continues to this)
+  steps: 20000
+  # images per step
+  batch_size: 2
+  # Adam learning rate (the paper's)
+  learning_rate: 0.0001
+  # bootstrapped: mean cross-entropy of each image's hardest pixels
+  loss: bootstrapped
+  # fraction of pixels per image the bootstrapped loss keeps (the paper's 10 %)
+  bootstrap_fraction: 0.1
+  # network input rows, cols (multiples of 16; chunks are resized to this)
+  size: [256, 512]
+  # circular padding around the pipe in every convolution
+  wrap: true
+  # FRRN filters at the first level of the pooling stream
+  base_filters: 24
+  # FRRN channels of the full-resolution residual stream
+  residual_filters: 16
+  # FRRUs per resolution level
+  frrus_per_level: 3
+  # seed of the initial weights and of the data order and flips
+  seed: 0
+  # steps per metrics.jsonl record and progress line
+  log_every: 10
+  # steps between checkpoints (and one at the end)
+  checkpoint_every: 200
+  # newest checkpoints kept
+  keep_checkpoints: 2
+  # steps between evaluations on the val split (0 = only at the last step)
+  eval_every: 1000

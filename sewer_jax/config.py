@@ -239,6 +239,38 @@ class ReportConfig(Section):
 
 
 @dataclasses.dataclass(frozen=True)
+class TrainConfig(Section):
+    """Training the segmentation network (FRRN) on a SPEC §7 dataset: sewer-jax train."""
+
+    dataset: str = option("", "dataset folder (SPEC §7); trains on train/, evaluates on val/")
+    out: str = option("runs/frrn", "run folder: checkpoints/, metrics.jsonl, model.frrn")
+    steps: int = option(20000, "optimiser steps in all (a resumed run continues to this)",
+                        gt=0)
+    batch_size: int = option(2, "images per step", gt=0)
+    learning_rate: float = option(1e-4, "Adam learning rate (the paper's)", gt=0)
+    loss: Literal["bootstrapped", "cross_entropy"] = option(
+        "bootstrapped", "bootstrapped: mean cross-entropy of each image's hardest pixels")
+    bootstrap_fraction: float = option(0.10, "fraction of pixels per image the bootstrapped "
+                                             "loss keeps (the paper's 10 %)", gt=0, le=1)
+    size: tuple[int, int] = option((256, 512), "network input rows, cols (multiples of 16; "
+                                               "chunks are resized to this)", gt=0)
+    wrap: bool = option(True, "circular padding around the pipe in every convolution")
+    base_filters: int = option(24, "FRRN filters at the first level of the pooling stream",
+                               gt=0)
+    residual_filters: int = option(16, "FRRN channels of the full-resolution residual "
+                                       "stream", gt=0)
+    frrus_per_level: int = option(3, "FRRUs per resolution level", gt=0)
+    seed: int = option(0, "seed of the initial weights and of the data order and flips",
+                       ge=0)
+    log_every: int = option(10, "steps per metrics.jsonl record and progress line", gt=0)
+    checkpoint_every: int = option(200, "steps between checkpoints (and one at the end)",
+                                   gt=0)
+    keep_checkpoints: int = option(2, "newest checkpoints kept", gt=0)
+    eval_every: int = option(1000, "steps between evaluations on the val split (0 = only "
+                                   "at the last step)", ge=0)
+
+
+@dataclasses.dataclass(frozen=True)
 class SegmentConfig(Section):
     """Segmenting mosaics with the trained FRRN (sewer-jax segment, evaluate-segmentation)."""
 
@@ -265,6 +297,7 @@ class Config:
     stitch: StitchConfig = dataclasses.field(default_factory=StitchConfig)
     report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
 
 def _sections() -> dict[str, type]:

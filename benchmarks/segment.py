@@ -1,0 +1,215 @@
+"""Segmentation speed: the FRRN training step in Flax NNX against the same network in PyTorch.
+
+Section ``train``: one optimiser step (forward, bootstrapped cross-entropy, backward, Adam) at
+256x512 on random data, for each batch size, in JAX (jitted :func:`make_train_step`, with and
+without the YNNPACK kernels, each in its own process because XLA reads its flags once) and in
+PyTorch (an equivalent FRRN: same layers, widths, wrap padding and loss), both on this CPU.
+More sections (inference throughput) can be added to ``SECTIONS``.
+
+    python benchmarks/segment.py [--sections train] [--batch 1 2] [--repeat N] [--json FILE]
+
+PyTorch is only needed here: ``pip install -e .[bench]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from common import timed, write_results
+
+SIZE = (256, 512)
+
+
+# ---------------------------------------------------------------------- JAX
+def jax_train_step_ms(batch: int, repeat: int) -> dict:
+    """Median ms of one jitted FRRN training step (and the compile time) in this process."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from sewer_jax.config import TrainConfig
+    from sewer_jax.segment.frrn import FRRN, parameter_count
+    from sewer_jax.segment.train import (init_state, loss_function, make_train_step,
+                                         model_kwargs, optimizer)
+
+    cfg = TrainConfig(batch_size=batch)
+    model = FRRN(**model_kwargs(cfg), rngs=nnx.Rngs(0))
+    tx = optimizer(cfg)
+    graphdef, state = init_state(model, tx)
+    step = make_train_step(graphdef, tx, loss_function(cfg))
+    rng = np.random.default_rng(0)
+    images = jnp.asarray(rng.standard_normal((batch, *SIZE, 3), np.float32))
+    labels = jnp.asarray(rng.integers(0, 9, (batch, *SIZE), np.uint8))
+    start = time.perf_counter()
+    jax.block_until_ready(step(state, images, labels))
+    compile_s = time.perf_counter() - start
+    ms = timed(lambda: jax.block_until_ready(step(state, images, labels)), repeat)
+    return {"ms": ms, "compile_s": compile_s, "params": parameter_count(model),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
+def jax_in_subprocess(batch: int, repeat: int, fast: bool) -> dict:
+    """:func:`jax_train_step_ms` in a fresh process (XLA flags are read once per process)."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+            f"import json, segment; "
+            + ("from sewer_jax.segment import use_fast_cpu_kernels; use_fast_cpu_kernels(); "
+               if fast else "")
+            + f"print(json.dumps(segment.jax_train_step_ms({batch}, {repeat})))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, text=True,
+                         capture_output=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------------- PyTorch
+def torch_frrn(num_classes=9, base=24, residual=16, frrus=3):
+    """The same FRRN in PyTorch (layout: sewer_jax.segment.frrn's docstring)."""
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
+
+    from sewer_jax.segment.frrn import DECODER_LEVELS, ENCODER_LEVELS
+
+    class WallConv(nn.Module):
+        def __init__(self, cin, cout, k, bias):
+            super().__init__()
+            self.half = k // 2
+            self.conv = nn.Conv2d(cin, cout, k, padding=(self.half, 0), bias=bias)
+
+        def forward(self, x):
+            if self.half:
+                x = F.pad(x, (self.half, self.half, 0, 0), mode="circular")
+            return self.conv(x)
+
+    def cbr(cin, cout, k=3):
+        return nn.Sequential(WallConv(cin, cout, k, False), nn.BatchNorm2d(cout, momentum=0.1),
+                             nn.ReLU())
+
+    class RU(nn.Module):
+        def __init__(self, cin, cout):
+            super().__init__()
+            self.body = nn.Sequential(cbr(cin, cout), WallConv(cout, cout, 3, False),
+                                      nn.BatchNorm2d(cout))
+            self.proj = WallConv(cin, cout, 1, False) if cin != cout else nn.Identity()
+
+        def forward(self, x):
+            return self.proj(x) + self.body(x)
+
+    class FRRU(nn.Module):
+        def __init__(self, cin, cout, factor):
+            super().__init__()
+            self.factor = factor
+            self.body = nn.Sequential(cbr(cin + residual, cout), cbr(cout, cout))
+            self.to_z = WallConv(cout, residual, 1, True)
+
+        def forward(self, y, z):
+            zp = F.max_pool2d(z, self.factor) if self.factor > 1 else z
+            h = self.body(torch.cat([y, zp], 1))
+            return h, z + F.interpolate(self.to_z(h), scale_factor=self.factor, mode="nearest")
+
+    class FRRN(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.stem = nn.Sequential(cbr(3, base, 5), *[RU(base, base) for _ in range(3)])
+            self.to_z = WallConv(base, residual, 1, True)
+            self.factors, levels, ch = [], [], base
+            for multiple, factor in ENCODER_LEVELS + DECODER_LEVELS:
+                units = []
+                for _ in range(frrus):
+                    units.append(FRRU(ch, multiple * base, factor))
+                    ch = multiple * base
+                levels.append(nn.ModuleList(units))
+                self.factors.append(factor)
+            self.levels = nn.ModuleList(levels)
+            self.head = nn.Sequential(RU(ch + residual, base), RU(base, base), RU(base, base),
+                                      WallConv(base, num_classes, 1, True))
+
+        def forward(self, x):
+            y = self.stem(x)
+            z = self.to_z(y)
+            factor = 1
+            for level_factor, units in zip(self.factors, self.levels):
+                y = F.max_pool2d(y, level_factor // factor) if level_factor > factor else \
+                    F.interpolate(y, scale_factor=factor // level_factor, mode="nearest")
+                factor = level_factor
+                for unit in units:
+                    y, z = unit(y, z)
+            y = F.interpolate(y, scale_factor=factor, mode="nearest")
+            return self.head(torch.cat([y, z], 1))
+
+    return FRRN()
+
+
+def torch_train_step_ms(batch: int, repeat: int) -> dict:
+    import torch
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    model = torch_frrn()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    images = torch.randn(batch, 3, *SIZE)
+    labels = torch.randint(0, 9, (batch, *SIZE))
+    k = int(np.ceil(0.10 * SIZE[0] * SIZE[1]))
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        loss = F.cross_entropy(model(images), labels, reduction="none", ignore_index=255)
+        loss = loss.flatten(1).topk(k, dim=1).values.mean()
+        loss.backward()
+        opt.step()
+
+    params = sum(p.numel() for p in model.parameters())
+    return {"ms": timed(step, repeat), "params": params, "threads": torch.get_num_threads(),
+            "torch": torch.__version__}
+
+
+# ---------------------------------------------------------------------- sections
+def bench_train(args) -> dict:
+    rows = []
+    for batch in args.batch:
+        jax_fast = jax_in_subprocess(batch, args.repeat, fast=True)
+        jax_plain = jax_in_subprocess(batch, args.repeat, fast=False)
+        torch_row = torch_train_step_ms(batch, args.repeat)
+        rows.append({"batch": batch, "jax_ynn_ms": jax_fast["ms"],
+                     "jax_xla_ms": jax_plain["ms"], "torch_ms": torch_row["ms"],
+                     "jax_compile_s": jax_fast["compile_s"], "jax_params": jax_fast["params"],
+                     "torch_params": torch_row["params"], "torch": torch_row["torch"],
+                     "torch_threads": torch_row["threads"]})
+    print(f"FRRN training step, {SIZE[0]}x{SIZE[1]}, ms per step (median of {args.repeat})")
+    print(f"{'batch':>5s} {'JAX+YNN':>10s} {'JAX XLA':>10s} {'PyTorch':>10s} "
+          f"{'per image (JAX+YNN)':>20s}")
+    for r in rows:
+        print(f"{r['batch']:5d} {r['jax_ynn_ms']:10.0f} {r['jax_xla_ms']:10.0f} "
+              f"{r['torch_ms']:10.0f} {r['jax_ynn_ms'] / r['batch']:20.0f}")
+    print(f"parameters: JAX {rows[0]['jax_params']:,}, PyTorch {rows[0]['torch_params']:,}")
+    return {"size": list(SIZE), "repeat": args.repeat, "rows": rows}
+
+
+# The inference section (metres of DN300 pipe per second) lives in segment_infer.py.
+from segment_infer import bench_infer  # noqa: E402
+
+SECTIONS = {"train": bench_train, "infer": bench_infer}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sections", nargs="+", choices=sorted(SECTIONS), default=["train"])
+    parser.add_argument("--batch", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args(argv)
+    results = {name: SECTIONS[name](args) for name in args.sections}
+    write_results(args.json, results)
+    return results
+
+
+if __name__ == "__main__":
+    main()

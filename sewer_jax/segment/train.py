@@ -1,0 +1,356 @@
+"""Training the FRRN on a SPEC §7 dataset: Adam, bootstrapped cross-entropy, resumable.
+
+**The step.** The model is split once into a graph definition and its state (``nnx.split``:
+parameters and batch-norm statistics); :func:`make_train_step` jits one pure function of
+``(TrainState, images, labels)`` that merges them, runs the network in training mode (batch
+statistics, running averages updated), takes the loss gradient and applies one optax Adam
+update. Everything the run needs to continue — parameters, batch-norm statistics, Adam moments
+and the step count — is in :class:`TrainState`, a plain pytree.
+
+**Data order.** Step ``s`` trains on batch ``s mod n`` of epoch ``s div n`` (``n`` batches per
+epoch, the last partial batch dropped), and each epoch's order and flips come from
+``(seed, epoch)`` alone (:func:`sewer_jax.segment.data.epoch_plan`). A run resumed from the
+checkpoint at step ``s`` therefore sees exactly the batches the uninterrupted run would have
+seen, and ends with the same parameters.
+
+**Checkpoints.** Orbax writes ``OUT/checkpoints/<step>/`` every ``checkpoint_every`` steps and
+at the end (orbax finalises a step by renaming its folder, so an interrupted save is never
+taken for a finished one); ``train`` restores the newest one when it starts. At the end the
+trained model is exported with :func:`sewer_jax.segment.checkpoint.save_model` to
+``OUT/model.frrn`` (parameters and batch statistics only, with the metadata inference needs).
+
+**Logs.** ``OUT/metrics.jsonl`` has one record per ``log_every`` steps (loss, mIoU of the
+training batches since the last record, seconds per step) and one per evaluation on the val
+split (mIoU, per-class IoU); it is rewritten atomically, and records past the restored step
+are dropped on resume.
+
+**Speed on CPU.** XLA:CPU's own convolution weight gradient is slow (≈ 14x its forward);
+routing dots and convolutions through YNNPACK (:func:`sewer_jax.segment.use_fast_cpu_kernels`,
+called by the CLI before JAX starts) makes the step ≈ 2x faster here (benchmarks/segment.py).
+The same command runs unchanged on a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import sys
+import time
+from os import PathLike
+from pathlib import Path
+from typing import Any, Callable, Iterator, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from sewer_jax.config import TrainConfig
+from sewer_jax.errors import InputError
+from sewer_jax.io import atomic_write_text
+from sewer_jax.segment import data as seg_data
+from sewer_jax.segment import metrics as seg_metrics
+from sewer_jax.segment.frrn import FRRN
+from sewer_jax.segment.loss import bootstrapped_cross_entropy, cross_entropy
+
+MODEL_FILE = "model.frrn"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINT_DIR = "checkpoints"
+
+
+class TrainState(NamedTuple):
+    """Everything a training run carries from one step to the next (a pytree)."""
+
+    params: Any        # nnx.State of the nnx.Param variables
+    batch_stats: Any   # nnx.State of everything else (batch-norm running averages)
+    opt_state: Any     # optax state
+    step: jax.Array    # int32 scalar: steps taken
+
+
+def model_kwargs(cfg: TrainConfig) -> dict:
+    """The FRRN constructor arguments a config asks for (recorded in every checkpoint)."""
+    return {"num_classes": seg_metrics.NUM_CLASSES, "in_channels": 3, "wrap": cfg.wrap,
+            "base_filters": cfg.base_filters, "residual_filters": cfg.residual_filters,
+            "frrus_per_level": cfg.frrus_per_level}
+
+
+def loss_function(cfg: TrainConfig) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    if cfg.loss == "bootstrapped":
+        return lambda logits, labels: bootstrapped_cross_entropy(
+            logits, labels, fraction=cfg.bootstrap_fraction)
+    return cross_entropy
+
+
+def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.learning_rate)
+
+
+def init_state(model: FRRN, tx: optax.GradientTransformation) -> tuple[nnx.GraphDef, TrainState]:
+    """Split ``model`` (in training mode) into its graph definition and a fresh TrainState."""
+    model.train()
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, ...)
+    return graphdef, TrainState(params, batch_stats, tx.init(params), jnp.zeros((), jnp.int32))
+
+
+def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
+                    loss_fn: Callable[[jax.Array, jax.Array], jax.Array]):
+    """Jitted ``(state, images f32 [B,H,W,3], labels u8 [B,H,W]) -> (state, loss, pred u8)``."""
+
+    def loss_and_updates(params, batch_stats, images, labels):
+        # copy=True: fresh Variables inside this trace (reused ones belong to the caller's).
+        model = nnx.merge(graphdef, params, batch_stats, copy=True)
+        logits = model(images)
+        _, _, new_stats = nnx.split(model, nnx.Param, ...)
+        return loss_fn(logits, labels), (new_stats, logits)
+
+    @jax.jit
+    def train_step(state: TrainState, images: jax.Array, labels: jax.Array):
+        (loss, (batch_stats, logits)), grads = jax.value_and_grad(
+            loss_and_updates, has_aux=True)(state.params, state.batch_stats, images, labels)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        pred = jnp.argmax(logits, axis=-1).astype(jnp.uint8)
+        return TrainState(params, batch_stats, opt_state, state.step + 1), loss, pred
+
+    return train_step
+
+
+def compiled_train_step(graphdef: nnx.GraphDef, cfg: TrainConfig):
+    """:func:`make_train_step` for ``cfg``, one per model structure and optimisation setting
+    in a process, so chunks of a run and repeated runs reuse the compiled step."""
+    return _cached_train_step(graphdef, cfg.learning_rate, cfg.loss, cfg.bootstrap_fraction)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_train_step(graphdef: nnx.GraphDef, learning_rate: float, loss: str,
+                       bootstrap_fraction: float):
+    cfg = TrainConfig(learning_rate=learning_rate, loss=loss,
+                      bootstrap_fraction=bootstrap_fraction)
+    return make_train_step(graphdef, optimizer(cfg), loss_function(cfg))
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_predict(graphdef: nnx.GraphDef):
+    @jax.jit
+    def predict(variables, images):
+        logits = nnx.merge(graphdef, variables, copy=True)(images)
+        return jnp.argmax(logits, axis=-1).astype(jnp.uint8)
+
+    return predict
+
+
+def make_predict(model: FRRN):
+    """Jitted ``images f32 [B,H,W,3] -> class u8 [B,H,W]`` with the model in eval mode."""
+    model.eval()
+    graphdef, variables = nnx.split(model)
+    predict = _cached_predict(graphdef)
+    return lambda images: np.asarray(predict(variables, images))
+
+
+def mean_iou(confusion: np.ndarray) -> float:
+    """Mean IoU over the classes present in truth or prediction (nan if none)."""
+    iou = seg_metrics.iou_from_confusion(confusion)
+    return float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
+
+
+def evaluate_split(model: FRRN, dataset, cfg: TrainConfig) -> dict:
+    """Confusion-matrix scores of ``model`` on ``dataset`` (every image, no augmentation)."""
+    predict = make_predict(model)
+    confusion = np.zeros((seg_metrics.NUM_CLASSES,) * 2, np.int64)
+    for images, labels in seg_data.batches(dataset, cfg.batch_size, size=cfg.size,
+                                           augment=False, seed=cfg.seed, epoch=0):
+        confusion += seg_metrics.confusion_matrix(predict(images), labels)
+    iou = seg_metrics.iou_from_confusion(confusion)
+    return {"miou": mean_iou(confusion),
+            "iou": [None if not math.isfinite(v) else float(v) for v in iou],
+            "images": len(dataset)}
+
+
+# ---------------------------------------------------------------------- the data order
+def batches_from(dataset, cfg: TrainConfig, first_step: int, steps: int
+                 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The training batches of steps ``first_step .. steps-1`` (see the module docstring)."""
+    per_epoch = len(dataset) // cfg.batch_size
+    if per_epoch == 0:
+        raise InputError(f"the train split has {len(dataset)} images, fewer than one batch "
+                         f"of {cfg.batch_size}", file=cfg.dataset, key="train.batch_size")
+
+    def produce():
+        step = first_step
+        while step < steps:
+            epoch, offset = divmod(step, per_epoch)
+            plan = seg_data.epoch_plan(len(dataset), cfg.batch_size, augment=True,
+                                       seed=cfg.seed, epoch=epoch, shuffle=True,
+                                       drop_last=True)
+            for indices, flips in plan[offset:per_epoch][:steps - step]:
+                images, labels = seg_data.load_batch(dataset, indices, flips, cfg.size)
+                yield np.asarray(seg_data.preprocess(images)), labels
+                step += 1
+
+    return seg_data.prefetched(produce, depth=2)
+
+
+# ---------------------------------------------------------------------- checkpoints & logs
+def checkpoint_manager(run_dir: Path, cfg: TrainConfig):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep_checkpoints, create=True)
+    return ocp.CheckpointManager((run_dir / CHECKPOINT_DIR).absolute(), options=options)
+
+
+def restore_latest(manager, template: TrainState) -> TrainState | None:
+    """The newest checkpoint restored into ``template``'s structure, or None if there is none."""
+    import orbax.checkpoint as ocp
+
+    step = manager.latest_step()
+    if step is None:
+        return None
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+    return manager.restore(step, args=ocp.args.StandardRestore(abstract))
+
+
+def save_checkpoint(manager, state: TrainState) -> None:
+    import orbax.checkpoint as ocp
+
+    manager.save(int(state.step), args=ocp.args.StandardSave(state), force=True)
+
+
+class MetricsLog:
+    """``metrics.jsonl``: records in memory, the whole file rewritten atomically on flush."""
+
+    def __init__(self, path: Path, resume_step: int):
+        self.path = path
+        self.records: list[dict] = []
+        if path.is_file() and resume_step > 0:
+            for line in path.read_text(encoding="utf-8").splitlines():
+                record = json.loads(line)
+                if record.get("step", 0) <= resume_step:
+                    self.records.append(record)
+
+    def add(self, record: dict) -> None:
+        self.records.append(record)
+
+    def flush(self) -> None:
+        atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in self.records))
+
+
+class Progress:
+    """One status line on stderr: step, loss, mIoU, seconds per step, time left."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total = total
+        self.enabled = enabled
+        self.interactive = sys.stderr.isatty()
+
+    def show(self, step: int, loss: float, miou: float, seconds_per_step: float) -> None:
+        if not self.enabled:
+            return
+        left = (self.total - step) * seconds_per_step
+        line = (f"  train: step {step}/{self.total} loss {loss:.4f} mIoU {miou:.3f} "
+                f"{seconds_per_step:.2f} s/step, {left / 60:.1f} min left")
+        print(("\r" if self.interactive else "") + line, end="" if self.interactive else "\n",
+              file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.enabled and self.interactive:
+            print(file=sys.stderr)
+
+
+# ---------------------------------------------------------------------- the run
+@dataclasses.dataclass
+class TrainResult:
+    run_dir: Path
+    model_file: Path
+    step: int
+    resumed_from: int
+    seconds: float
+    val: dict | None
+
+
+def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None = None,
+          progress: bool = True, config_text: str | None = None) -> TrainResult:
+    """Train (or continue training) into ``run_dir`` until ``cfg.steps``.
+
+    ``stop_after`` ends this call after that many steps (with a checkpoint) — a run split
+    into chunks, or the interruption of the resume test. ``config_text`` is written to
+    ``run_dir/config.yaml`` for the record.
+    """
+    from sewer_jax.segment.checkpoint import save_model
+
+    started = time.perf_counter()
+    run_dir = Path(run_dir)
+    if not cfg.dataset:
+        raise InputError("no dataset given (train.dataset)", key="train.dataset")
+    train_set = seg_data.SegmentationDataset(cfg.dataset, "train")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if config_text is not None:
+        atomic_write_text(run_dir / "config.yaml", config_text)
+
+    model = FRRN(**model_kwargs(cfg), rngs=nnx.Rngs(cfg.seed))
+    tx = optimizer(cfg)
+    graphdef, state = init_state(model, tx)
+    manager = checkpoint_manager(run_dir, cfg)
+    restored = restore_latest(manager, state)
+    state = restored if restored is not None else state
+    first = int(state.step)
+    last = cfg.steps if stop_after is None else min(cfg.steps, first + stop_after)
+
+    log = MetricsLog(run_dir / METRICS_FILE, first)
+    bar = Progress(cfg.steps, progress)
+    train_step = compiled_train_step(graphdef, cfg)
+    confusion = np.zeros((seg_metrics.NUM_CLASSES,) * 2, np.int64)
+    losses: list[float] = []
+    window_start = time.perf_counter()
+    val = None
+    for images, labels in batches_from(train_set, cfg, first, last):
+        state, loss, pred = train_step(state, images, labels)
+        losses.append(float(loss))
+        confusion += seg_metrics.confusion_matrix(np.asarray(pred), labels)
+        step = int(state.step)
+        if step % cfg.log_every == 0 or step == last:
+            seconds = (time.perf_counter() - window_start) / len(losses)
+            record = {"step": step, "loss": float(np.mean(losses)),
+                      "train_miou": mean_iou(confusion), "seconds_per_step": seconds}
+            log.add(record)
+            log.flush()
+            bar.show(step, record["loss"], record["train_miou"], seconds)
+            confusion[:] = 0
+            losses.clear()
+            window_start = time.perf_counter()
+        if step % cfg.checkpoint_every == 0 or step == last:
+            save_checkpoint(manager, state)
+        if step == cfg.steps or (cfg.eval_every and step % cfg.eval_every == 0):
+            val = evaluate_split(nnx.merge(graphdef, state.params, state.batch_stats,
+                                           copy=True), val_split(cfg), cfg)
+            log.add({"step": step, "split": "val", **val})
+            log.flush()
+    bar.close()
+    manager.wait_until_finished()
+    manager.close()
+
+    model = nnx.merge(graphdef, state.params, state.batch_stats, copy=True)
+    step = int(state.step)
+    model_file = run_dir / MODEL_FILE
+    save_model(model_file, model, training_meta(cfg, step, val))
+    return TrainResult(run_dir, model_file, step, first, time.perf_counter() - started, val)
+
+
+def val_split(cfg: TrainConfig):
+    return seg_data.SegmentationDataset(cfg.dataset, "val")
+
+
+def training_meta(cfg: TrainConfig, step: int, val: dict | None) -> dict:
+    """What a checkpoint records beside the weights (SPEC §5 classes, input, budget)."""
+    return {"model": model_kwargs(cfg), "classes": list(seg_metrics.CLASS_NAMES),
+            "input_size": list(cfg.size),
+            "preprocessing": {"colour": "ycbcr", "window": seg_data.DEFAULT_WINDOW,
+                              "min_std": seg_data.DEFAULT_MIN_STD,
+                              "resize_from": list(seg_data.CHUNK_SIZE)},
+            "training": {"steps": step, "batch_size": cfg.batch_size,
+                         "learning_rate": cfg.learning_rate, "loss": cfg.loss,
+                         "bootstrap_fraction": cfg.bootstrap_fraction, "seed": cfg.seed,
+                         "dataset": str(cfg.dataset), "backend": jax.default_backend()},
+            "val": val}

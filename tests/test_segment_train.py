@@ -1,0 +1,155 @@
+"""Training: a tiny overfit, resume-equals-uninterrupted, checkpoints, the CLI commands."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from sewer_jax import io
+from sewer_jax.cli import main
+from sewer_jax.config import TrainConfig
+from sewer_jax.errors import InputError
+from sewer_jax.segment.checkpoint import load_model, save_model, shipped_checkpoint
+from sewer_jax.segment.frrn import FRRN
+from sewer_jax.segment.loss import cross_entropy
+from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, compiled_train_step,
+                                     init_state, make_predict, optimizer, train)
+from sewer_jax.synth.wall.spec import CLASS_NAMES
+
+TINY = dict(base_filters=4, residual_filters=2, frrus_per_level=1)
+# One optimisation setting and batch shape for every test: the train step compiles once.
+FAST = dict(learning_rate=3e-3, loss="cross_entropy", checkpoint_every=2, eval_every=0,
+            log_every=1)
+
+
+def planted_chunk(rng: np.random.Generator, rows: int, cols: int):
+    """Grey noisy wall with a bright joint band (class 1) and a dark residue blob (class 3)."""
+    image = np.clip(rng.normal(120, 8, (rows, cols, 3)), 0, 255)
+    label = np.zeros((rows, cols), np.uint8)
+    r0 = int(rng.integers(0, rows - rows // 4))
+    image[r0:r0 + rows // 8] += 90
+    label[r0:r0 + rows // 8] = 1
+    c0 = int(rng.integers(0, cols - cols // 4))
+    rr = int(rng.integers(rows // 2, rows - rows // 8))
+    image[rr:rr + rows // 8, c0:c0 + cols // 6] -= 80
+    label[rr:rr + rows // 8, c0:c0 + cols // 6] = 3
+    return np.clip(image, 0, 255).astype(np.uint8), label
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("dataset")
+    rng = np.random.default_rng(0)
+    for split, count in (("train", 4), ("val", 2), ("test", 1)):
+        for i in range(count):
+            image, label = planted_chunk(rng, 64, 128)
+            io.write_image(root / split / "images" / f"{i:06d}.png", image)
+            io.write_image(root / split / "labels" / f"{i:06d}.png", label)
+    io.atomic_write_json(root / "dataset.json", {"format": "sewer-jax/dataset@1",
+                                                 "classes": list(CLASS_NAMES)})
+    return root
+
+
+def tiny_config(dataset: Path, **changes) -> TrainConfig:
+    base = dict(dataset=str(dataset), steps=4, batch_size=2, size=(32, 64), **FAST, **TINY)
+    return TrainConfig(**{**base, **changes})
+
+
+def test_tiny_model_overfits_a_planted_batch():
+    rng = np.random.default_rng(1)
+    pairs = [planted_chunk(rng, 32, 64) for _ in range(2)]
+    images = jnp.asarray(np.stack([p[0] for p in pairs]).astype(np.float32) / 255 - 0.5)
+    labels = jnp.asarray(np.stack([p[1] for p in pairs]))
+    cfg = TrainConfig(**FAST, **TINY)
+    model = FRRN(**TINY, rngs=nnx.Rngs(0))
+    tx = optimizer(cfg)
+    graphdef, state = init_state(model, tx)
+    step = compiled_train_step(graphdef, cfg)
+    losses = []
+    for _ in range(60):
+        state, loss, _ = step(state, images, labels)
+        losses.append(float(loss))
+    assert losses[-1] < 0.2 * losses[0]
+    trained = nnx.merge(graphdef, state.params, state.batch_stats, copy=True)
+    accuracy = (make_predict(trained)(images) == np.asarray(labels)).mean()
+    assert accuracy > 0.95
+    assert float(cross_entropy(trained(images), labels)) < losses[0]
+
+
+def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
+    cfg = tiny_config(dataset)
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    first = train(cfg, tmp_path / "resumed", stop_after=2, progress=False)
+    assert first.step == 2
+    second = train(cfg, tmp_path / "resumed", progress=False)
+    assert second.resumed_from == 2 and second.step == 4
+    a, meta_a = load_model(straight.model_file)
+    b, _ = load_model(second.model_file)
+    for x, y in zip(*(jax_leaves(m) for m in (a, b))):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+    records = [json.loads(line) for line in
+               (tmp_path / "resumed" / METRICS_FILE).read_text().splitlines()]
+    assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4]
+    assert records[-1]["split"] == "val" and 0.0 <= records[-1]["miou"] <= 1.0
+    assert meta_a["training"]["steps"] == 4 and meta_a["input_size"] == [32, 64]
+    assert meta_a["model"] == {"num_classes": 9, "in_channels": 3, "wrap": True, **TINY}
+
+
+def jax_leaves(model):
+    import jax
+
+    return [np.asarray(leaf) for leaf in jax.tree.leaves(nnx.state(model))]
+
+
+def test_saved_model_round_trips_with_its_batch_statistics(tmp_path):
+    model = FRRN(**TINY, rngs=nnx.Rngs(2))
+    x = jnp.asarray(np.random.default_rng(3).standard_normal((2, 32, 64, 3)), jnp.float32)
+    model.train()
+    model(x)  # moves the batch-norm running averages away from their initial values
+    model.eval()
+    path = save_model(tmp_path / "m.frrn", model, {"model": TINY, "note": "x"})
+    loaded, meta = load_model(path)
+    assert meta["note"] == "x"
+    np.testing.assert_array_equal(np.asarray(loaded(x)), np.asarray(model(x)))
+
+
+def test_bad_checkpoints_are_input_errors(tmp_path):
+    junk = tmp_path / "junk.frrn"
+    junk.write_bytes(b"not msgpack at all")
+    with pytest.raises(InputError, match="junk.frrn"):
+        load_model(junk)
+    model = FRRN(**TINY, rngs=nnx.Rngs(0))
+    wrong = save_model(tmp_path / "wrong.frrn", model, {"model": {**TINY, "base_filters": 8}})
+    with pytest.raises(InputError, match="do not fit"):
+        load_model(wrong)
+    with pytest.raises(InputError, match="not found|missing"):
+        load_model(tmp_path / "absent.frrn")
+
+
+def test_shipped_checkpoint_loads_and_names_its_budget():
+    model, meta = load_model(shipped_checkpoint())
+    assert shipped_checkpoint().stat().st_size < 30e6
+    assert meta["classes"] == list(CLASS_NAMES)
+    assert meta["training"]["steps"] > 0 and "val" in meta
+    assert isinstance(model, FRRN)
+
+
+def test_cli_model_info_prints_the_layer_table(capsys):
+    assert main(["model-info"]) == 0
+    out = capsys.readouterr().out
+    assert "levels/6/2/second/conv" in out and "parameters" in out
+    assert main(["model-info", "--set", "train.base_filters=8"]) == 0
+    assert capsys.readouterr().out != out
+
+
+def test_cli_train_reports_a_missing_dataset(tmp_path, capsys):
+    config = tmp_path / "train.yaml"
+    config.write_text(f"train:\n  dataset: {tmp_path / 'nowhere'}\n  out: {tmp_path / 'run'}\n")
+    assert main(["train", str(config)]) == 2
+    assert "dataset folder not found" in capsys.readouterr().err
+    assert MODEL_FILE not in [p.name for p in tmp_path.rglob("*")]
