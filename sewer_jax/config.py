@@ -206,6 +206,15 @@ class TrackingConfig(Section):
     min_inliers: int = option(12, "pairs with fewer inlier matches are weak: their frames are "
                                   "bridged from the neighbours and flagged", ge=0)
     chain_rounds: int = option(4, "global chain: robust reweighting rounds", gt=0)
+    min_shift_px: float = option(3.0, "matching: motions below this many detection-unroll "
+                                      "pixels are fixed patterns, not the wall (3 px = 4.7 mm "
+                                      "for DN300; keep it below a wheel slip)", gt=0)
+    still_grey: float = option(3.0, "frame pairs whose unrolls differ by less than this median "
+                                    "grey level are still (a stop, a duplicate): no motion",
+                               ge=0)
+    odometry_tolerance: float = option(0.5, "flag a frame whose estimated step differs from "
+                                            "the odometer's spacing by more than this fraction "
+                                            "of it (slip, skipped frame)", gt=0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -54,7 +54,7 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
                         progress: Progress | None = None) -> Pose:
     """Estimate the camera path and record how it went (``tracking.json``, ``path.png``)."""
     from sewer_jax.plots import plot_path
-    from sewer_jax.tracking.estimate import estimate_poses, stage_configs
+    from sewer_jax.tracking.estimate import FLAG_REASONS, estimate_poses, stage_configs
 
     if inspection.frame_count < 2:
         raise InputError("estimating poses needs at least two frames", file=inspection.json_path,
@@ -62,6 +62,7 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
     features, pair, chain = stage_configs(config.tracking)
     estimate = estimate_poses(inspection.frames, inspection.camera, inspection.diameter_mm,
                               inspection.spacing_mm, features=features, pair=pair, chain=chain,
+                              odometry_tolerance=config.tracking.odometry_tolerance,
                               progress=progress)
     if out_dir is not None:
         out_dir = Path(out_dir)
@@ -73,6 +74,9 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
         io.atomic_write_json(out_dir / "tracking.json", {
             "frames": inspection.frame_count, "seconds": estimate.seconds,
             "flagged_frames": np.flatnonzero(estimate.flagged).tolist(),
+            "flags": {reason: np.flatnonzero(frames).tolist()
+                      for reason, frames in estimate.flags.items()},
+            "flag_reasons": FLAG_REASONS,
             "pair_matches": estimate.matches.counts.tolist(),
             "pair_inliers": estimate.pair_inliers.tolist(),
             "frame_rms_mm": [None if not np.isfinite(v) else float(v)

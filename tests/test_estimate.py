@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from sewer_jax import io
 from sewer_jax.cli import main
-from sewer_jax.geometry import axis_poses
+from sewer_jax.geometry import Pose, axis_poses
+from sewer_jax.synth import inspection as inspection_mod
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+from sewer_jax.synth.wall import CLASS_NAMES
+from sewer_jax.tracking.estimate import estimate_poses
 from sewer_jax.tracking.evaluate import pose_errors
+
+CLASS_INDEX = {name: index for index, name in enumerate(CLASS_NAMES)}
 
 
 @pytest.fixture(scope="module")
@@ -27,10 +34,100 @@ def test_cli_unroll_with_estimated_poses_beats_the_axis_assumption(inspection, t
         assert (out / name).is_file(), name
     report = json.loads((out / "tracking.json").read_text())
     assert report["frames"] == 6 and len(report["pair_inliers"]) == 5
-    assert min(report["pair_inliers"]) >= 12 and report["flagged_frames"] == []
+    assert min(report["pair_inliers"]) >= 12
+    # This drive slips between frames 1 and 2 (11 mm instead of 50): matched, and flagged.
+    assert report["flagged_frames"] == [2] and report["flags"]["odometry"] == [2]
+    assert set(report["flag_reasons"]) == set(report["flags"])
     truth = io.read_poses_csv(inspection / "truth" / "poses.csv")
     estimated = pose_errors(io.read_poses_csv(out / "poses.csv"), truth).summary()
     axis = pose_errors(axis_poses(6, 0.05), truth).summary()
     assert estimated["lateral_mm_median"] < 0.5 * axis["lateral_mm_median"]
     assert estimated["rotation_deg_median"] < 0.5 * axis["rotation_deg_median"]
     assert float(io.read_poses_csv(out / "poses.csv").t[0, 2]) == 0.0  # SPEC gauge
+
+
+# ---------------------------------------------------------------------- robustness
+# Every scenario below runs on 6 frames, the shape of the CLI test above, so they all share
+# its compiled pair and chain solvers.
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    """A 7-frame 'hard' drive: its loaded inspection, frames and truth."""
+    folder = write_synthetic_inspection(tmp_path_factory.mktemp("drive") / "pipe",
+                                        SynthSpec(frames=7, seed=5, preset="hard", size_px=640))
+    ins = io.load_inspection(folder)
+    truth = io.read_poses_csv(folder / "truth" / "poses.csv")
+    return ins, [np.asarray(ins.frames[k]) for k in range(ins.frame_count)], truth
+
+
+def _estimate(ins, frames):
+    return estimate_poses(frames, ins.camera, ins.diameter_mm, ins.spacing_mm)
+
+
+def _subset(poses: Pose, keep) -> Pose:
+    return Pose(np.asarray(poses.R)[keep], np.asarray(poses.t)[keep])
+
+
+def _assert_sane(estimate, truth, keep, *, axial_mm: float):
+    """Poses of the frames ``keep`` (indices into the estimate) against ``truth``: lateral
+    and rotation errors well below the axis assumption's, axial below ``axial_mm``."""
+    errors = pose_errors(_subset(estimate.poses, keep), truth).summary()
+    axis = pose_errors(axis_poses(len(truth.t), 0.05), truth).summary()
+    assert errors["lateral_mm_median"] < 0.5 * axis["lateral_mm_median"], (errors, axis)
+    assert errors["rotation_deg_median"] < 0.7 * axis["rotation_deg_median"], (errors, axis)
+    assert errors["axial_mm_max"] < axial_mm, errors
+
+
+def test_duplicated_frame_is_still_flagged_and_does_not_move(drive):
+    ins, frames, truth = drive
+    estimate = _estimate(ins, frames[:3] + [frames[2]] + frames[3:5])  # frame 2 stored twice
+    assert estimate.matches.still.tolist() == [False, False, True, False, False]
+    assert estimate.flags["still"].tolist() == [False, False, False, True, False, False]
+    assert estimate.flagged[3] and not estimate.flagged[0]
+    z = np.asarray(estimate.poses.t)[:, 2]
+    assert abs(z[3] - z[2]) < 1e-3
+    _assert_sane(estimate, _subset(truth, [0, 1, 2, 3, 4]), [0, 1, 2, 4, 5],
+                 axial_mm=5.0)
+
+
+def test_dark_frame_is_bridged_and_flagged(drive):
+    ins, frames, truth = drive
+    dark = (frames[3] * 0.03).astype(np.uint8)  # the flash failed
+    estimate = _estimate(ins, frames[:3] + [dark] + frames[4:6])
+    assert estimate.matches.counts[2] < 12 and estimate.matches.counts[3] < 12
+    assert estimate.flags["bridged"][3] and estimate.flagged[3]
+    assert not estimate.flagged[0]
+    # Frame 3's pose comes from its neighbours; every pose stays within a step's odometry
+    # error of the truth.
+    _assert_sane(estimate, _subset(truth, range(6)), range(6), axial_mm=25.0)
+
+
+def test_missing_frame_is_flagged_by_the_odometer(drive):
+    ins, frames, truth = drive
+    estimate = _estimate(ins, frames[:3] + frames[4:])  # frame 3 was never stored
+    assert estimate.flagged[3] and (estimate.flags["odometry"][3] or estimate.flags["bridged"][3])
+    assert not estimate.flagged[1]
+    _assert_sane(estimate, _subset(truth, [0, 1, 2]), [0, 1, 2], axial_mm=5.0)
+
+
+def test_connections_and_roots_in_view_do_not_break_the_estimate(tmp_path, monkeypatch):
+    """A wall crowded with laterals and roots (which stick out of the cylinder): RANSAC and
+    the robust chain keep the poses."""
+    busy = dataclasses.replace(inspection_mod.PRESETS["hard"],
+                               wall={"connections_per_m": 4.0, "defect_rate": 6.0})
+    monkeypatch.setitem(inspection_mod.PRESETS, "busy", busy)
+    folder = write_synthetic_inspection(tmp_path / "busy",
+                                        SynthSpec(frames=6, seed=6, preset="busy", size_px=640))
+    labels = io.read_mosaic(folder / "truth", stem="labels")[0]
+    ins = io.load_inspection(folder)
+    truth = io.read_poses_csv(folder / "truth" / "poses.csv")
+    grid_rows = labels.shape[0]
+    wall = io.read_sidecar(folder / "truth" / "labels.png")
+    rows_in_view = slice(int((0.0 - wall["z0_m"]) * 1000 / wall["mm_per_px"]),
+                         min(grid_rows, int((0.6 - wall["z0_m"]) * 1000 / wall["mm_per_px"])))
+    seen = set(np.unique(labels[rows_in_view]).tolist())
+    assert {CLASS_INDEX["connection"], CLASS_INDEX["root"]} <= seen, seen
+    estimate = _estimate(ins, [np.asarray(ins.frames[k]) for k in range(6)])
+    axis = pose_errors(axis_poses(6, 0.05), truth).summary()
+    errors = pose_errors(estimate.poses, truth).summary()
+    assert errors["lateral_mm_median"] < 0.5 * axis["lateral_mm_median"], (errors, axis)
+    assert errors["rotation_deg_median"] < 0.5 * axis["rotation_deg_median"], (errors, axis)

@@ -29,13 +29,35 @@ class PoseEstimate:
     """Estimated poses (SPEC gauge, float64) with what produced them."""
 
     poses: Pose
-    flagged: np.ndarray          # frames bridged from their neighbours [K]
+    flagged: np.ndarray          # frames with any of the flags below [K]
+    flags: dict[str, np.ndarray]  # why, per reason (see FLAG_REASONS) [K] each
     pair_inliers: np.ndarray     # RANSAC inliers per pair [K−1]
     pair_ok: np.ndarray          # pairs that were solved [K−1]
     initial: Pose                # the path from the pairs, before the chain
     chain: ChainResult
     matches: MatchSet
     seconds: dict[str, float]
+
+
+FLAG_REASONS = {
+    "bridged": "a pair with too few inlier matches (dark, blurred, over-exposed, occluded): "
+               "the pose leans on its neighbours and the odometer",
+    "still": "the frame shows the wall where the previous one did (a stop or a duplicate)",
+    "odometry": "the estimated step from the previous frame and the odometer's spacing "
+                "disagree by more than the tolerance (a wheel slip, a skipped frame)",
+}
+
+
+def frame_flags(estimated_z: np.ndarray, weak: np.ndarray, still: np.ndarray,
+                spacing_m: float, odometry_tolerance: float) -> dict[str, np.ndarray]:
+    """Per-frame flags ``[K]`` by reason (:data:`FLAG_REASONS`); a pair's step flags the
+    frame it leads to."""
+    step = np.diff(np.asarray(estimated_z, np.float64))
+    off = np.abs(step - spacing_m) > odometry_tolerance * spacing_m
+    still = np.asarray(still, bool)
+    lead_to = lambda pair_flag: np.concatenate([[False], pair_flag])  # noqa: E731
+    return {"bridged": np.asarray(weak, bool), "still": lead_to(still),
+            "odometry": lead_to(off & ~still)}
 
 
 def _axis_start(z: float, spacing_m: float) -> tuple[Pose, Pose]:
@@ -51,14 +73,17 @@ def _placed(pose: Pose, turn: float, z_shift: float) -> Pose:
     return Pose(G @ R, G @ t + np.array([0.0, 0.0, z_shift]))
 
 
-def initial_path(pairs: Sequence[PairResult], spacing_m: float) -> tuple[Pose, np.ndarray]:
+def initial_path(pairs: Sequence[PairResult], spacing_m: float,
+                 still: np.ndarray | None = None) -> tuple[Pose, np.ndarray]:
     """Chain the pair solutions into one path → ``(poses [K], frames without any pair)``.
 
     Pair ``k`` fixes frame k's z and roll to its start; each solved pair is turned and shifted
     so its first frame continues the path, its second frame's z and roll carry on. Lateral
-    position and tilts of a frame in two pairs are the mean of both.
+    position and tilts of a frame in two pairs are the mean of both. An unsolved pair moves
+    on by the odometer's ``spacing_m``, a ``still`` one (the robot stood) not at all.
     """
     count = len(pairs) + 1
+    still = np.zeros(count - 1, bool) if still is None else np.asarray(still, bool)
     estimates: list[list[np.ndarray]] = [[] for _ in range(count)]  # (x, y, yaw, pitch) each
     roll = np.zeros(count)
     z = np.zeros(count)
@@ -73,7 +98,7 @@ def initial_path(pairs: Sequence[PairResult], spacing_m: float) -> tuple[Pose, n
             roll[k + 1] = float(roll_yaw_pitch(np.asarray(b.R))[0])
             z[k + 1] = float(b.t[2])
         else:
-            roll[k + 1], z[k + 1] = roll[k], z[k] + spacing_m
+            roll[k + 1], z[k + 1] = roll[k], z[k] + (0.0 if still[k] else spacing_m)
     alone = np.array([not e for e in estimates])
     known = np.array([np.mean(e, axis=0) if e else np.full(4, np.nan) for e in estimates])
     for column in range(4):  # frames no pair saw: interpolate from their neighbours
@@ -89,7 +114,8 @@ def initial_path(pairs: Sequence[PairResult], spacing_m: float) -> tuple[Pose, n
 def stage_configs(tracking) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
     """The stages' settings from the ``tracking`` config section (:class:`TrackingConfig`)."""
     return (FeatureConfig(detector=tracking.detector, max_features=tracking.max_features,
-                          max_matches=tracking.max_matches),
+                          max_matches=tracking.max_matches, min_shift_px=tracking.min_shift_px,
+                          still_grey=tracking.still_grey),
             PairConfig(inlier_mm=tracking.pair_inlier_mm, hypotheses=tracking.ransac_hypotheses,
                        min_inliers=tracking.min_inliers),
             ChainConfig(robust_scale_mm=tracking.robust_scale_mm, rounds=tracking.chain_rounds,
@@ -98,9 +124,14 @@ def stage_configs(tracking) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
 
 def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm: float, *,
                    features: FeatureConfig = FeatureConfig(), pair: PairConfig = PairConfig(),
-                   chain: ChainConfig = ChainConfig(), progress: Progress | None = None
-                   ) -> PoseEstimate:
-    """Estimate every frame's pose from the frames alone (plus the odometer's spacing)."""
+                   chain: ChainConfig = ChainConfig(), odometry_tolerance: float = 0.5,
+                   progress: Progress | None = None) -> PoseEstimate:
+    """Estimate every frame's pose from the frames alone (plus the odometer's spacing).
+
+    Frames are flagged (:data:`FLAG_REASONS`) where the estimate leans on its neighbours,
+    where the robot stood, and where its step differs from the odometer's ``spacing_mm`` by
+    more than ``odometry_tolerance`` of it.
+    """
     radius = diameter_mm / 2000.0
     spacing_m = spacing_mm / 1000.0
     seconds = {}
@@ -117,13 +148,15 @@ def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm
                                 matches.mask[k], radius, config=pair, seed=k))
     seconds["pairs"] = time.perf_counter() - started
 
-    initial, alone = initial_path(pairs, spacing_m)
+    initial, alone = initial_path(pairs, spacing_m, matches.still)
     started = time.perf_counter()
     inliers = np.stack([np.asarray(p.inliers) for p in pairs])
     result = solve_chain(initial, matches.rays_a, matches.rays_b, inliers, radius, config=chain)
     seconds["chain"] = time.perf_counter() - started
+    flags = frame_flags(np.asarray(result.poses.t)[:, 2], np.asarray(result.weak) | alone,
+                        matches.still, spacing_m, odometry_tolerance)
     return PoseEstimate(
-        poses=result.poses, flagged=np.asarray(result.weak) | alone,
+        poses=result.poses, flagged=np.any(np.stack(list(flags.values())), axis=0), flags=flags,
         pair_inliers=np.array([int(p.inlier_count) for p in pairs]),
         pair_ok=np.array([bool(p.ok) for p in pairs]), initial=initial, chain=result,
         matches=matches, seconds=seconds)

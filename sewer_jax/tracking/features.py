@@ -99,8 +99,10 @@ class FeatureConfig:
             would match themselves in every pair (0 disables).
         min_shift_px: seed candidates that move less than this many unroll pixels are
             dropped as fixed patterns (JPEG blocks, the light falloff, lens dirt): the robot
-            moves between frames. Keep it well below the frame spacing (8 px ≈ 12 mm at the
-            default DN300 / 600 columns, against a 50 mm spacing).
+            moves between frames. Keep it well below the frame spacing, and below a wheel
+            slip's few millimetres (3 px ≈ 4.7 mm at the default DN300 / 600 columns, against
+            a 50 mm spacing): a slip whose motion is filtered out has no matches, and the
+            odometer, which kept counting, bridges it centimetres wrong.
         forward: the seeds' vote only counts motions towards smaller rows: the camera travels
             along +z (SPEC §1), so the wall ahead comes closer between frames. This halves the
             space wrong candidates can vote in and rules out the fixed patterns.
@@ -128,6 +130,12 @@ class FeatureConfig:
         reach_px: a feature is searched in a round only once its ``neighbours`` nearest
             accepted matches lie within this distance (unroll pixels).
         max_matches: static number of match slots per pair (``M``).
+        still_grey: a pair is *still* (the robot did not move: a stop or a duplicated frame)
+            when the median absolute difference of its two detection unrolls, over the wall
+            both saw, is below this many grey levels. A move of even a millimetre shifts
+            the texture by a pixel and differs by far more; sensor noise and JPEG alone stay
+            below it. Matching skips still pairs: every match would sit at zero motion,
+            where the fixed-pattern filter (``min_shift_px``) rejects it.
     """
 
     detector: str = "orb"
@@ -136,7 +144,7 @@ class FeatureConfig:
     z_far_m: float = 0.20
     cols: int = 600
     blur_px: float = 1.5
-    min_shift_px: float = 8.0
+    min_shift_px: float = 3.0
     forward: bool = True
     clahe_clip: float = 2.0
     clahe_tile_px: int = 64
@@ -158,6 +166,7 @@ class FeatureConfig:
     reach_px: float = 40.0
     max_matches: int = 400
     refine_scale: int = 2
+    still_grey: float = 3.0
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -231,7 +240,9 @@ class MatchSet:
     """Matches of all consecutive pairs ``(k, k+1)``, padded to ``M`` slots per pair.
 
     Arrays are ``[K−1, M, ...]``; padded slots have ``mask`` False, zero uv and the ray
-    ``(0, 0, 1)`` (finite for solvers that compute on every slot).
+    ``(0, 0, 1)`` (finite for solvers that compute on every slot). ``still[k]`` marks pairs
+    whose two frames show the wall at the same place (a stop, a duplicated frame): they have
+    no matches, and their relative pose is the identity (see :func:`is_still`).
     """
 
     rays_a: np.ndarray
@@ -241,17 +252,20 @@ class MatchSet:
     score: np.ndarray
     mask: np.ndarray
     counts: np.ndarray
+    still: np.ndarray
     detect_ms: float = 0.0
     match_ms: float = 0.0
 
 
 # ---------------------------------------------------------------------- detection
-def _grey(frame: np.ndarray) -> np.ndarray:
-    """uint8 grey frame from RGB / grey input of any numeric dtype."""
+def grey_frame(frame: np.ndarray, blur_px: float = 0.0) -> np.ndarray:
+    """uint8 grey frame from RGB / grey input of any numeric dtype, Gaussian-blurred by
+    ``blur_px`` (see :attr:`FeatureConfig.blur_px`; 0: not blurred)."""
     frame = np.asarray(frame)
     if frame.dtype != np.uint8:
         frame = np.clip(frame, 0, 255).astype(np.uint8)
-    return cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
+    grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
+    return cv2.GaussianBlur(grey, (0, 0), blur_px) if blur_px > 0 else grey
 
 
 def axis_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
@@ -262,9 +276,7 @@ def axis_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
     pixel ``(s·i, s·j)`` at scale ``s``.
     """
     radius = diameter_mm / 2000.0
-    grey = _grey(frame)
-    if config.blur_px > 0:
-        grey = cv2.GaussianBlur(grey, (0, 0), config.blur_px)
+    grey = grey_frame(frame, config.blur_px)
     values, mask = unroll(jnp.asarray(grey), camera, Pose.identity(),
                           config.grid(diameter_mm, scale), radius)
     return np.clip(np.asarray(values) + 0.5, 0, 255).astype(np.uint8), np.asarray(mask)
@@ -672,6 +684,28 @@ def pad_matches(a: Features, matches: Matches, camera: FisheyeCamera, diameter_m
     return out
 
 
+def is_still(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> bool:
+    """Whether the two frames show the wall at the same place (see ``still_grey``)."""
+    both = a.seen & b.seen
+    if not both.any():
+        return False
+    difference = np.abs(a.image[both] - b.image[both])
+    return bool(np.median(difference) < config.still_grey)
+
+
+def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: float,
+                config: FeatureConfig) -> dict[str, np.ndarray]:
+    """One pair's padded matches and its still flag (a still pair gets no matches)."""
+    still = is_still(a, b, config)
+    matches = _no_matches() if still else match_pair(a, b, config)
+    return {**pad_matches(a, matches, camera, diameter_mm, config), "still": np.array(still)}
+
+
+def _no_matches() -> Matches:
+    return Matches(index_a=np.zeros(0, int), rc_b=np.zeros((0, 2)), score=np.zeros(0),
+                   round=np.zeros(0, int), per_round=(0,))
+
+
 def _stack_pairs(pairs: list[dict[str, np.ndarray]], detect_ms: float, match_ms: float
                  ) -> MatchSet:
     stacked = {key: np.stack([p[key] for p in pairs]) for key in pairs[0]}
@@ -687,8 +721,7 @@ def match_features(features: Sequence[Features], camera: FisheyeCamera, diameter
         raise ValueError(f"need at least 2 frames, got {len(features)}")
     pairs, start = [], time.perf_counter()
     for k in range(1, len(features)):
-        matches = match_pair(features[k - 1], features[k], config)
-        pairs.append(pad_matches(features[k - 1], matches, camera, diameter_mm, config))
+        pairs.append(_pair_entry(features[k - 1], features[k], camera, diameter_mm, config))
         if progress is not None:
             progress(k, len(features) - 1)
     return _stack_pairs(pairs, 0.0, 1000.0 * (time.perf_counter() - start) / len(pairs))
@@ -727,8 +760,7 @@ def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter
     previous = timed("detect", detect, frames[0], camera, diameter_mm, config)
     for k in range(1, count):
         current = timed("detect", detect, frames[k], camera, diameter_mm, config)
-        matches = timed("match", match_pair, previous, current, config)
-        pairs.append(pad_matches(previous, matches, camera, diameter_mm, config))
+        pairs.append(timed("match", _pair_entry, previous, current, camera, diameter_mm, config))
         previous = current
         if progress is not None:
             progress(k, count - 1)
