@@ -3,7 +3,7 @@ true poses, side by side with the true wall."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -52,7 +52,14 @@ def side_by_side(panels: list[tuple[str, np.ndarray]], scale: float = 0.5) -> np
 def run_demo(out: str | Path, config: Config, *, frames: int = 40, size: int = 1024,
              progress: Callable[[str], Progress] | None = None, log=print) -> DemoResult:
     """Render (once) and unroll the analytic pipe under ``out``; ``progress(label)`` makes a
-    progress callback per stage."""
+    progress callback per stage.
+
+    The mosaics are the plain straight cut: the demo measures the geometry (axis assumption
+    against true poses) in absolute grey levels of the analytic wall, which the lighting
+    correction would shift.
+    """
+    config = replace(config, stitch=replace(config.stitch, lighting=False, seam=False,
+                                            poisson=False))
     out = Path(out)
     inspection_dir = out / "inspection"
     if not (inspection_dir / "inspection.json").exists():
