@@ -267,10 +267,11 @@ def cmd_model_info(args) -> int:
     kwargs = model_kwargs(_config(args).train)
     model = FRRN(**kwargs, rngs=nnx.Rngs(0))
     print(f"FRRN {kwargs}, total stride {FRRN.total_stride}")
-    print(f"{'layer':40s} {'kind':10s} {'shape':>18s} {'params':>10s}")
+    print(f"{'layer':36s} {'kind':10s} {'scale':>5s} {'shape':>14s} {'params':>10s}")
     for row in layer_table(model):
         shape = "x".join(str(s) for s in row["shape"])
-        print(f"{row['path']:40s} {row['kind']:10s} {shape:>18s} {row['params']:10,d}")
+        print(f"{row['path']:36s} {row['kind']:10s} {'1/' + str(row['scale']):>5s} "
+              f"{shape:>14s} {row['params']:10,d}")
     print(f"parameters: {parameter_count(model):,}")
     return 0
 

@@ -54,6 +54,7 @@ def test_parameter_count_matches_the_hand_count_of_the_paper_variant():
     table = layer_table(model)
     assert sum(row["params"] for row in table) == parameter_count(model)
     assert table[0]["path"].startswith("stem") and table[-1]["path"].startswith("classifier")
+    assert {row["scale"] for row in table} == {1, 2, 4, 8, 16}
     assert FRRN.total_stride == 16
 
 

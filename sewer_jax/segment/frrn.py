@@ -221,21 +221,22 @@ def parameter_count(model: nnx.Module) -> int:
 
 
 def layer_table(model: FRRN) -> list[dict]:
-    """One row per convolution and batch norm: path, kind, shape, parameters.
+    """One row per convolution and batch norm: path, kind, shape, parameters, scale.
 
-    The path names the block (``levels/3/1/first/conv`` = level 3, FRRU 1, first conv); for a
-    level, the downsampling factor is in ``model.factors``.
+    The path names the block (``levels/3/1/first/conv`` = level 3, FRRU 1, first conv);
+    ``scale`` is the downsampling factor the layer works at (1 = full resolution).
     """
     rows = []
     for path, module in nnx.iter_modules(model):
         if isinstance(module, (nnx.Conv, nnx.BatchNorm)):
+            scale = model.factors[int(path[1])] if path[0] == "levels" else 1
             params = jax.tree.leaves(nnx.state(module, nnx.Param))
             shape = tuple(module.kernel.shape) if isinstance(module, nnx.Conv) \
                 else (module.num_features,)
             rows.append({"path": "/".join(str(p) for p in path),
                          "kind": "conv" if isinstance(module, nnx.Conv) else "batchnorm",
                          "shape": shape,
-                         "params": sum(math.prod(p.shape) for p in params)})
+                         "params": sum(math.prod(p.shape) for p in params), "scale": scale})
     # nnx lists attributes alphabetically; a stable sort by block restores the data flow.
     order = ("stem", "stem_units", "to_residual", "levels", "head_units", "classifier")
     return sorted(rows, key=lambda row: order.index(row["path"].split("/")[0]))
