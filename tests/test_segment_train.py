@@ -153,3 +153,5 @@ def test_cli_train_reports_a_missing_dataset(tmp_path, capsys):
     assert main(["train", str(config)]) == 2
     assert "dataset folder not found" in capsys.readouterr().err
     assert MODEL_FILE not in [p.name for p in tmp_path.rglob("*")]
+    assert main(["train", str(config), "--set", "train.size=[250, 500]"]) == 2
+    assert "train.size" in capsys.readouterr().err

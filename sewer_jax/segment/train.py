@@ -284,6 +284,9 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     run_dir = Path(run_dir)
     if not cfg.dataset:
         raise InputError("no dataset given (train.dataset)", key="train.dataset")
+    if any(n % FRRN.total_stride for n in cfg.size):
+        raise InputError(f"network input {list(cfg.size)} must be multiples of "
+                         f"{FRRN.total_stride} (the FRRN's total stride)", key="train.size")
     train_set = seg_data.SegmentationDataset(cfg.dataset, "train")
     run_dir.mkdir(parents=True, exist_ok=True)
     if config_text is not None:
