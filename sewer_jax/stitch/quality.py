@@ -212,6 +212,19 @@ def _quality_of_run(mosaic_dir, truth: np.ndarray, truth_grid: WallGrid, truth_f
                           seam_half_width=overlap_px, truth_file=truth_file)
 
 
+def _made_with(mosaic_dir, config) -> bool:
+    """Whether ``mosaic_dir`` holds a mosaic stitched with ``config``'s stitching settings
+    (a reference made for an earlier run with other settings is made again)."""
+    from sewer_jax import io
+    from sewer_jax.config import config_to_dict
+
+    index = mosaic_dir / "mosaic.json"
+    if not index.is_file():
+        return False
+    recorded = io.read_sidecar(mosaic_dir / "mosaic.png").get("stitch")
+    return recorded == config_to_dict(config)["stitch"]
+
+
 def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
                  ) -> dict[str, MosaicQuality]:
     """Quality of the mosaic in ``run_dir`` and, for contrast, of the same inspection
@@ -248,7 +261,7 @@ def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
                                       config.stitch.overlap_px)}
     for name, source in (("true poses", inspection.truth_dir / "poses.csv"), ("axis", "axis")):
         out = run_dir / "evaluate" / name.replace(" ", "-")
-        if not (out / "mosaic.json").is_file():
+        if not _made_with(out, config):
             log(f"stitching with {name} -> {out}")
             poses, description = resolve_poses(inspection, source)
             run_unroll(inspection, poses, out, config, poses_source=description,
