@@ -7,9 +7,9 @@ true poses) is repeated down the pipe: frame ``k`` is pool frame ``k mod P`` wit
 with the geometry, the overlaps and the shapes of a real one.
 
 Measured: ms per frame of each step on one batch (unroll of the window, lighting, seam,
-Poisson), the whole stream (``stitched`` assembled into the mosaic array) for several lengths,
-each in its own process so that its peak memory (``ru_maxrss``) is its own, and optionally
-the writing of the mosaic's sections.
+Poisson), and the whole stream for several lengths, each in its own process so that its peak
+memory (``ru_maxrss``) is its own: assembled into one mosaic array, or with ``--write`` written
+section by section as the stream fills them (what ``sewer-jax unroll`` does).
 
     python benchmarks/stitch.py [--lengths 250,2000] [--pool 16] [--json FILE]
 """
@@ -35,7 +35,7 @@ from sewer_jax import io
 from sewer_jax.config import StitchConfig
 from sewer_jax.geometry import Pose, WallGrid
 from sewer_jax.stitch.lighting import correct_lighting_batch
-from sewer_jax.stitch.mosaic import plan_mosaic, stream_mosaic
+from sewer_jax.stitch.mosaic import plan_mosaic, stream_mosaic, write_mosaic_stream
 from sewer_jax.stitch.poisson import blend_seam
 from sewer_jax.stitch.seam import optimal_seam, seam_difference
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
@@ -143,22 +143,22 @@ def stream(inspection: io.Inspection, count: int, write_dir: Path | None) -> dic
                            inspection.diameter_mm, warm, settings, batch_frames=BATCH):
         pass
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    blocks = stream_mosaic(source, inspection.camera, poses, inspection.diameter_mm, plan,
+                           settings, batch_frames=BATCH)
     started = time.perf_counter()
-    mosaic = np.zeros((plan.grid.rows, 1200, 3), np.uint8)
-    for block in stream_mosaic(source, inspection.camera, poses, inspection.diameter_mm, plan,
-                               settings, batch_frames=BATCH):
-        mosaic[block.row0:block.row0 + block.rgb.shape[0]] = block.rgb
+    if write_dir is None:  # assembled in memory, the whole mosaic at once
+        mosaic = np.zeros((plan.grid.rows, 1200, 3), np.uint8)
+        for block in blocks:
+            mosaic[block.row0:block.row0 + block.rgb.shape[0]] = block.rgb
+        files = []
+    else:  # what `sewer-jax unroll` does: sections written as the stream fills them
+        files, _ = write_mosaic_stream(blocks, write_dir, plan.grid, inspection.diameter_mm,
+                                       section_rows=io.rows_per_section(plan.grid, 25.0))
     seconds = time.perf_counter() - started
     result = {"frames": count, "frames_used": int(plan.frames.size),
               "length_m": plan.grid.rows * plan.grid.m_per_px, "mosaic_rows": plan.grid.rows,
               "seconds": seconds, "ms_per_frame": 1000 * seconds / count,
-              "peak_rss_mb_before_stream": rss_before}
-    if write_dir is not None:
-        started = time.perf_counter()
-        files = io.write_mosaic(write_dir, mosaic, plan.grid, inspection.diameter_mm,
-                                section_rows=io.rows_per_section(plan.grid, 25.0))
-        result["write_seconds"] = time.perf_counter() - started
-        result["files"] = len(files)
+              "peak_rss_mb_before_stream": rss_before, "written_files": len(files)}
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return result
 
@@ -169,7 +169,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--pool", type=int, default=16, help="distinct rendered frames")
     parser.add_argument("--pool-dir", type=Path, help="where the pool inspection is kept")
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--write", action="store_true", help="also write the mosaic sections")
+    parser.add_argument("--write", action="store_true",
+                        help="write the sections as the stream fills them (as sewer-jax unroll "
+                             "does) instead of assembling the mosaic in memory")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # child: stream N frames
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
@@ -196,15 +198,14 @@ def main(argv=None) -> dict:
     for step in ("unroll", "lighting", "seam", "poisson"):
         print(f"{step:12s} {results[step + '_ms_per_frame']:9.2f}")
     print(f"\n{'frames':>7s} {'metres':>7s} {'seconds':>8s} {'ms/frame':>9s} {'peak MB':>8s}"
-          + (f" {'write s':>8s}" if args.write else ""))
+          + ("  (sections written while streaming)" if args.write else "  (in memory)"))
     for run in runs:
         line = (f"{run['frames']:7d} {run['length_m']:7.1f} {run['seconds']:8.1f} "
                 f"{run['ms_per_frame']:9.1f} {run['peak_rss_mb']:8.0f}")
-        if args.write:
-            line += f" {run['write_seconds']:8.1f}"
         print(line)
     if len(runs) > 1:
-        ratio = runs[-1]["ms_per_frame"] / runs[0]["ms_per_frame"]
+        by_length = sorted(runs, key=lambda run: run["frames"])
+        ratio = by_length[-1]["ms_per_frame"] / by_length[0]["ms_per_frame"]
         results["ms_per_frame_ratio_longest_over_shortest"] = ratio
         print(f"ms/frame, longest / shortest: {ratio:.2f} (1.0 = time linear in length)")
     write_results(args.json, results)

@@ -98,34 +98,35 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
     rows (``frame_rows``) for :mod:`sewer_jax.stitch.quality`.
     """
     from sewer_jax.config import config_to_dict
-    from sewer_jax.stitch.mosaic import stitched_mosaic
+    from sewer_jax.stitch.mosaic import plan_mosaic, stream_mosaic, write_mosaic_stream
 
     started = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cfg = config.unroll
-    mosaic, seen, plan, _ = stitched_mosaic(
-        inspection.frames, inspection.camera, poses, inspection.diameter_mm, config.stitch,
-        cols=cfg.cols, lookahead_m=cfg.lookahead_m, last_band_m=inspection.spacing_mm / 1000.0,
-        theta0_deg=cfg.theta0_deg, batch_frames=cfg.batch_frames,
-        margin_px=cfg.interpolation_margin_px, progress=progress)
+    cfg, steps = config.unroll, config.stitch
+    plan = plan_mosaic(np.asarray(poses.t, np.float64)[:, 2], inspection.diameter_mm,
+                       cols=cfg.cols, lookahead_m=cfg.lookahead_m,
+                       last_band_m=inspection.spacing_mm / 1000.0, overlap_px=steps.overlap_px,
+                       theta0_deg=cfg.theta0_deg)
     grid = plan.grid
     poses_csv = out_dir / "poses.csv"
     io.write_poses_csv(poses_csv, poses)
-    section_rows = io.rows_per_section(grid, config.stitch.section_m)
-    steps = config.stitch
-    files = io.write_mosaic(
-        out_dir, mosaic, grid, inspection.diameter_mm, section_rows=section_rows,
+    blocks = stream_mosaic(inspection.frames, inspection.camera, poses, inspection.diameter_mm,
+                           plan, steps, batch_frames=cfg.batch_frames,
+                           margin_px=cfg.interpolation_margin_px, progress=progress)
+    # Sections are written as the stream fills them: memory holds one, not the whole pipe.
+    files, seen_fraction = write_mosaic_stream(
+        blocks, out_dir, grid, inspection.diameter_mm,
+        section_rows=io.rows_per_section(grid, steps.section_m),
         extra={"kind": "stitched" if (steps.lighting or steps.seam or steps.poisson)
                else "plain",
                "poses": poses_source, "frames": inspection.frame_count,
                "frames_used": int(plan.frames.size), "inspection": str(inspection.root),
                "lookahead_m": cfg.lookahead_m, "stitch": config_to_dict(config)["stitch"],
-               "frame_rows": plan.bounds[1:-1].tolist(),
-               "seen_fraction": float(seen.mean()), "sewer_jax_version": __version__})
+               "frame_rows": plan.bounds[1:-1].tolist(), "sewer_jax_version": __version__})
     return UnrollResult(out_dir=out_dir, poses_csv=poses_csv, mosaic_files=files,
                         rows=grid.rows, cols=grid.cols, seconds=time.perf_counter() - started,
-                        seen_fraction=float(seen.mean()))
+                        seen_fraction=seen_fraction)
 
 
 def check_poses_inside_pipe(poses: Pose, inspection: io.Inspection, source: str) -> None:

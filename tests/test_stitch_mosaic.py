@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -13,8 +14,10 @@ import pytest
 from sewer_jax import io
 from sewer_jax.cli import main
 from sewer_jax.config import Config, StitchConfig
+from sewer_jax.geometry import WallGrid
 from sewer_jax.pipeline import run_unroll
 from sewer_jax.stitch import mosaic_quality, plain_mosaic, plan_mosaic, stitched_mosaic
+from sewer_jax.stitch.mosaic import MosaicBlock, write_mosaic_stream
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 
 STRAIGHT = StitchConfig(lighting=False, seam=False, poisson=False)
@@ -134,3 +137,30 @@ def test_evaluate_mosaic_needs_a_synthetic_inspection(inspection, tmp_path, caps
     (real / "frames").symlink_to(inspection.root / "frames")
     assert main(["evaluate-mosaic", str(tmp_path), str(real)]) == 2
     assert "no truth/ folder" in capsys.readouterr().err
+
+
+def test_stream_writer_fills_sections_across_block_boundaries(tmp_path):
+    rng = np.random.default_rng(8)
+    grid = WallGrid(rows=230, cols=40, mm_per_px=math.pi * 300.0 / 40, z0_m=0.05)
+    image = rng.integers(0, 256, (230, 40, 3), dtype=np.uint8)
+    cuts = [0, 7, 60, 61, 150, 230]  # blocks straddle the 50-row sections
+
+    def blocks():
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            yield MosaicBlock(a, image[a:b], np.ones((b - a, 40), bool))
+
+    files, seen = write_mosaic_stream(blocks(), tmp_path, grid, 300.0, section_rows=50,
+                                      extra={"kind": "test"})
+    back, back_grid, meta = io.read_mosaic(tmp_path)
+    np.testing.assert_array_equal(back, image)
+    assert back_grid == grid and seen == 1.0 and len(meta["sections"]) == 5
+    assert meta["seen_fraction"] == 1.0 and files[-1] == tmp_path / "mosaic.json"
+    # A shorter mosaic over it: fewer sections, then a single image; no stale file survives.
+    small = WallGrid(rows=120, cols=40, mm_per_px=grid.mm_per_px, z0_m=0.05)
+    cuts = [0, 120]
+    write_mosaic_stream(blocks(), tmp_path, small, 300.0, section_rows=50)
+    assert sorted(p.name for p in tmp_path.glob("mosaic-*.png")) == [
+        "mosaic-000.png", "mosaic-001.png", "mosaic-002.png"]
+    write_mosaic_stream(blocks(), tmp_path, small, 300.0, section_rows=500)
+    assert not list(tmp_path.glob("mosaic-*")) and (tmp_path / "mosaic.png").is_file()
+    np.testing.assert_array_equal(io.read_mosaic(tmp_path)[0], image[:120])

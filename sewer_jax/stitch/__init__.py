@@ -12,6 +12,7 @@ from sewer_jax.stitch.mosaic import (
     plan_mosaic,
     stitched_mosaic,
     stream_mosaic,
+    write_mosaic_stream,
 )
 from sewer_jax.stitch.plain import frame_bands, plain_mosaic
 from sewer_jax.stitch.poisson import blend_seam, poisson_solve
@@ -21,4 +22,4 @@ from sewer_jax.stitch.seam import optimal_seam, seam_difference
 __all__ = ["MosaicBlock", "MosaicPlan", "MosaicQuality", "blend_seam", "correct_lighting",
            "correct_lighting_batch", "evaluate_run", "frame_bands", "lighting_model",
            "mosaic_quality", "optimal_seam", "plain_mosaic", "plan_mosaic", "poisson_solve",
-           "seam_difference", "stitched_mosaic", "stream_mosaic"]
+           "seam_difference", "stitched_mosaic", "stream_mosaic", "write_mosaic_stream"]

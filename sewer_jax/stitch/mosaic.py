@@ -28,12 +28,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sewer_jax import io
 from sewer_jax.config import StitchConfig
 from sewer_jax.geometry import FisheyeCamera, Pose, WallGrid
 from sewer_jax.stitch.lighting import correct_lighting
@@ -273,3 +275,82 @@ def stitched_mosaic(frames: Sequence[np.ndarray], camera: FisheyeCamera, poses: 
         mosaic[block.row0:stop] = block.rgb
         seen[block.row0:stop] = block.seen
     return mosaic, seen, plan, seams
+
+
+def _remove_other_layout(out_dir: Path, stem: str, sections: int) -> None:
+    """Before a sectioned mosaic is written: the index first (no index may point to a
+    half-replaced set), then the single image and the sections beyond ``sections``."""
+    (out_dir / f"{stem}.json").unlink(missing_ok=True)
+    (out_dir / f"{stem}.png").unlink(missing_ok=True)
+    for path in out_dir.glob(f"{stem}-*"):
+        number = path.stem[len(stem) + 1:]
+        if number.isdigit() and int(number) >= sections and path.suffix in (".png", ".json"):
+            path.unlink(missing_ok=True)
+
+
+def write_mosaic_stream(blocks: Iterable[MosaicBlock], out_dir: str | Path, grid: WallGrid,
+                        diameter_mm: float, *, section_rows: int, stem: str = "mosaic",
+                        extra: Mapping[str, Any] | None = None) -> tuple[list[Path], float]:
+    """Write a stream of finished row blocks in the SPEC §4 layout, section by section as the
+    sections fill up, so memory holds one section, not the pipe → ``(files, seen fraction)``.
+
+    The layout is :func:`sewer_jax.io.write_mosaic`'s: one ``stem.png`` up to
+    ``section_rows`` rows (assembled, then written by it), else ``stem-000.png``, … each with
+    its sidecar (``section``, ``row0``) and the ``stem.json`` index last (with
+    ``seen_fraction``, known only at the end).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    extra = dict(extra or {})
+    rows, cols = grid.rows, grid.cols
+    seen_pixels = 0
+    if rows <= section_rows:
+        mosaic = np.zeros((rows, cols, 3), np.uint8)
+        for block in blocks:
+            mosaic[block.row0:block.row0 + block.rgb.shape[0]] = block.rgb
+            seen_pixels += int(block.seen.sum())
+        seen = seen_pixels / (rows * cols)
+        return io.write_mosaic(out_dir, mosaic, grid, diameter_mm, stem=stem,
+                               extra={**extra, "seen_fraction": seen}), seen
+
+    count = math.ceil(rows / section_rows)
+    _remove_other_layout(out_dir, stem, count)
+    written: list[Path] = []
+    sections = []
+    buffer = np.zeros((section_rows, cols, 3), np.uint8)
+
+    def flush(k: int) -> None:
+        row0 = k * section_rows
+        part = WallGrid(rows=min(section_rows, rows - row0), cols=cols,
+                        mm_per_px=grid.mm_per_px, z0_m=float(grid.z0_m) + row0 * grid.m_per_px,
+                        theta0_deg=grid.theta0_deg)
+        image = out_dir / f"{stem}-{k:03d}.png"
+        io.write_image(image, buffer[:part.rows],
+                       sidecar=part.to_sidecar(diameter_mm, **extra, section=k, row0=row0))
+        written.extend([image, io.sidecar_path(image)])
+        sections.append({"file": image.name, "z0_m": float(part.z0_m), "rows": part.rows})
+        buffer[:] = 0
+
+    current = 0
+    for block in blocks:
+        seen_pixels += int(block.seen.sum())
+        row, data = block.row0, block.rgb
+        while data.shape[0]:
+            k = row // section_rows
+            while current < k:  # sections the stream passed without rows (none in practice)
+                flush(current)
+                current += 1
+            offset = row - k * section_rows
+            take = min(data.shape[0], section_rows - offset)
+            buffer[offset:offset + take] = data[:take]
+            row, data = row + take, data[take:]
+            if offset + take == section_rows:
+                flush(current)
+                current += 1
+    while current < count:
+        flush(current)
+        current += 1
+    seen = seen_pixels / (rows * cols)
+    index = grid.to_sidecar(diameter_mm, **extra, seen_fraction=seen, sections=sections)
+    written.append(io.atomic_write_json(out_dir / f"{stem}.json", index))
+    return written, seen
