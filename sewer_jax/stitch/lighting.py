@@ -75,9 +75,11 @@ def masked_lowpass(values: jax.Array, valid: jax.Array, sigma: float) -> jax.Arr
 
 def _weighted_polynomial(u: jax.Array, g: jax.Array, w: jax.Array, degree: int) -> jax.Array:
     """Per-column weighted least-squares polynomial ``g ≈ Σ_k c_k u^k`` → ``c[degree + 1, cols]``
-    (normal equations per column; a column without enough weight gets its weighted mean)."""
+    (normal equations per column; an empty column solves to zero, and :func:`lighting_model`
+    leaves it uncorrected)."""
     powers = jnp.stack([u ** k for k in range(degree + 1)])  # [d + 1, rows, 1]
-    gram = jnp.einsum("irc,jrc->cij", powers * w, jnp.broadcast_to(powers, (degree + 1,) + g.shape))
+    gram = jnp.einsum("irc,jrc->cij", powers * w,
+                      jnp.broadcast_to(powers, (degree + 1,) + g.shape))
     moments = jnp.einsum("irc,rc->ci", powers * w, g)
     # A tiny ridge keeps an (almost) empty column's system solvable; real columns have
     # weights of order rows^(2 degree), far above it.
