@@ -164,3 +164,14 @@ def test_stream_writer_fills_sections_across_block_boundaries(tmp_path):
     write_mosaic_stream(blocks(), tmp_path, small, 300.0, section_rows=500)
     assert not list(tmp_path.glob("mosaic-*")) and (tmp_path / "mosaic.png").is_file()
     np.testing.assert_array_equal(io.read_mosaic(tmp_path)[0], image[:120])
+
+
+def test_evaluate_mosaic_names_a_mosaic_without_hand_over_rows(inspection, truth, tmp_path,
+                                                               capsys):
+    _, wall, grid = truth
+    io.write_mosaic(tmp_path, wall[:200], WallGrid(rows=200, cols=grid.cols,
+                                                   mm_per_px=grid.mm_per_px, z0_m=0.0),
+                    inspection.diameter_mm, extra={"kind": "plain"})  # an older run's mosaic
+    assert main(["evaluate-mosaic", str(tmp_path), str(inspection.root)]) == 2
+    err = capsys.readouterr().err
+    assert "mosaic.json: frame_rows:" in err and len(err.strip().splitlines()) == 1
