@@ -288,6 +288,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         raise InputError(f"network input {list(cfg.size)} must be multiples of "
                          f"{FRRN.total_stride} (the FRRN's total stride)", key="train.size")
     train_set = seg_data.SegmentationDataset(cfg.dataset, "train")
+    val_set = seg_data.SegmentationDataset(cfg.dataset, "val")  # checked before training
     run_dir.mkdir(parents=True, exist_ok=True)
     if config_text is not None:
         atomic_write_text(run_dir / "config.yaml", config_text)
@@ -327,7 +328,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
             save_checkpoint(manager, state)
         if step == cfg.steps or (cfg.eval_every and step % cfg.eval_every == 0):
             val = evaluate_split(nnx.merge(graphdef, state.params, state.batch_stats,
-                                           copy=True), val_split(cfg), cfg)
+                                           copy=True), val_set, cfg)
             log.add({"step": step, "split": "val", **val})
             log.flush()
     bar.close()
@@ -339,10 +340,6 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     model_file = run_dir / MODEL_FILE
     save_model(model_file, model, training_meta(cfg, step, val))
     return TrainResult(run_dir, model_file, step, first, time.perf_counter() - started, val)
-
-
-def val_split(cfg: TrainConfig):
-    return seg_data.SegmentationDataset(cfg.dataset, "val")
 
 
 def training_meta(cfg: TrainConfig, step: int, val: dict | None) -> dict:
