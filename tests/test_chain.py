@@ -13,7 +13,9 @@ from sewer_jax.tracking.chain import (
     BlockTridiagonalNormalCholesky,
     ChainConfig,
     block_cholesky,
+    block_solve,
     chain_residuals,
+    closed_form_normal,
     make_problem,
     marginal_covariance,
     normal_equations,
@@ -50,8 +52,9 @@ def linearised(noisy):
     _, rays_a, rays_b, mask, initial = noisy
     with jax.enable_x64(True):
         problem, _ = make_problem(initial, rays_a, rays_b, mask, RADIUS)
+        weights = np.random.default_rng(1).uniform(0.2, 1.0, np.shape(mask)) * mask
         problem = problem._replace(step_weight=jnp.linspace(0.01, 1.0, K - 1),
-                                   tikhonov=jnp.asarray(0.05))
+                                   tikhonov=jnp.asarray(0.05), sqrt_weight=jnp.asarray(weights))
         y = jnp.asarray(np.random.default_rng(0).normal(scale=1e-3, size=(K, 6)))
         fn = lambda v: chain_residuals(v, problem)  # noqa: E731
         residual, linear = jax.linearize(fn, y)
@@ -60,7 +63,8 @@ def linearised(noisy):
         flat = lambda v: jnp.concatenate([r.ravel() for r in fn(v)])  # noqa: E731
         dense = np.asarray(jax.jacfwd(flat)(y)).reshape(-1, K * 6)
         r = np.concatenate([np.asarray(x).ravel() for x in residual])
-        yield dict(operator=operator, state=state, dense=dense, residual=residual, r=r)
+        yield dict(operator=operator, state=state, dense=dense, residual=residual, r=r, y=y,
+                   problem=problem)
 
 
 def dense_normal(dense: np.ndarray) -> np.ndarray:
@@ -131,6 +135,41 @@ def test_block_solve_equals_dense_solve(linearised):
                                      BlockTridiagonalNormalCholesky()).value
     np.testing.assert_allclose(np.asarray(via_lineax).ravel(), expected, rtol=1e-9,
                                atol=1e-9 * np.abs(expected).max())
+
+
+def test_closed_form_normal_equations_equal_dense(linearised):
+    """The hand-written match Jacobians give the same JᵀJ and Jᵀr as autodiff."""
+    dense, r = linearised["dense"], linearised["r"]
+    h = dense_normal(dense)
+    g = dense.T @ r
+    g[[2, 5]] = 0.0
+    with jax.enable_x64(True):
+        diag, upper, rhs = closed_form_normal(linearised["y"], linearised["problem"],
+                                              linearised["residual"])
+        solution = block_solve(block_cholesky(diag, upper), rhs)
+    for k in range(K):
+        np.testing.assert_allclose(np.asarray(diag[k]), h[6 * k:6 * k + 6, 6 * k:6 * k + 6],
+                                   rtol=1e-10, atol=1e-8 * np.abs(h).max())
+    for k in range(K - 1):
+        np.testing.assert_allclose(np.asarray(upper[k]), h[6 * k:6 * k + 6, 6 * k + 6:6 * k + 12],
+                                   rtol=1e-10, atol=1e-8 * np.abs(h).max())
+    np.testing.assert_allclose(np.asarray(rhs).ravel(), g, rtol=1e-10,
+                               atol=1e-9 * np.abs(g).max())
+    expected = np.linalg.solve(h, g)
+    np.testing.assert_allclose(np.asarray(solution).ravel(), expected, rtol=1e-8,
+                               atol=1e-9 * np.abs(expected).max())
+
+
+def test_both_jacobian_routes_solve_the_same(noisy, noisy_result):
+    _, rays_a, rays_b, mask, initial = noisy
+    generic = solve_chain(initial, rays_a, rays_b, mask, RADIUS,
+                          config=ChainConfig(jacobian="coloured-jvp"))
+    np.testing.assert_allclose(np.asarray(generic.poses.t), np.asarray(noisy_result.poses.t),
+                               atol=1e-9)
+    np.testing.assert_allclose(np.asarray(generic.poses.R), np.asarray(noisy_result.poses.R),
+                               atol=1e-9)
+    np.testing.assert_allclose(generic.covariance, noisy_result.covariance, rtol=1e-6,
+                               atol=1e-14)
 
 
 def test_marginal_covariance_equals_dense_inverse(linearised):

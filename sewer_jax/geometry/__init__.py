@@ -9,6 +9,7 @@ from sewer_jax.geometry.cylinder import (
     WallGrid,
     clock_hour,
     ray_cylinder,
+    ray_cylinder_xy,
     wall_coords,
     wall_point,
 )
@@ -31,7 +32,7 @@ from sewer_jax.geometry.pose import (
 
 __all__ = [
     "MODELS", "FisheyeCamera", "Pose", "axis_poses", "from_roll_yaw_pitch", "WallGrid", "clock_hour", "matrix_to_quaternion",
-    "matrix_to_rotvec", "quaternion_to_matrix", "quaternion_to_rotvec", "ray_cylinder",
+    "matrix_to_rotvec", "quaternion_to_matrix", "quaternion_to_rotvec", "ray_cylinder", "ray_cylinder_xy",
     "roll_yaw_pitch", "rot_x", "rot_y", "rot_z", "rotvec_to_matrix", "skew", "small_angle_rotation",
     "wall_coords", "wall_point",
 ]

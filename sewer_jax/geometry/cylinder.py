@@ -34,8 +34,14 @@ def ray_cylinder(origins: jax.Array, directions: jax.Array, radius) -> jax.Array
     that avoids cancellation for each sign of ``b``, so it is accurate for rays nearly
     parallel to the axis too, and it is differentiable w.r.t. all inputs.
     """
-    ox, oy = origins[..., 0], origins[..., 1]
-    dx, dy = directions[..., 0], directions[..., 1]
+    return ray_cylinder_xy(origins[..., 0], origins[..., 1], directions[..., 0],
+                           directions[..., 1], radius)
+
+
+def ray_cylinder_xy(ox: jax.Array, oy: jax.Array, dx: jax.Array, dy: jax.Array,
+                    radius) -> jax.Array:
+    """:func:`ray_cylinder` on separate coordinate arrays (only x and y matter): for
+    struct-of-arrays code, where stacking ``[..., 3]`` vectors would cost a copy."""
     a = dx * dx + dy * dy
     half_b = ox * dx + oy * dy
     c = ox * ox + oy * oy - radius * radius  # < 0 inside the pipe

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Literal, NamedTuple
+from typing import Any, Callable, Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -48,7 +48,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from sewer_jax.geometry import Pose
+from sewer_jax.geometry import Pose, ray_cylinder_xy, small_angle_rotation
 from sewer_jax.tracking.residuals import FREE, GAUGED, apply_delta, gauge_delta, \
     match_residuals, to_spec_gauge
 
@@ -86,6 +86,11 @@ class ChainConfig:
             motion costs as much as a residual of this many millimetres).
         tikhonov_weight: weight of a pull of every delta towards 0 (keeps ``JᵀJ`` positive
             definite whatever the data; tiny).
+        jacobian: how each Gauss–Newton step gets ``JᵀJ``: ``"closed-form"``
+            (:class:`ChainGaussNewton`, the match Jacobians written out) or
+            ``"coloured-jvp"`` (``optx.GaussNewton`` with the lineax solver
+            :class:`BlockTridiagonalNormalCholesky`, which recovers them from 12 JVPs of any
+            residual function of the chain's layout; slower, kept as the generic reference).
     """
 
     max_steps: int = 20
@@ -100,8 +105,11 @@ class ChainConfig:
     step_prior_weight: float = 1e-3
     weak_prior_weight: float = 1.0
     tikhonov_weight: float = 1e-4
+    jacobian: Literal["closed-form", "coloured-jvp"] = "closed-form"
 
     def validate(self) -> None:
+        if self.jacobian not in ("closed-form", "coloured-jvp"):
+            raise ValueError(f"jacobian must be 'closed-form' or 'coloured-jvp', got {self.jacobian!r}")
         if self.loss not in ("cauchy", "huber", "none"):
             raise ValueError(f"loss must be 'cauchy', 'huber' or 'none', got {self.loss!r}")
         if self.rounds < 1 or self.max_steps < 1:
@@ -188,6 +196,58 @@ def pair_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
         poses[:-1], poses[1:], problem.rays_a, problem.rays_b, problem.radius)
 
 
+def _wall_hit_jacobians(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array,
+                        radius) -> jax.Array:
+    """``∂p/∂delta`` ``[K, 6, 3, M]`` of the wall hits ``p`` of the rays ``[3, K, M]`` of
+    frames ``(R [K, 3, 3], t [K, 3])``, given ``dR[k, j] = ∂R_k/∂α_j``.
+
+    ``p = t + λ d`` with ``d = R·ray`` and ``λ`` such that ``p`` lies on the cylinder; moving
+    ``t`` or turning ``d`` slides ``p`` along the wall: ``dp = P (dt + λ dd)`` with the
+    oblique projection ``P v = v − d (n·v) / (n·d)`` onto the wall's tangent plane along the
+    ray (``n = (p_x, p_y, 0)`` the wall normal), from differentiating ``|p_xy|² = r²``.
+    Written per coordinate (arrays ``[K, M]``): XLA:CPU runs these tiny 3 × 3 products as
+    fused loops, where einsums over them become thousands of slow small matrix products.
+    """
+    def rotated(matrix):  # matrix [K, 3, 3] applied to every ray → 3 arrays [K, M]
+        return [sum(matrix[:, a, b, None] * rays[b] for b in range(3)) for a in range(3)]
+
+    d = rotated(R)
+    lam = ray_cylinder_xy(t[:, 0, None], t[:, 1, None], d[0], d[1], radius)
+    p = [t[:, a, None] + lam * d[a] for a in range(3)]
+    n_dot_d = p[0] * d[0] + p[1] * d[1]
+    # A ray along the axis never meets the wall (λ = inf): no derivative, rather than NaN.
+    meets = jnp.isfinite(lam) & (jnp.abs(n_dot_d) > 1e-12)
+    along = [jnp.where(meets, d[a] / jnp.where(meets, n_dot_d, 1.0), 0.0) for a in range(3)]
+    lam = jnp.where(meets, lam, 0.0)
+
+    def slide(v):  # P v for v = 3 arrays [K, M]
+        n_dot_v = p[0] * v[0] + p[1] * v[1]
+        return [v[a] - along[a] * n_dot_v for a in range(3)]
+
+    zero, one = jnp.zeros_like(lam), jnp.ones_like(lam)
+    columns = [slide([lam * c for c in rotated(dR[:, j])]) for j in range(3)]
+    columns += [slide([one, zero, zero]), slide([zero, one, zero]), [zero, zero, one]]
+    columns = [[jnp.where(meets, c, 0.0) for c in column] for column in columns]
+    # Frame-major: each frame's 6 × 3 × M block is contiguous for the products that follow.
+    return jnp.stack([jnp.stack(c, axis=1) for c in columns], axis=1)
+
+
+def _frame_rotation_derivatives(y: jax.Array, initial: Pose) -> jax.Array:
+    """``∂R_k/∂α_j`` ``[K, 3, 3, 3]`` (index j first) of every frame at the deltas ``y``."""
+    d_small = jax.vmap(jax.jacfwd(small_angle_rotation))(y[:, :3])  # [K, 3, 3, j]
+    return jnp.einsum("kabj,kbc->kjac", d_small, initial.R)
+
+
+def match_jacobians(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
+    """``∂(wall hit)/∂delta`` ``[K−1, 6, 3, M]`` (m per unit delta) of every match's ray in
+    frame ``k`` and in frame ``k+1``, in closed form (gauge slots not yet zeroed)."""
+    poses = gauged_poses(y, problem.initial)
+    dR = _frame_rotation_derivatives(y * free_mask(y.shape[0], y.dtype), problem.initial)
+    rays_a, rays_b = (jnp.moveaxis(r, -1, 0) for r in (problem.rays_a, problem.rays_b))
+    return (_wall_hit_jacobians(poses.R[:-1], poses.t[:-1], dR[:-1], rays_a, problem.radius),
+            _wall_hit_jacobians(poses.R[1:], poses.t[1:], dR[1:], rays_b, problem.radius))
+
+
 def chain_residuals(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
     """The weighted residual vector optimistix minimises, in the layout the solver expects.
 
@@ -232,6 +292,51 @@ def jacobian_blocks(operator: lx.AbstractLinearOperator) -> NormalBlocks:
     return NormalBlocks(JaT=pair[k_pair % _COLOURS, :, k_pair, :],
                         JbT=pair[(k_pair + 1) % _COLOURS, :, k_pair, :],
                         DT=frame[colour, :, jnp.arange(count), :])
+
+
+def _gram(x: jax.Array, z: jax.Array) -> jax.Array:
+    """``Σ_{c,m} x[k, i, c, m] z[k, j, c, m]`` → ``[K, 6, 6]``: a broadcast product reduced
+    in one fused loop (each frame's block stays in cache), which XLA:CPU runs several times
+    faster than the same contraction as a batched matrix product."""
+    return jnp.sum(x[:, :, None] * z[:, None, :], axis=(3, 4))
+
+
+def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
+                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``JᵀJ`` (diagonal and super-diagonal blocks, gauge-fixed as by
+    :func:`normal_equations`) and ``Jᵀr`` ``[K, 6]`` of :func:`chain_residuals` at ``y``
+    with residuals ``r`` — from the closed-form match Jacobians (:func:`match_jacobians`),
+    never from JVPs (each of the 12 would be a multiply-add pass over every match for one
+    column per pair)."""
+    count = y.shape[0]
+    free = free_mask(count, y.dtype)
+    scale = _prior_scale(problem.radius)
+    J_a, J_b = match_jacobians(y, problem)
+    weight = 1000.0 * problem.sqrt_weight[:, None, None, :]  # m → mm, robust weights
+    # Both frames' columns side by side, materialised once: one product below gives all
+    # three blocks, and XLA does not fuse (and repeat) the Jacobian computation into it.
+    J = jax.lax.optimization_barrier(jnp.concatenate(
+        [J_a * weight * free[:-1, :, None, None], -J_b * weight * free[1:, :, None, None]],
+        axis=1))                                                                   # [K−1, 12, 3, M]
+    gram = _gram(J, J)
+    pair, frame = residuals
+    matches = jnp.swapaxes(pair[:, :-FREE].reshape(count - 1, -1, 3), 1, 2)[:, None]  # [K−1, 1, 3, M]
+    projected = jnp.sum(J * matches, axis=(2, 3))                                  # [K−1, 12]
+    step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
+    tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
+    diagonal = jax.vmap(jnp.diag)
+
+    diag = diagonal(tikhonov_sq)
+    diag = diag.at[:-1].add(gram[:, :FREE, :FREE] + diagonal(step_sq * free[:-1]))
+    diag = diag.at[1:].add(gram[:, FREE:, FREE:] + diagonal(step_sq * free[1:]))
+    diag = diag.at[0].add(jnp.diag(1.0 - free[0]))
+    upper = gram[:, :FREE, FREE:] - diagonal(step_sq * free[:-1] * free[1:])
+
+    step_r = problem.step_weight[:, None] * scale * pair[:, -FREE:]  # ∂step/∂y_{k+1} · r
+    rhs = problem.tikhonov * scale * free * frame
+    rhs = rhs.at[:-1].add(projected[:, :FREE] - step_r * free[:-1])
+    rhs = rhs.at[1:].add(projected[:, FREE:] + step_r * free[1:])
+    return diag, upper, rhs
 
 
 def normal_equations(blocks: NormalBlocks) -> tuple[jax.Array, jax.Array]:
@@ -315,6 +420,17 @@ def marginal_covariance(factor: BlockCholesky) -> jax.Array:
     return jnp.concatenate([rest, last[None]], axis=0)
 
 
+def solve_normal(blocks: NormalBlocks, factor: BlockCholesky, residuals) -> jax.Array:
+    """``(JᵀJ)⁻¹ Jᵀ r`` for residuals ``r = (pair [K−1, P], frame [K, Q])``; frame 0's gauge
+    slots get 0."""
+    pair, frame = residuals
+    free = free_mask(blocks.DT.shape[0], blocks.DT.dtype)
+    rhs = jnp.einsum("kir,kr->ki", blocks.DT, frame)
+    rhs = rhs.at[:-1].add(jnp.einsum("kir,kr->ki", blocks.JaT, pair))
+    rhs = rhs.at[1:].add(jnp.einsum("kir,kr->ki", blocks.JbT, pair))
+    return block_solve(factor, rhs * free) * free
+
+
 class _ChainSolverState(eqx.Module):
     blocks: NormalBlocks
     factor: BlockCholesky
@@ -346,11 +462,7 @@ class BlockTridiagonalNormalCholesky(lx.AbstractLinearSolver):
             pair = jnp.einsum("kir,ki->kr", blocks.JaT, x[:-1]) \
                 + jnp.einsum("kir,ki->kr", blocks.JbT, x[1:])
             return (pair, jnp.einsum("kir,ki->kr", blocks.DT, x)), lx.RESULTS.successful, {}
-        pair, frame = vector
-        rhs = jnp.einsum("kir,kr->ki", blocks.DT, frame)
-        rhs = rhs.at[:-1].add(jnp.einsum("kir,kr->ki", blocks.JaT, pair))
-        rhs = rhs.at[1:].add(jnp.einsum("kir,kr->ki", blocks.JbT, pair))
-        return block_solve(state.factor, rhs * free) * free, lx.RESULTS.successful, {}
+        return solve_normal(blocks, state.factor, vector), lx.RESULTS.successful, {}
 
     def transpose(self, state: _ChainSolverState, options: dict[str, Any]):
         return _ChainSolverState(state.blocks, state.factor, not state.transposed), options
@@ -360,6 +472,54 @@ class BlockTridiagonalNormalCholesky(lx.AbstractLinearSolver):
 
     def assume_full_rank(self) -> bool:
         return False  # the gauge columns are zero: the safe answer for lineax's autodiff
+
+
+class _ChainDescentState(eqx.Module):
+    newton: jax.Array
+    result: optx.RESULTS
+
+
+class ChainNewtonDescent(optx.AbstractDescent):
+    """The Gauss–Newton step of the chain, ``(JᵀJ)⁻¹ Jᵀ r``, with ``JᵀJ`` and ``Jᵀr``
+    assembled from closed-form Jacobians (:func:`closed_form_normal`), factored by block
+    Cholesky.
+
+    optimistix hands a descent the residuals and a matrix-free Jacobian operator; this one
+    uses the residuals and, for the Jacobian, the problem it carries: the chain's structure
+    is known, so nothing is recovered from JVPs.
+    """
+
+    problem: ChainProblem
+
+    def init(self, y, f_info_struct) -> _ChainDescentState:
+        del f_info_struct
+        return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful)
+
+    def query(self, y, f_info, state) -> _ChainDescentState:
+        del state
+        diag, upper, rhs = closed_form_normal(y, self.problem, f_info.residual)
+        newton = block_solve(block_cholesky(diag, upper), rhs) * free_mask(y.shape[0], y.dtype)
+        return _ChainDescentState(newton, optx.RESULTS.successful)
+
+    def step(self, step_size, state: _ChainDescentState):
+        return -step_size * state.newton, state.result
+
+
+class ChainGaussNewton(optx.AbstractGaussNewton):
+    """optimistix Gauss–Newton (unit steps, Cauchy termination) with :class:`ChainNewtonDescent`."""
+
+    rtol: float
+    atol: float
+    norm: Callable[[Any], jax.Array]
+    descent: ChainNewtonDescent
+    search: optx.LearningRate
+    verbose: Callable[..., None]
+
+    def __init__(self, rtol: float, atol: float, problem: ChainProblem):
+        self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
+        self.descent = ChainNewtonDescent(problem)
+        self.search = optx.LearningRate(1.0)
+        self.verbose = lambda **kwargs: None
 
 
 # ---------------------------------------------------------------------- one round, summaries
@@ -386,8 +546,11 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
 @functools.partial(jax.jit, static_argnames="config")
 def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig):
     """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed."""
-    solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol,
-                              linear_solver=BlockTridiagonalNormalCholesky())
+    if config.jacobian == "closed-form":
+        solver = ChainGaussNewton(config.rtol, config.atol, problem)
+    else:
+        solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol,
+                                  linear_solver=BlockTridiagonalNormalCholesky())
     sol = optx.least_squares(chain_residuals, solver, y0, args=problem,
                              max_steps=config.max_steps, throw=False)
     return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
@@ -408,9 +571,8 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     weak_pair = (pair_inliers < config.min_inliers).astype(y.dtype)
     weak = touching(weak_pair) > 0
 
-    residuals, linear = jax.linearize(lambda v: chain_residuals(v, problem), y)
-    operator = lx.FunctionLinearOperator(linear, jax.ShapeDtypeStruct(y.shape, y.dtype))
-    factor = BlockTridiagonalNormalCholesky().init(operator, {}).factor
+    residuals = chain_residuals(y, problem)
+    factor = block_cholesky(*closed_form_normal(y, problem, residuals)[:2])
     weight = problem.sqrt_weight ** 2
     dof = jnp.maximum(3.0 * jnp.sum(weight) - (FREE * count - 2), 1.0)
     sigma0_sq = jnp.sum(weight * norm ** 2) / dof  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
