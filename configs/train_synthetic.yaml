@@ -6,7 +6,7 @@
 train:
   dataset: data/synthetic
   out: runs/frrn-synthetic
-  steps: 300
+  steps: 500
   batch_size: 1
   learning_rate: 1.0e-4
   loss: bootstrapped
