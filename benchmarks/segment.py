@@ -1,12 +1,15 @@
 """Segmentation speed: the FRRN training step in Flax NNX against the same network in PyTorch.
 
+Section ``conv``: the bottleneck alone — one full-resolution 3x3 convolution's forward, input
+gradient and weight gradient (XLA's kernels vs YNNPACK; PyTorch for scale).
+
 Section ``train``: one optimiser step (forward, bootstrapped cross-entropy, backward, Adam) at
 256x512 on random data, for each batch size, in JAX (jitted :func:`make_train_step`, with and
 without the YNNPACK kernels, each in its own process because XLA reads its flags once) and in
 PyTorch (an equivalent FRRN: same layers, widths, wrap padding and loss), both on this CPU.
 More sections (inference throughput) can be added to ``SECTIONS``.
 
-    python benchmarks/segment.py [--sections train] [--batch 1 2] [--repeat N] [--json FILE]
+    python benchmarks/segment.py [--sections train conv infer] [--batch 1 2] [--repeat N] [--json FILE]
 
 PyTorch is only needed here: ``pip install -e .[bench]``.
 """
@@ -55,15 +58,39 @@ def jax_train_step_ms(batch: int, repeat: int) -> dict:
             "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
-def jax_in_subprocess(batch: int, repeat: int, fast: bool) -> dict:
-    """:func:`jax_train_step_ms` in a fresh process (XLA flags are read once per process)."""
+def jax_conv_ms(repeat: int) -> dict:
+    """One wrap-padded 3x3 convolution 40 -> 24 channels at 256x512: forward, input gradient
+    and weight gradient alone (ms), the FRRN's most common full-resolution shape."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from sewer_jax.segment.frrn import WallConv
+
+    conv = WallConv(40, 24, 3, wrap=True, use_bias=False, rngs=nnx.Rngs(0))
+    graphdef, kernel = nnx.split(conv)
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((1, *SIZE, 40), np.float32))
+
+    def energy(kernel, x):
+        return jnp.sum(nnx.merge(graphdef, kernel, copy=True)(x) ** 2)
+
+    forward = jax.jit(lambda k, x: nnx.merge(graphdef, k, copy=True)(x))
+    grad_x = jax.jit(jax.grad(energy, argnums=1))
+    grad_w = jax.jit(jax.grad(energy, argnums=0))
+    return {name: timed(lambda f=f: jax.block_until_ready(f(kernel, x)), repeat)
+            for name, f in (("forward", forward), ("grad_input", grad_x),
+                            ("grad_weight", grad_w))}
+
+
+def jax_in_subprocess(function: str, args: tuple, fast: bool) -> dict:
+    """``function(*args)`` of this file in a fresh process (XLA reads its flags once)."""
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
             f"import json, segment; "
             + ("from sewer_jax.segment import use_fast_cpu_kernels; use_fast_cpu_kernels(); "
                if fast else "")
-            + f"print(json.dumps(segment.jax_train_step_ms({batch}, {repeat})))")
+            + f"print(json.dumps(segment.{function}(*{args!r})))")
     out = subprocess.run([sys.executable, "-c", code], env=env, check=True, text=True,
                          capture_output=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -175,8 +202,8 @@ def torch_train_step_ms(batch: int, repeat: int) -> dict:
 def bench_train(args) -> dict:
     rows = []
     for batch in args.batch:
-        jax_fast = jax_in_subprocess(batch, args.repeat, fast=True)
-        jax_plain = jax_in_subprocess(batch, args.repeat, fast=False)
+        jax_fast = jax_in_subprocess("jax_train_step_ms", (batch, args.repeat), fast=True)
+        jax_plain = jax_in_subprocess("jax_train_step_ms", (batch, args.repeat), fast=False)
         torch_row = torch_train_step_ms(batch, args.repeat)
         rows.append({"batch": batch, "jax_ynn_ms": jax_fast["ms"],
                      "jax_xla_ms": jax_plain["ms"], "torch_ms": torch_row["ms"],
@@ -193,10 +220,40 @@ def bench_train(args) -> dict:
     return {"size": list(SIZE), "repeat": args.repeat, "rows": rows}
 
 
+def torch_conv_ms(repeat: int) -> dict:
+    import torch
+    import torch.nn.functional as F
+
+    conv = torch.nn.Conv2d(40, 24, 3, padding=(1, 0), bias=False)
+    x = torch.randn(1, 40, *SIZE, requires_grad=True)
+
+    def forward_backward():
+        (conv(F.pad(x, (1, 1, 0, 0), mode="circular")) ** 2).sum().backward()
+
+    with torch.no_grad():
+        forward = timed(lambda: conv(F.pad(x, (1, 1, 0, 0), mode="circular")), repeat)
+    return {"forward": forward, "forward_backward": timed(forward_backward, repeat)}
+
+
+def bench_conv(args) -> dict:
+    """The step's bottleneck in isolation: one full-resolution convolution and its gradients."""
+    fast = jax_in_subprocess("jax_conv_ms", (args.repeat,), fast=True)
+    plain = jax_in_subprocess("jax_conv_ms", (args.repeat,), fast=False)
+    torch_row = torch_conv_ms(args.repeat)
+    print(f"3x3 conv 40 -> 24 at {SIZE[0]}x{SIZE[1]} (wrap), ms (median of {args.repeat})")
+    print(f"{'':14s} {'forward':>9s} {'grad input':>11s} {'grad weight':>12s}")
+    for label, row in (("JAX XLA", plain), ("JAX YNN", fast)):
+        print(f"{label:14s} {row['forward']:9.1f} {row['grad_input']:11.1f} "
+              f"{row['grad_weight']:12.1f}")
+    print(f"{'PyTorch':14s} {torch_row['forward']:9.1f}   forward + both gradients "
+          f"{torch_row['forward_backward']:.1f}")
+    return {"jax_xla": plain, "jax_ynn": fast, "torch": torch_row}
+
+
 # The inference section (metres of DN300 pipe per second) lives in segment_infer.py.
 from segment_infer import bench_infer  # noqa: E402
 
-SECTIONS = {"train": bench_train, "infer": bench_infer}
+SECTIONS = {"train": bench_train, "conv": bench_conv, "infer": bench_infer}
 
 
 def main(argv=None) -> dict:
