@@ -139,7 +139,8 @@ def cmd_evaluate_poses(args) -> int:
 
     from sewer_jax import io
     from sewer_jax.errors import InputError
-    from sewer_jax.tracking.evaluate import pose_errors
+    from sewer_jax.io._common import read_json_object
+    from sewer_jax.tracking.evaluate import local_axis_truth, pose_errors
 
     _config(args)
     truth = io.read_poses_csv(args.truth)
@@ -153,6 +154,16 @@ def cmd_evaluate_poses(args) -> int:
                              ("rotation", "rotation_deg", "deg")):
         print(f"{label:10s} {summary[key + '_median']:10.3f} {summary[key + '_max']:10.3f} {unit}")
     print(f"axial error at most {summary['axial_percent_of_distance_max']:.3f} % of the distance")
+    sections_file = args.truth.parent / "sections.json"
+    if sections_file.is_file():  # a synthetic truth: its pipe sections may be displaced
+        sections = read_json_object(sections_file).get("sections")
+        if not isinstance(sections, list) or not sections:
+            raise InputError("expected a non-empty list of sections", file=sections_file,
+                             key="sections")
+        local = pose_errors(estimate, local_axis_truth(truth, sections)).summary()
+        print(f"relative to the local pipe axis ({sections_file.name}): lateral median "
+              f"{local['lateral_mm_median']:.3f} mm, max {local['lateral_mm_max']:.3f} mm")
+        summary["local_axis"] = local
     if args.json:
         print(json.dumps(summary))
     return 0

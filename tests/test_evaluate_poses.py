@@ -11,7 +11,14 @@ from sewer_jax import io
 from sewer_jax.cli import main
 from sewer_jax.geometry import Pose
 from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory
-from sewer_jax.tracking.evaluate import align_gauge, pose_errors
+from sewer_jax.synth.wall.layout import PipeSection
+from sewer_jax.tracking.evaluate import (
+    LOCAL_AXIS_LOOKAHEAD_M,
+    align_gauge,
+    local_axis_truth,
+    pose_errors,
+    section_axis_offsets,
+)
 
 
 def rot_z(a):
@@ -54,3 +61,43 @@ def test_cli_evaluate_poses(tmp_path, capsys):
     io.write_poses_csv(tmp_path / "short.csv", truth[:5])
     assert main(["evaluate-poses", str(tmp_path / "short.csv"), str(tmp_path / "truth.csv")]) == 2
     assert "short.csv" in capsys.readouterr().err
+
+
+def test_truth_relative_to_displaced_pipe_sections(tmp_path, capsys):
+    """A camera that follows a displaced pipe section is exact relative to its local axis."""
+    truth = robot_trajectory(TrajectorySpec(count=12, seed=5))
+    z = np.asarray(truth.t)[:, 2]
+    joint = float(z[6]) + LOCAL_AXIS_LOOKAHEAD_M - 0.01  # frames 0-5 look at section 0
+    sections = [{"z0_m": None, "z1_m": joint, "axis_offset_mm": [0.0, 0.0]},
+                {"z0_m": joint, "z1_m": None, "axis_offset_mm": [3.0, -4.0]}]
+    offsets = section_axis_offsets(sections, z + LOCAL_AXIS_LOOKAHEAD_M)
+    assert np.allclose(offsets[:6], 0.0) and np.allclose(offsets[6:], [0.003, -0.004])
+    local = local_axis_truth(truth, sections)
+    follows_wall = Pose(truth.R, np.asarray(truth.t) - np.pad(offsets, ((0, 0), (0, 1))))
+    assert pose_errors(follows_wall, local).summary()["lateral_mm_max"] < 1e-9
+    assert pose_errors(follows_wall, truth).summary()["lateral_mm_max"] == pytest.approx(5.0, abs=0.01)
+
+    io.write_poses_csv(tmp_path / "poses.csv", truth)
+    io.write_poses_csv(tmp_path / "est.csv", follows_wall)
+    (tmp_path / "sections.json").write_text(json.dumps({"sections": sections}))
+    assert main(["evaluate-poses", str(tmp_path / "est.csv"), str(tmp_path / "poses.csv"),
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["lateral_mm_max"] == pytest.approx(5.0, abs=0.01)
+    assert report["local_axis"]["lateral_mm_max"] < 1e-6
+    (tmp_path / "sections.json").write_text(json.dumps({"sections": []}))
+    assert main(["evaluate-poses", str(tmp_path / "est.csv"), str(tmp_path / "poses.csv")]) == 2
+    assert "sections.json" in capsys.readouterr().err
+
+
+def test_section_axes_follow_the_painted_offsets():
+    """The synthetic wall's section offset raises the wall towards the axis at its clock
+    angle, so that section's axis lies on the opposite side."""
+    from sewer_jax.synth.inspection import section_axes
+
+    section = PipeSection(z0_m=-np.inf, z1_m=np.inf, brightness=1.0, tint=(1.0, 1.0, 1.0),
+                          offset_mm=2.0, offset_dir_deg=90.0)  # wall raised at 3 o'clock (+x)
+    layout = type("Layout", (), {"sections": (section,)})()
+    (axis,) = section_axes(layout)["sections"]
+    assert axis["z0_m"] is None and axis["z1_m"] is None
+    np.testing.assert_allclose(axis["axis_offset_mm"], [-2.0, 0.0], atol=1e-12)

@@ -166,6 +166,28 @@ class RollingWall:
             pad_to_rows=max(min_sections, last - first + 1) * self.section_rows)
 
 
+def section_axes(layout) -> dict:
+    """Where each pipe section's axis lies (``truth/sections.json``).
+
+    A section's radial offset (:class:`~sewer_jax.synth.wall.PipeSection`) raises the wall by
+    ``offset_mm · cos(θ − φ)`` towards the axis (φ = ``offset_dir_deg``): it is the nominal
+    cylinder moved by ``offset_mm`` *away* from clock angle φ, to first order. Its axis thus
+    sits at ``−offset_mm · (sin φ, −cos φ)`` in world (x, y) (SPEC §1 clock angles).
+    """
+    sections = []
+    for section in layout.sections:
+        phi = math.radians(section.offset_dir_deg)
+        axis = [-section.offset_mm * math.sin(phi), section.offset_mm * math.cos(phi)]
+        sections.append({"z0_m": None if math.isinf(section.z0_m) else section.z0_m,
+                         "z1_m": None if math.isinf(section.z1_m) else section.z1_m,
+                         "axis_offset_mm": axis, "offset_mm": section.offset_mm,
+                         "offset_dir_deg": section.offset_dir_deg})
+    return {"format": "sewer-jax/sections@1",
+            "note": "pipe sections between joints and where each one's axis lies in world "
+                    "(x, y), mm; evaluate-poses reports errors against these local axes too",
+            "sections": sections}
+
+
 def _wall_spec(spec: SynthSpec, poses: Pose) -> WallSpec:
     preset = PRESETS[spec.preset]
     z_end = float(np.max(poses.t[:, 2])) + _END_MARGIN_M
@@ -231,6 +253,7 @@ def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: f
 
     truth = out / "truth"
     io.write_poses_csv(truth / "poses.csv", poses)
+    io.atomic_write_json(truth / "sections.json", section_axes(layout))
     section_rows = io.rows_per_section(grid, section_m)
     io.write_mosaic(truth, truth_rgb, grid, spec.diameter_mm, stem="wall", section_rows=section_rows,
                     extra={"material": spec.material, "seed": spec.seed})

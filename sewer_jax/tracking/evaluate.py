@@ -4,6 +4,13 @@ A cylinder does not tell where along its axis, or at what roll about it, the pat
 estimate is first turned about and shifted along the axis to fit the truth best (the gauge
 alignment), then compared frame by frame: lateral (x, y) distance, axial (z) distance and the
 rotation angle between the camera orientations.
+
+Real pipes are not one cylinder: each piece between two joints may sit a few millimetres off
+(a displaced joint). A camera can only be located relative to the wall it sees, so for a
+synthetic inspection whose truth lists its pipe sections (``truth/sections.json``, written by
+:mod:`sewer_jax.synth.inspection`) the truth can also be expressed relative to the *local*
+pipe axis: the axis of the section the camera's sharp ring looks at
+(:func:`local_axis_truth`). Both are reported; the nominal axis stays the default.
 """
 
 from __future__ import annotations
@@ -13,6 +20,32 @@ import dataclasses
 import numpy as np
 
 from sewer_jax.geometry import Pose
+
+
+#: where along the pipe, ahead of a camera, the wall that locates it lies (the middle of the
+#: band the features are tracked in, tracking.features: 2–20 cm)
+LOCAL_AXIS_LOOKAHEAD_M = 0.1
+
+
+def section_axis_offsets(sections: list[dict], z: np.ndarray) -> np.ndarray:
+    """World (x, y) of the pipe axis at axial positions ``z`` (metres) → ``[N, 2]`` metres.
+
+    ``sections``: ``{"z0_m", "z1_m", "axis_offset_mm": [x, y]}`` in order along the pipe
+    (``z0_m`` of the first and ``z1_m`` of the last may be None: open-ended).
+    """
+    z = np.asarray(z, np.float64)
+    starts = np.array([-np.inf if s["z0_m"] is None else s["z0_m"] for s in sections])
+    offsets = np.array([s["axis_offset_mm"] for s in sections], np.float64) / 1000.0
+    index = np.clip(np.searchsorted(starts, z, side="right") - 1, 0, len(sections) - 1)
+    return offsets[index]
+
+
+def local_axis_truth(truth: Pose, sections: list[dict],
+                     lookahead_m: float = LOCAL_AXIS_LOOKAHEAD_M) -> Pose:
+    """The true poses relative to the axis of the pipe section each camera looks at."""
+    t = np.array(truth.t, np.float64)
+    t[:, :2] -= section_axis_offsets(sections, t[:, 2] + lookahead_m)
+    return Pose(np.asarray(truth.R, np.float64), t)
 
 
 def _rot_z(angle: float) -> np.ndarray:
