@@ -3,13 +3,23 @@ normal-equation solver) against scipy.optimize.least_squares (trf, jac_sparsity 
 chain structure, the same jitted residuals), on synthetic chains with 200 matches a pair.
 
 Both minimise the same plain least-squares objective (one round, no robust loss), so the
-comparison is per iteration and per solve. scipy is timed for K ≤ 1000 only (it takes
-minutes beyond). Peak RSS is the process's high-water mark after each case (it only grows).
+comparison is per iteration and per solve. Side by side: our default (``ChainGaussNewton``,
+closed-form Jacobians), the generic route (``optx.GaussNewton`` + the lineax block solver,
+Jacobian blocks from 12 coloured JVPs), optimistix's default Gauss-Newton (lineax's
+AutoLinearSolver: a dense QR, K ≤ 100 only: ~29 GB at K = 1000) and scipy (K ≤ 1000: it
+takes minutes beyond). Peak RSS is the process's high-water mark after each case.
+
+    python benchmarks/chain.py [--frames K ...] [--out FILE] [--json] [--no-scipy]
+
+``--json`` prints, as the last line, one JSON object for the last K with at least
+``ms_per_iteration`` and ``scipy_ms_per_iteration``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import resource
 import time
 from pathlib import Path
@@ -17,6 +27,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import scipy.optimize
 import scipy.sparse
 
@@ -28,7 +39,9 @@ from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 MATCHES = 200
 RADIUS = 0.15
 SCIPY_MAX_FRAMES = 1000
+DENSE_MAX_FRAMES = 100
 PLAIN = ChainConfig(rounds=1, loss="none", min_inliers=0)
+GENERIC = dataclasses.replace(PLAIN, jacobian="coloured-jvp")
 
 
 def peak_rss_mb() -> float:
@@ -56,21 +69,49 @@ def chain_sparsity(count: int, rows_per_pair: int) -> scipy.sparse.csr_matrix:
     return pattern.tocsr()[:, np.r_[0, 1, 3, 4, 6:6 * count]]
 
 
+def _flat_problem(initial, rays_a, rays_b, mask):
+    """The plain objective as a function of the 6K − 2 free unknowns → one residual vector."""
+    count = len(initial.t)
+    problem, _ = make_problem(initial, rays_a, rays_b, mask, RADIUS)
+    problem = problem._replace(step_weight=jnp.full(count - 1, PLAIN.step_prior_weight),
+                               tikhonov=jnp.asarray(PLAIN.tikhonov_weight))
+    free = np.r_[0, 1, 3, 4, 6:6 * count]
+
+    def flat(x):
+        y = jnp.zeros(6 * count, x.dtype).at[jnp.asarray(free)].set(x).reshape(count, 6)
+        return jnp.concatenate([r.ravel() for r in chain_residuals(y, problem)])
+    return flat, len(free)
+
+
+def time_optx_dense(initial, rays_a, rays_b, mask) -> dict:
+    """optimistix's Gauss-Newton as it comes (dense QR of the materialised Jacobian)."""
+    with jax.enable_x64(True):
+        flat, unknowns = _flat_problem(initial, rays_a, rays_b, mask)
+        solver = optx.GaussNewton(rtol=PLAIN.rtol, atol=PLAIN.atol)
+        @jax.jit
+        def solve(x0):
+            sol = optx.least_squares(lambda x, _: flat(x), solver, x0,
+                                     max_steps=PLAIN.max_steps, throw=False)
+            return sol.value, sol.stats["num_steps"]
+
+        x0 = jnp.zeros(unknowns)
+        jax.block_until_ready(solve(x0))
+        start = time.perf_counter()
+        value, steps = jax.block_until_ready(solve(x0))
+        total = (time.perf_counter() - start) * 1000.0
+        steps = int(steps)
+    return {"solve_ms": total, "iterations": steps, "ms_per_iteration": total / max(steps, 1),
+            "cost": float(0.5 * jnp.sum(flat(value) ** 2))}
+
+
 def time_scipy(initial, rays_a, rays_b, mask) -> dict:
     count = len(initial.t)
     with jax.enable_x64(True):
-        problem, _ = make_problem(initial, rays_a, rays_b, mask, RADIUS)
-        problem = problem._replace(step_weight=jnp.full(count - 1, PLAIN.step_prior_weight),
-                                   tikhonov=jnp.asarray(PLAIN.tikhonov_weight))
-        free = np.r_[0, 1, 3, 4, 6:6 * count]
-
-        @jax.jit
-        def flat(x):
-            y = jnp.zeros(6 * count, x.dtype).at[free].set(x).reshape(count, 6)
-            return jnp.concatenate([r.ravel() for r in chain_residuals(y, problem)])
+        flat, unknowns = _flat_problem(initial, rays_a, rays_b, mask)
+        flat = jax.jit(flat)
 
         fun = lambda x: np.asarray(flat(jnp.asarray(x)))  # noqa: E731
-        x0 = np.zeros(len(free))
+        x0 = np.zeros(unknowns)
         fun(x0)
         rows = (flat(x0).shape[0] - 6 * count) // (count - 1)
         sparsity = chain_sparsity(count, rows)
@@ -85,7 +126,9 @@ def time_scipy(initial, rays_a, rays_b, mask) -> dict:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, nargs="*", default=[100, 1000, 5000])
-    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--out", type=Path, default=None, help="write all results as JSON here")
+    parser.add_argument("--json", action="store_true",
+                        help="print the last K's numbers as one JSON object (last line)")
     parser.add_argument("--no-scipy", action="store_true")
     args = parser.parse_args(argv)
     rows = []
@@ -94,22 +137,37 @@ def main(argv: list[str] | None = None) -> None:
         initial = perturb(truth, seed=1)
         row = {"frames": count, "matches_per_pair": MATCHES,
                "jax_plain": time_jax(initial, rays_a, rays_b, mask, PLAIN),
+               "jax_generic": time_jax(initial, rays_a, rays_b, mask, GENERIC),
                "jax_robust_default": time_jax(initial, rays_a, rays_b, mask, ChainConfig())}
         row["rss_after_jax_mb"] = peak_rss_mb()
+        if count <= DENSE_MAX_FRAMES:
+            row["optx_dense_qr"] = time_optx_dense(initial, rays_a, rays_b, mask)
         if not args.no_scipy and count <= SCIPY_MAX_FRAMES:
             row["scipy_trf"] = time_scipy(initial, rays_a, rays_b, mask)
             row["rss_after_scipy_mb"] = peak_rss_mb()
         rows.append(row)
         print_row(row)
-    write_results(args.json, {"benchmark": "chain", "results": rows})
+    write_results(args.out, {"benchmark": "chain", "results": rows})
+    if args.json:
+        last = rows[-1]
+        print(json.dumps({
+            "frames": last["frames"], "matches_per_pair": MATCHES,
+            "ms_per_iteration": last["jax_plain"]["ms_per_iteration"],
+            "solve_ms": last["jax_plain"]["solve_ms"],
+            "generic_ms_per_iteration": last["jax_generic"]["ms_per_iteration"],
+            "scipy_ms_per_iteration": last.get("scipy_trf", {}).get("ms_per_iteration"),
+            "scipy_solve_ms": last.get("scipy_trf", {}).get("solve_ms"),
+            "optx_dense_ms_per_iteration": last.get("optx_dense_qr", {}).get("ms_per_iteration"),
+            "peak_rss_mb": peak_rss_mb()}))
 
 
 def print_row(row: dict) -> None:
     def cell(key):
         r = row.get(key)
         return "—" if r is None else f"{r['ms_per_iteration']:9.1f} ms/it {r['solve_ms']:9.0f} ms ({r['iterations']} it)"
-    print(f"K={row['frames']:5d}  jax GN plain: {cell('jax_plain')} | jax robust (4 rounds): "
-          f"{cell('jax_robust_default')} | scipy trf: {cell('scipy_trf')} | peak RSS "
+    print(f"K={row['frames']:5d}  jax GN plain: {cell('jax_plain')} | generic (JVP blocks): "
+          f"{cell('jax_generic')} | jax robust (4 rounds): {cell('jax_robust_default')} | "
+          f"optx dense QR: {cell('optx_dense_qr')} | scipy trf: {cell('scipy_trf')} | peak RSS "
           f"{max(row['rss_after_jax_mb'], row.get('rss_after_scipy_mb', 0)):.0f} MB", flush=True)
 
 
