@@ -36,6 +36,12 @@ tracking:
   min_inliers: 12
   # global chain: robust reweighting rounds
   chain_rounds: 4
+  # matching: motions below this many detection-unroll pixels are fixed patterns, not the wall (3 px = 4.7 mm for DN300; keep it below a wheel slip)
+  min_shift_px: 3.0
+  # frame pairs whose unrolls differ by less than this median grey level are still (a stop, a duplicate): no motion
+  still_grey: 3.0
+  # flag a frame whose estimated step differs from the odometer's spacing by more than this fraction of it (slip, skipped frame)
+  odometry_tolerance: 0.5
 
 # Stitching frames into the pipe mosaic (SPEC §4).
 stitch:
