@@ -40,6 +40,25 @@ def machine() -> dict:
             "opencv": cv2.__version__, "numpy": np.__version__, "opencv_threads": cv2.getNumThreads()}
 
 
+def in_fresh_process(module: str, function: str, args: tuple, *, fast_cpu_kernels: bool) -> dict:
+    """``module.function(*args)`` (a benchmark script's function returning a JSON-able dict)
+    in a fresh Python process: XLA reads its flags once per process, so comparing kernel
+    options needs one process each. ``fast_cpu_kernels`` opts into
+    :func:`sewer_jax.segment.use_fast_cpu_kernels` there."""
+    import subprocess
+
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+            f"import json, {module}; "
+            + ("from sewer_jax.segment import use_fast_cpu_kernels; use_fast_cpu_kernels(); "
+               if fast_cpu_kernels else "")
+            + f"print(json.dumps({module}.{function}(*{args!r})))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, text=True,
+                         capture_output=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def write_results(path: Path | None, results: dict) -> None:
     """Write ``results`` (plus the machine) as JSON to ``path``, if one is given."""
     if path is None:

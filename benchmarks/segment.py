@@ -17,15 +17,12 @@ PyTorch is only needed here: ``pip install -e .[bench]``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from common import timed, write_results
+from common import in_fresh_process, timed, write_results
 
 SIZE = (256, 512)
 
@@ -84,16 +81,7 @@ def jax_conv_ms(repeat: int) -> dict:
 
 def jax_in_subprocess(function: str, args: tuple, fast: bool) -> dict:
     """``function(*args)`` of this file in a fresh process (XLA reads its flags once)."""
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
-            f"import json, segment; "
-            + ("from sewer_jax.segment import use_fast_cpu_kernels; use_fast_cpu_kernels(); "
-               if fast else "")
-            + f"print(json.dumps(segment.{function}(*{args!r})))")
-    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, text=True,
-                         capture_output=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    return in_fresh_process("segment", function, args, fast_cpu_kernels=fast)
 
 
 # ---------------------------------------------------------------------- PyTorch

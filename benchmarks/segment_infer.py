@@ -15,16 +15,13 @@ for comparison. Each setting runs in its own process, because XLA reads its flag
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from common import timed, write_results
+from common import in_fresh_process, timed, write_results
 
 DIAMETER_MM = 300.0
 COLS = 1200
@@ -75,16 +72,8 @@ def infer_throughput(metres: float, batch: int, repeat: int) -> dict:
 
 def in_subprocess(metres: float, batch: int, repeat: int, fast: bool) -> dict:
     """:func:`infer_throughput` in a fresh process (with or without the YNNPACK kernels)."""
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
-            "import json, segment_infer; "
-            + ("from sewer_jax.segment import use_fast_cpu_kernels; use_fast_cpu_kernels(); "
-               if fast else "")
-            + f"print(json.dumps(segment_infer.infer_throughput({metres}, {batch}, {repeat})))")
-    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, text=True,
-                         capture_output=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    return in_fresh_process("segment_infer", "infer_throughput", (metres, batch, repeat),
+                            fast_cpu_kernels=fast)
 
 
 def bench_infer(args) -> dict:
