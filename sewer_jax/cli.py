@@ -84,6 +84,24 @@ def cmd_unroll(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from sewer_jax import io
+    from sewer_jax.run import run_inspection
+
+    config = _with_stitch_flags(_config(args), args)
+    inspection = io.load_inspection(args.inspection)
+    started = time.perf_counter()
+    result = run_inspection(inspection, args.out, config, poses=args.poses,
+                            checkpoint=args.checkpoint, progress=_progress,
+                            log=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
+    stages = ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in result.seconds.items())
+    reused = f" (reused: {', '.join(result.reused)})" if result.reused else ""
+    print(f"report: {result.report_html}")
+    print(f"{inspection.frame_count} frames in {time.perf_counter() - started:.1f} s: "
+          f"{stages}{reused}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from sewer_jax.demo import run_demo
 
@@ -336,6 +354,24 @@ def build_parser() -> argparse.ArgumentParser:
                             help=f"switch off {what} (stitch.{step}=false), for comparison")
     _add_config_options(unroll)
     unroll.set_defaults(run=cmd_unroll)
+
+    run = commands.add_parser(
+        "run", help="the whole pipeline: poses, mosaic, labels, observations, report.html",
+        description="Estimate the camera path, stitch the mosaic, segment it, list the "
+                    "observations and write report.html into --out. Resumable: run it again "
+                    "on the same folder and the finished stages are reused (run.json).")
+    run.add_argument("inspection", metavar="INSPECTION", type=Path,
+                     help="inspection folder (or its inspection.json)")
+    run.add_argument("--out", metavar="DIR", type=Path, required=True, help="run folder")
+    run.add_argument("--poses", metavar="estimated|axis|FILE", default="estimated",
+                     help="camera poses: estimated from the frames (default), the axis "
+                          "assumption, or a poses.csv")
+    run.add_argument("--checkpoint", metavar="P", type=Path,
+                     help="segmentation model (*.frrn; default: the shipped one)")
+    for step in ("lighting", "seam", "poisson"):
+        run.add_argument(f"--no-{step}", action="store_true", help=f"stitch without {step}")
+    _add_config_options(run)
+    run.set_defaults(run=cmd_run)
 
     demo = commands.add_parser(
         "demo", help="render the analytic test pipe and unroll it two ways",

@@ -1,0 +1,119 @@
+"""The whole pipeline on one inspection: poses → mosaic → labels → observations and report.
+
+Each stage reads what the one before wrote into the run folder and writes its own outputs
+atomically (SPEC §4). ``run.json`` in the folder records which stages finished, how long each
+took and what they ran on (the inspection and the configuration). Running again on the same
+folder reuses every finished stage and continues with the first unfinished one, so an
+interrupted run (a crash, Ctrl-C, a lost session) resumes where it stopped; a different
+inspection, configuration, pose source or model starts the run afresh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from os import PathLike
+from pathlib import Path
+from typing import Callable
+
+from sewer_jax import __version__, io
+from sewer_jax.config import Config, config_to_dict
+from sewer_jax.errors import InputError
+from sewer_jax.io._common import read_json_object
+from sewer_jax.pipeline import resolve_poses, run_unroll
+
+STAGES = ("poses", "mosaic", "labels", "report")
+RUN_JSON = "run.json"
+ProgressFactory = Callable[[str, str], Callable[[int, int], None]]
+
+
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+    """Where the run's outputs are and what each stage cost."""
+
+    out_dir: Path
+    report_html: Path
+    seconds: dict[str, float]   # per stage, this run or the one that finished it
+    reused: tuple[str, ...]     # stages finished by an earlier run
+
+
+def _identity(inspection: io.Inspection, config: Config, poses: str,
+              checkpoint: str | PathLike | None) -> dict:
+    """What the stages' outputs depend on: a run folder made from anything else is stale."""
+    return {"inspection": str(inspection.root.resolve()), "poses": str(poses),
+            "checkpoint": None if checkpoint is None else str(Path(checkpoint).resolve()),
+            "config": config_to_dict(config)}
+
+
+def _load_state(path: Path, identity: dict) -> dict:
+    if path.is_file():
+        try:
+            state = read_json_object(path)
+        except InputError:  # a damaged record only costs a fresh run
+            state = {}
+        if state.get("identity") == identity:
+            return state
+    return {"identity": identity, "stages": {}}
+
+
+def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: Config, *,
+                   poses: str = "estimated", checkpoint: str | PathLike | None = None,
+                   progress: ProgressFactory | None = None,
+                   log: Callable[[str], None] = lambda _: None) -> RunResult:
+    """Run (or resume) every stage on ``inspection`` into ``out_dir``.
+
+    ``poses``: ``"estimated"`` (default), ``"axis"`` or a poses.csv; ``checkpoint``: the FRRN
+    model (default: the shipped one); ``progress(stage, unit)`` makes a progress callback for
+    a stage; ``log`` receives one line per stage.
+    """
+    from sewer_jax.report.run import report_run
+    from sewer_jax.segment.infer import segment_run
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state_file = out / RUN_JSON
+    state = _load_state(state_file, _identity(inspection, config, poses, checkpoint))
+    done = state["stages"]
+    reporter = progress or (lambda stage, unit: None)
+
+    def estimate():
+        resolved, _ = resolve_poses(inspection, poses, config, out,
+                                    progress=reporter("match", "pairs"))
+        io.write_poses_csv(out / "poses.csv", resolved)
+
+    def mosaic():
+        resolved = io.read_poses_csv(out / "poses.csv", expected_count=inspection.frame_count)
+        run_unroll(inspection, resolved, out, config, poses_source=str(poses),
+                   progress=reporter("unroll", "frames"))
+
+    def labels():
+        cfg = config.segment
+        segment_run(out, checkpoint, tile_rows=cfg.chunk_rows, overlap_rows=cfg.overlap_rows,
+                    batch=cfg.tiles_per_batch, overlay_alpha=cfg.overlay_alpha,
+                    progress=reporter("segment", "tiles"))
+
+    def report():
+        report_run(out, inspection_dir=inspection.root, config=config)
+
+    outputs = {"poses": "poses.csv", "mosaic": "mosaic.json", "labels": "labels.json",
+               "report": "report.html"}
+    steps = {"poses": estimate, "mosaic": mosaic, "labels": labels, "report": report}
+    seconds, reused = {}, []
+    for stage in STAGES:
+        finished = stage in done and (out / outputs[stage]).is_file()
+        if finished:
+            seconds[stage] = float(done[stage]["seconds"])
+            reused.append(stage)
+            log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")
+            continue
+        # Everything after a stage that runs again depends on it: forget those.
+        for later in STAGES[STAGES.index(stage):]:
+            done.pop(later, None)
+        started = time.perf_counter()
+        steps[stage]()
+        seconds[stage] = time.perf_counter() - started
+        done[stage] = {"seconds": seconds[stage], "output": outputs[stage]}
+        io.atomic_write_json(state_file, {**state, "sewer_jax_version": __version__})
+        log(f"{stage}: {seconds[stage]:.1f} s")
+    return RunResult(out_dir=out, report_html=out / "report.html", seconds=seconds,
+                     reused=tuple(reused))

@@ -1,0 +1,74 @@
+"""sewer-jax run: the whole pipeline into one folder, and resuming an interrupted run."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from flax import nnx
+
+from sewer_jax import io
+from sewer_jax.cli import main
+from sewer_jax.segment import checkpoint, frrn
+from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+
+FAST = ["--set", "unroll.cols=300"]  # a small mosaic: the stages, not their cost, are tested
+
+
+@pytest.fixture(scope="module")
+def inspection(tmp_path_factory):
+    return write_synthetic_inspection(tmp_path_factory.mktemp("run") / "pipe",
+                                      SynthSpec(frames=5, seed=2, preset="easy", size_px=320))
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    options = dict(base_filters=4, residual_filters=4, frrus_per_level=1, wrap=True)
+    path = tmp_path_factory.mktemp("model") / "tiny.frrn"
+    checkpoint.save_model(path, frrn.FRRN(**options, rngs=nnx.Rngs(0)), {
+        "model": options, "input_size": [32, 64],
+        "preprocessing": {"colour": "ycbcr", "window": 15, "min_std": 0.05}})
+    return path
+
+
+def test_run_writes_every_output_and_resumes_after_an_interruption(inspection, tiny_model,
+                                                                   tmp_path, monkeypatch,
+                                                                   capsys):
+    out = tmp_path / "run"
+    args = ["run", str(inspection), "--out", str(out), "--poses",
+            str(inspection / "truth" / "poses.csv"), "--checkpoint", str(tiny_model), *FAST]
+
+    import sewer_jax.segment.infer as infer
+
+    def interrupted(*_, **__):
+        raise KeyboardInterrupt
+    with monkeypatch.context() as patch:  # the run dies while segmenting
+        patch.setattr(infer, "segment_run", interrupted)
+        assert main(args) == 130  # Ctrl-C's exit code
+    state = json.loads((out / "run.json").read_text())
+    assert set(state["stages"]) == {"poses", "mosaic"}
+    assert not (out / "labels.json").exists() and not (out / "report.html").exists()
+    mosaic_written = (out / "mosaic.png").stat().st_mtime_ns
+
+    capsys.readouterr()
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "poses: reused" in err and "mosaic: reused" in err
+    assert (out / "mosaic.png").stat().st_mtime_ns == mosaic_written
+    for name in ("poses.csv", "mosaic.json", "labels.json", "overlay.png", "observations.csv",
+                 "observations.json", "report.html"):
+        assert (out / name).is_file(), name
+    assert set(json.loads((out / "run.json").read_text())["stages"]) == {
+        "poses", "mosaic", "labels", "report"}
+
+    # A changed configuration is a different run: nothing is reused.
+    capsys.readouterr()
+    assert main(args + ["--set", "report.continuous_m=0.5"]) == 0
+    assert "reused" not in capsys.readouterr().err
+
+
+def test_run_rejects_a_broken_inspection(tmp_path, capsys):
+    (tmp_path / "pipe").mkdir()
+    (tmp_path / "pipe" / "inspection.json").write_text('{"format": "sewer-jax/inspection@1"}')
+    assert main(["run", str(tmp_path / "pipe"), "--out", str(tmp_path / "out")]) == 2
+    assert "inspection.json" in capsys.readouterr().err
