@@ -344,9 +344,10 @@ def build_parser() -> argparse.ArgumentParser:
     unroll.add_argument("inspection", metavar="INSPECTION", type=Path,
                         help="inspection folder (or its inspection.json)")
     unroll.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
-    unroll.add_argument("--poses", metavar="axis|FILE", default="axis",
-                        help="'axis' (camera on the pipe axis, the commercial assumption) or a "
-                             "poses.csv, e.g. INSPECTION/truth/poses.csv (default: axis)")
+    unroll.add_argument("--poses", metavar="estimated|axis|FILE", default="estimated",
+                        help="'estimated' from the frames (default; also writes path.png and "
+                             "tracking.json), 'axis' (camera on the pipe axis, the commercial "
+                             "assumption) or a poses.csv, e.g. INSPECTION/truth/poses.csv")
     for step, what in (("lighting", "the per-frame lighting correction"),
                        ("seam", "the optimal seam (cut straight at the band boundary)"),
                        ("poisson", "the Poisson blending of the seams")):

@@ -68,9 +68,9 @@ def test_unroll_with_true_poses_writes_poses_and_mosaic(inspection, tmp_path, ca
     assert "mosaic.png" in stdout
 
 
-def test_unroll_axis_default_and_sections(inspection, tmp_path, capsys):
+def test_unroll_axis_poses_and_sections(inspection, tmp_path, capsys):
     out = tmp_path / "axis"
-    code, _, _ = run(capsys, "unroll", inspection, "--out", out, *SMALL,
+    code, _, _ = run(capsys, "unroll", inspection, "--out", out, "--poses", "axis", *SMALL,
                      "--set", "stitch.section_m=0.1")
     assert code == 0
     poses = io.read_poses_csv(out / "poses.csv")

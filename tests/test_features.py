@@ -164,3 +164,14 @@ def test_match_sequence_streams_like_match_features(inspection, detected):
     np.testing.assert_array_equal(streamed.counts, batch.counts)
     np.testing.assert_allclose(streamed.rays_b, batch.rays_b)
     assert streamed.detect_ms > 0 and streamed.match_ms > 0
+
+
+def test_refinement_wraps_a_guess_that_crosses_the_seam(detected):
+    """A displacement predicted from neighbours can carry a guess past column ``cols``; it is
+    the same wall as that column minus ``cols``."""
+    a, b = detected[0], detected[1]
+    points = a.rc[:30]
+    plain = F.refine(a, b, points, points, 3.0, CONFIG.patch_px)
+    across = F.refine(a, b, points, points + [0.0, a.cols], 3.0, CONFIG.patch_px)
+    np.testing.assert_allclose(across[0], plain[0])
+    np.testing.assert_allclose(across[1], plain[1])

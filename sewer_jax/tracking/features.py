@@ -528,7 +528,9 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
     """
     f = a.scale
     h, s = int(patch_px * f), int(math.ceil(radius * f))
-    out, ncc = guess_b.astype(np.float64).copy(), np.full(rc_a.shape[0], -1.0)
+    guess_b = np.array(guess_b, np.float64)
+    guess_b[:, 1] = np.mod(guess_b[:, 1], b.cols)  # a predicted position may cross the seam
+    out, ncc = guess_b.copy(), np.full(rc_a.shape[0], -1.0)
     for i, ((ra, ca), (gr, gc)) in enumerate(zip(rc_a * f, guess_b)):
         gr, gc = gr * f, gc * f
         if not (_inside(a, ra, ca, h) and _inside(b, gr, gc, h + s)):
