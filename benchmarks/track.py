@@ -1,0 +1,75 @@
+"""Whole tracking throughput: features + matching + pairs + chain on 1024 × 1024 frames.
+
+A synthetic 'paper' inspection is rendered once (or reused from ``--data``), then
+:func:`sewer_jax.tracking.estimate.estimate_poses` runs on it twice (the first run compiles);
+the second is timed stage by stage. The issue's goal is ≥ 5 frames/s on this CPU, the rate a
+scanning robot takes images at. Reported: seconds per stage, frames per second overall and
+per stage, and the pose errors of that run against the truth.
+
+    python benchmarks/track.py [--frames N] [--size PX] [--data DIR] [--out FILE] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+from pathlib import Path
+
+from common import write_results
+
+from sewer_jax import io
+from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+from sewer_jax.tracking.estimate import estimate_poses
+from sewer_jax.tracking.evaluate import pose_errors
+
+GOAL_FPS = 5.0
+
+
+def inspection(data: Path, frames: int, size: int, seed: int) -> Path:
+    folder = data / f"track-paper-{frames}-{size}-{seed}"
+    if not (folder / "truth" / "poses.csv").exists():
+        write_synthetic_inspection(folder, SynthSpec(frames=frames, seed=seed, preset="paper",
+                                                     size_px=size))
+    return folder
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--size", type=int, default=1024)
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--data", type=Path, default=Path("/tmp/sewer-jax-bench"))
+    parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    parser.add_argument("--json", action="store_true", help="print them as the last line")
+    args = parser.parse_args(argv)
+
+    ins = io.load_inspection(inspection(args.data, args.frames, args.size, args.seed))
+    truth = io.read_poses_csv(ins.truth_dir / "poses.csv", ins.frame_count)
+    frames = [ins.frames[k] for k in range(ins.frame_count)]  # decoded once: not tracking's cost
+    estimate_poses(frames, ins.camera, ins.diameter_mm, ins.spacing_mm)  # compile
+    start = time.perf_counter()
+    estimate = estimate_poses(frames, ins.camera, ins.diameter_mm, ins.spacing_mm)
+    total = time.perf_counter() - start
+    count = ins.frame_count
+    stages = {name: seconds for name, seconds in estimate.seconds.items()}
+    result = {
+        "frames": count, "size_px": args.size, "seconds": total, "frames_per_second": count / total,
+        "goal_frames_per_second": GOAL_FPS,
+        "stage_seconds": stages,
+        "stage_frames_per_second": {name: count / max(s, 1e-9) for name, s in stages.items()},
+        "errors": pose_errors(estimate.poses, truth).summary(),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+    print(f"{count} frames of {args.size} px: {total:.1f} s, {result['frames_per_second']:.2f} "
+          f"frames/s (goal {GOAL_FPS:g})")
+    for name, seconds in stages.items():
+        print(f"  {name:9s} {seconds:7.2f} s  {1000 * seconds / count:7.0f} ms/frame")
+    write_results(args.out, {"benchmark": "track", **result})
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
