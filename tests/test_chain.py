@@ -211,3 +211,21 @@ def test_pairs_without_matches_are_bridged_and_flagged(noisy, empty_pairs, flagg
     # The gap shows in the uncertainty: the far side's z and roll lean on the prior only.
     clean = solve_chain(initial, rays_a, rays_b, noisy[3], RADIUS)
     assert np.all(result.sigma[flagged[-1]:, [2, 5]] > 1.5 * clean.sigma[flagged[-1]:, [2, 5]])
+
+
+def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
+    """Whatever a Gauss-Newton round returns, the chain never hands back NaN poses."""
+    from sewer_jax.tracking import chain as chain_module
+
+    _, rays_a, rays_b, mask, initial = noisy
+    real = chain_module._gauss_newton
+    calls = []
+
+    def diverging(y, problem, config):
+        calls.append(1)
+        y, steps, ok = real(y, problem, config)
+        return (y * jnp.nan if len(calls) == 2 else y), steps, ok
+    monkeypatch.setattr(chain_module, "_gauss_newton", diverging)
+    result = solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+    assert len(calls) == 2 and not result.converged
+    assert np.isfinite(np.asarray(result.poses.t)).all() and np.isfinite(result.covariance).all()

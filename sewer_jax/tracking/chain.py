@@ -641,9 +641,15 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
         y = jnp.zeros((problem.initial.t.shape[0], FREE), jnp.float64)
         steps, converged = 0, True
         for scale in config.scales_mm():
-            problem = _reweight(y, problem, mask, jnp.asarray(scale), config)
-            y, num_steps, ok = _gauss_newton(y, problem, config)
+            reweighted = _reweight(y, problem, mask, jnp.asarray(scale), config)
+            solved_y, num_steps, ok = _gauss_newton(y, reweighted, config)
             steps += int(num_steps)
+            if not bool(jnp.all(jnp.isfinite(solved_y))):
+                # A diverged round (degenerate weak pairs) must not turn every pose into NaN:
+                # keep the last finite solution, and say it did not converge.
+                converged = False
+                break
+            y, problem = solved_y, reweighted
             converged &= bool(ok)
         summary = _summarise(y, problem, mask, config)
         solved = gauged_poses(y, problem.initial)
