@@ -50,6 +50,11 @@ def resolve_poses(inspection: io.Inspection, poses: str | Path, config: Config |
     return loaded, str(path)
 
 
+def _finite_or_none(values) -> list[float | None]:
+    """JSON has no NaN: a frame without a value (no inliers, no uncertainty) gets null."""
+    return [float(v) if np.isfinite(v) else None for v in np.asarray(values, np.float64)]
+
+
 def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str | Path | None,
                         progress: Progress | None = None) -> Pose:
     """Estimate the camera path and record how it went (``tracking.json``, ``path.png``)."""
@@ -79,10 +84,9 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
             "flag_reasons": FLAG_REASONS,
             "pair_matches": estimate.matches.counts.tolist(),
             "pair_inliers": estimate.pair_inliers.tolist(),
-            "frame_rms_mm": [None if not np.isfinite(v) else float(v)
-                             for v in estimate.chain.rms_mm],
-            "frame_sigma_lateral_mm": (np.hypot(estimate.chain.sigma[:, 3],
-                                                estimate.chain.sigma[:, 4]) * 1000).tolist(),
+            "frame_rms_mm": _finite_or_none(estimate.chain.rms_mm),
+            "frame_sigma_lateral_mm": _finite_or_none(
+                np.hypot(estimate.chain.sigma[:, 3], estimate.chain.sigma[:, 4]) * 1000),
             "chain_iterations": estimate.chain.iterations,
             "chain_converged": bool(estimate.chain.converged)})
     return estimate.poses

@@ -12,6 +12,8 @@ SMALL = {"SIZE": 160, "FRAMES": 4}
 # What each notebook must show, checked on the variables it leaves behind.
 EXPECTATIONS = {
     "geometry_and_unroll": lambda ns: ns["error_true"] < ns["error_axis"] / 3,
+    "walkthrough": lambda ns: ns["result"].report_html.is_file()
+    and set(ns["result"].seconds) == {"poses", "mosaic", "labels", "report"},
 }
 
 
