@@ -7,7 +7,6 @@ import json
 import pytest
 from flax import nnx
 
-from sewer_jax import io
 from sewer_jax.cli import main
 from sewer_jax.segment import checkpoint, frrn
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
