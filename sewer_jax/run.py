@@ -22,7 +22,6 @@ from sewer_jax.errors import InputError
 from sewer_jax.io._common import read_json_object
 from sewer_jax.pipeline import resolve_poses, run_unroll
 
-STAGES = ("poses", "mosaic", "labels", "report")
 RUN_JSON = "run.json"
 ProgressFactory = Callable[[str, str], Callable[[int, int], None]]
 
@@ -95,24 +94,24 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     def report():
         report_run(out, inspection_dir=inspection.root, config=config)
 
-    outputs = {"poses": "poses.csv", "mosaic": "mosaic.json", "labels": "labels.json",
-               "report": "report.html"}
-    steps = {"poses": estimate, "mosaic": mosaic, "labels": labels, "report": report}
+    # Each stage, in order, with the file whose presence shows it finished.
+    stages = {"poses": ("poses.csv", estimate), "mosaic": ("mosaic.json", mosaic),
+              "labels": ("labels.json", labels), "report": ("report.html", report)}
     seconds, reused = {}, []
-    for stage in STAGES:
-        finished = stage in done and (out / outputs[stage]).is_file()
+    for stage, (output, step) in stages.items():
+        finished = stage in done and (out / output).is_file()
         if finished:
             seconds[stage] = float(done[stage]["seconds"])
             reused.append(stage)
             log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")
             continue
         # Everything after a stage that runs again depends on it: forget those.
-        for later in STAGES[STAGES.index(stage):]:
+        for later in list(stages)[list(stages).index(stage):]:
             done.pop(later, None)
         started = time.perf_counter()
-        steps[stage]()
+        step()
         seconds[stage] = time.perf_counter() - started
-        done[stage] = {"seconds": seconds[stage], "output": outputs[stage]}
+        done[stage] = {"seconds": seconds[stage], "output": output}
         io.atomic_write_json(state_file, {**state, "sewer_jax_version": __version__})
         log(f"{stage}: {seconds[stage]:.1f} s")
     return RunResult(out_dir=out, report_html=out / "report.html", seconds=seconds,

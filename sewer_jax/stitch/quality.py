@@ -36,6 +36,7 @@ import numpy as np
 
 from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
+from sewer_jax.stitch.lighting import grey as luma
 
 # Texture is compared in a band of scales: finer than the lighting (8 px) and coarser than
 # what the JPEG and the unroll interpolation keep (1.5 px).
@@ -61,8 +62,8 @@ class MosaicQuality:
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image, np.float32)
-    return image if image.ndim == 2 else image @ np.array([0.299, 0.587, 0.114], np.float32)
+    """Float32 luma as a NumPy array (the lighting stage's :func:`grey`, for OpenCV)."""
+    return np.asarray(luma(np.asarray(image, np.float32)))
 
 
 def _blur(image: np.ndarray, sigma: float) -> np.ndarray:
