@@ -66,6 +66,10 @@ def main(argv: list[str] | None = None) -> None:
           f"frames/s (goal {GOAL_FPS:g})")
     for name, seconds in stages.items():
         print(f"  {name:9s} {seconds:7.2f} s  {1000 * seconds / count:7.0f} ms/frame")
+    errors = result["errors"]
+    print(f"  errors vs truth (nominal axis, gauge-aligned medians): lateral "
+          f"{errors['lateral_mm_median']:.2f} mm, rotation {errors['rotation_deg_median']:.3f} deg, "
+          f"axial max {errors['axial_percent_of_distance_max']:.2f} % of the distance")
     write_results(args.out, {"benchmark": "track", **result})
     if args.json:
         print(json.dumps(result))

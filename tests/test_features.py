@@ -86,6 +86,25 @@ def test_wrapped_delta_and_prediction_cross_column_zero():
     np.testing.assert_allclose(predicted, [[3.0, 4.0]])
 
 
+@pytest.mark.parametrize("exclude_self", [False, True])
+def test_nearest_matches_brute_force_wrap_aware_distances(exclude_self):
+    rng = np.random.default_rng(3)
+    cols, k = 600, 5
+    anchors = np.stack([rng.uniform(0, 120, 300), rng.uniform(0, cols, 300)], axis=1)
+    anchors[:20, 1] = rng.uniform(cols - 4, cols, 20)  # crowd the seam from both sides
+    anchors[20:40, 1] = rng.uniform(0, 4, 20)
+    query = anchors if exclude_self else np.stack([rng.uniform(0, 120, 50),
+                                                   rng.uniform(0, cols, 50)], axis=1)
+    brute = np.linalg.norm(F.wrapped_delta(anchors[None], query[:, None], cols), axis=-1)
+    if exclude_self:
+        np.fill_diagonal(brute, np.inf)
+    distance, index = F._nearest(query, anchors, k, cols, exclude_self)
+    np.testing.assert_allclose(distance, np.sort(brute, axis=1)[:, :k], atol=1e-9)
+    np.testing.assert_allclose(np.take_along_axis(brute, index, axis=1), distance, atol=1e-9)
+    if exclude_self:
+        assert not np.any(index == np.arange(len(query))[:, None])
+
+
 def _synthetic_features(rc: np.ndarray, image: np.ndarray, descriptors: np.ndarray) -> F.Features:
     n = rc.shape[0]
     padded = F._pad_circular(image)

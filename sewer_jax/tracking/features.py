@@ -64,13 +64,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sewer_jax.geometry import FisheyeCamera, Pose, wall_point
 from sewer_jax.tracking.residuals import wall_hits
@@ -324,6 +327,18 @@ def _detect_on_unroll(padded: np.ndarray, padded_mask: np.ndarray, cols: int,
     return rc, descriptors[inside][order]
 
 
+def _bucket(count: int) -> int:
+    """A padded length for ``count`` points: few distinct shapes, so few compilations."""
+    return max(256, 1 << max(0, count - 1).bit_length())
+
+
+@jax.jit
+def _wall_to_camera(rc: jax.Array, camera: FisheyeCamera, grid, radius) -> tuple[jax.Array, jax.Array]:
+    theta, z = grid.coords_of(rc[:, 0], rc[:, 1])
+    uv = camera.project(wall_point(theta, z, radius))
+    return uv, camera.unproject(uv)
+
+
 def unroll_to_camera(rc: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
                      config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
     """Unroll coordinates ``[N, 2]`` → fisheye pixels ``[N, 2]`` and unit rays ``[N, 3]``.
@@ -332,14 +347,14 @@ def unroll_to_camera(rc: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
     so its camera-frame position is the wall point itself; projecting it gives exactly the
     pixel the unroll sampled.
     """
-    if len(rc) == 0:
+    count = len(rc)
+    if count == 0:
         return np.zeros((0, 2)), np.zeros((0, 3))
-    wall = config.grid(diameter_mm).at(0.0)
-    theta, z = wall.coords_of(jnp.asarray(rc[:, 0]), jnp.asarray(rc[:, 1]))
-    p_cam = wall_point(theta, z, diameter_mm / 2000.0)
-    uv = camera.project(p_cam)
-    rays = camera.unproject(uv)
-    return np.asarray(uv, np.float64), np.asarray(rays, np.float64)
+    padded = np.zeros((_bucket(count), 2), np.float32)
+    padded[:count] = rc
+    uv, rays = _wall_to_camera(jnp.asarray(padded), camera, config.grid(diameter_mm).at(0.0),
+                               jnp.float32(diameter_mm / 2000.0))
+    return (np.asarray(uv, np.float64)[:count], np.asarray(rays, np.float64)[:count])
 
 
 def detect(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
@@ -372,9 +387,31 @@ def wrapped_delta(rc_to: np.ndarray, rc_from: np.ndarray, cols: int) -> np.ndarr
     return delta
 
 
-def _pairwise_distance(p: np.ndarray, q: np.ndarray, cols: int) -> np.ndarray:
-    """Wrap-aware Euclidean distances ``[P, Q]`` between unroll coordinates."""
-    return np.linalg.norm(wrapped_delta(q[None, :, :], p[:, None, :], cols), axis=-1)
+def _nearest(query: np.ndarray, anchors: np.ndarray, k: int, cols: int,
+             exclude_self: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` anchors nearest each query point, wrap-aware (column ``cols−1`` is next to
+    column 0): distances and indices ``[Q, k]``, nearest first.
+
+    With ``exclude_self`` the queries are the anchors themselves and each one is left out of
+    its own neighbours. A KD-tree, periodic in columns: the rounds ask this for thousands of
+    features against thousands of matches, where the dense distance matrix cost most of the
+    matching time.
+    """
+    def wrapped(points: np.ndarray) -> np.ndarray:
+        points = np.array(points, np.float64).reshape(-1, 2)
+        col = np.mod(points[:, 1], cols)
+        points[:, 1] = np.where(col >= cols, col - cols, col)  # mod can round up to cols
+        return points
+
+    tree = cKDTree(wrapped(anchors), boxsize=[0.0, float(cols)])  # 0: rows do not wrap
+    distance, index = tree.query(wrapped(query), k=k + int(exclude_self))
+    distance, index = distance.reshape(len(query), -1), index.reshape(len(query), -1)
+    if not exclude_self:
+        return distance, index
+    # Drop each query's own entry (not merely the first: a twin at the same place may lead).
+    others = index != np.arange(len(query))[:, None]
+    others[others.sum(axis=1) > k, -1] = False  # self was not among them: drop the farthest
+    return distance[others].reshape(-1, k), index[others].reshape(-1, k)
 
 
 def descriptor_distances(a: np.ndarray, b: np.ndarray, detector: str) -> np.ndarray:
@@ -395,11 +432,8 @@ def predict_displacement(query: np.ndarray, anchors: np.ndarray, displacements: 
     With ``exclude_self`` the queries are the anchors themselves and each one's own
     displacement is left out (leave-one-out consistency check).
     """
-    distance = _pairwise_distance(query, anchors, cols)
-    if exclude_self:
-        np.fill_diagonal(distance, np.inf)
     k = min(k, anchors.shape[0] - int(exclude_self))
-    nearest = np.argpartition(distance, k - 1, axis=1)[:, :k]
+    _, nearest = _nearest(query, anchors, k, cols, exclude_self)
     return np.median(displacements[nearest], axis=1)
 
 
@@ -528,47 +562,85 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
     """
     f = a.scale
     h, s = int(patch_px * f), int(math.ceil(radius * f))
-    guess_b = np.array(guess_b, np.float64)
+    guess_b = np.array(guess_b, np.float64).reshape(-1, 2)
     guess_b[:, 1] = np.mod(guess_b[:, 1], b.cols)  # a predicted position may cross the seam
-    out, ncc = guess_b.copy(), np.full(rc_a.shape[0], -1.0)
-    for i, ((ra, ca), (gr, gc)) in enumerate(zip(rc_a * f, guess_b)):
-        gr, gc = gr * f, gc * f
-        if not (_inside(a, ra, ca, h) and _inside(b, gr, gc, h + s)):
-            continue
-        template = cv2.getRectSubPix(a.image, (2 * h + 1, 2 * h + 1), (ca + _PAD_COLS * f, ra))
-        if template.std() < 1.0:
-            continue
-        area = cv2.getRectSubPix(b.image, (2 * (h + s) + 1,) * 2, (gc + _PAD_COLS * f, gr))
-        score = cv2.matchTemplate(area, template, cv2.TM_CCOEFF_NORMED)
-        pr, pc = np.unravel_index(np.argmax(score), score.shape)
-        if not (0 < pr < 2 * s and 0 < pc < 2 * s):
-            continue
-        out[i] = ((gr + pr - s + _parabola(score[pr - 1:pr + 2, pc])) / f,
-                  (gc + pc - s + _parabola(score[pr, pc - 1:pc + 2])) / f)
-        ncc[i] = score[pr, pc]
+    out, ncc = guess_b.copy(), np.full(guess_b.shape[0], -1.0)
+    at_a, at_b = np.asarray(rc_a, np.float64).reshape(-1, 2) * f, guess_b * f
+    candidates = np.flatnonzero(_inside(a, at_a, h) & _inside(b, at_b, h + s))
+    if candidates.size == 0:
+        return out, ncc
+    pad, side = _PAD_COLS * f, 2 * h + 1
+    templates = np.stack([cv2.getRectSubPix(a.image, (side, side), (c + pad, r))
+                          for r, c in at_a[candidates]])
+    textured = templates.std(axis=(1, 2)) >= 1.0  # a flat patch has nothing to find
+    candidates, templates = candidates[textured], templates[textured]
+    scores = _correlate(b.image, templates, at_b[candidates] + [0.0, pad], s)
+    peak = np.argmax(scores.reshape(candidates.size, -1), axis=1)
+    pr, pc = np.divmod(peak, 2 * s + 1)
+    interior = (pr > 0) & (pr < 2 * s) & (pc > 0) & (pc < 2 * s)  # a border peak may lie beyond
+    j, pr, pc = np.flatnonzero(interior), pr[interior], pc[interior]
+    kept = candidates[interior]
+    row_offset = _parabola(scores[j, pr - 1, pc], scores[j, pr, pc], scores[j, pr + 1, pc])
+    col_offset = _parabola(scores[j, pr, pc - 1], scores[j, pr, pc], scores[j, pr, pc + 1])
+    out[kept, 0] = (at_b[kept, 0] + pr - s + row_offset) / f
+    out[kept, 1] = (at_b[kept, 1] + pc - s + col_offset) / f
+    ncc[kept] = scores[j, pr, pc]
     out[:, 1] = np.mod(out[:, 1], b.cols)
     return out, ncc
 
 
-def _parabola(values: np.ndarray) -> float:
-    """Sub-pixel offset of the peak of three samples (−0.5 … 0.5)."""
-    denominator = values[0] - 2.0 * values[1] + values[2]
-    return float(np.clip(0.5 * (values[0] - values[2]) / denominator, -0.5, 0.5)) \
-        if denominator < 0 else 0.0
+_WORKERS = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
+_CHUNK = 64  # correlations per task: enough to amortise the hand-over
 
 
-def _inside(features: Features, row: float, col: float, half: int) -> bool:
-    """Whether a square of half-size ``half`` around ``(row, col)`` (fine pixels) was seen
-    (corners and centre checked)."""
+def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
+               radius: int) -> np.ndarray:
+    """NCC maps ``[P, 2·radius+1, 2·radius+1]`` of each template ``[P, S, S]`` over the area of
+    ``image`` around its centre ``[P, 2]`` (row, col; sub-pixel, bilinear).
+
+    The maps are computed on the CPU's cores at once: OpenCV releases the GIL, and the
+    correlations are most of the matching time.
+    """
+    side = templates.shape[1] + 2 * radius
+    scores = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
+
+    def run(start: int) -> None:
+        for j in range(start, min(start + _CHUNK, templates.shape[0])):
+            row, col = centres[j]
+            area = cv2.getRectSubPix(image, (side, side), (col, row))
+            scores[j] = cv2.matchTemplate(area, templates[j], cv2.TM_CCOEFF_NORMED)
+
+    for done in _WORKERS.map(run, range(0, templates.shape[0], _CHUNK)):
+        pass
+    return scores
+
+
+def _parabola(before: np.ndarray, peak: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Sub-pixel offsets of peaks from three samples each (−0.5 … 0.5; 0 where flat)."""
+    before, peak, after = (np.asarray(v, np.float64) for v in (before, peak, after))
+    denominator = before - 2.0 * peak + after
+    curved = denominator < 0
+    offset = 0.5 * (before - after) / np.where(curved, denominator, -1.0)
+    return np.where(curved, np.clip(offset, -0.5, 0.5), 0.0)
+
+
+def _inside(features: Features, rc: np.ndarray, half: int) -> np.ndarray:
+    """Which squares of half-size ``half`` around points ``rc [P, 2]`` (fine pixels) were
+    seen (corners and centre checked): bool ``[P]``."""
     pad = _PAD_COLS * features.scale
-    r0, r1 = int(math.floor(row)) - half - 1, int(math.ceil(row)) + half + 1
-    if r0 < 0 or r1 >= features.seen.shape[0] or half + 1 > pad:
-        return False
-    c0 = int(math.floor(col)) + pad - half - 1
-    c1 = int(math.ceil(col)) + pad + half + 1
     seen = features.seen
-    return bool(seen[r0, c0] and seen[r0, c1] and seen[r1, c0] and seen[r1, c1]
-                and seen[int(row), int(col) + pad])
+    if half + 1 > pad:
+        return np.zeros(rc.shape[0], bool)
+    row, col = rc[:, 0], rc[:, 1]
+    r0 = np.floor(row).astype(int) - half - 1
+    r1 = np.ceil(row).astype(int) + half + 1
+    ok = (r0 >= 0) & (r1 < seen.shape[0])
+    c0 = np.floor(col).astype(int) + pad - half - 1
+    c1 = np.ceil(col).astype(int) + pad + half + 1
+    ok &= (c0 >= 0) & (c1 < seen.shape[1])
+    r0, r1, c0, c1 = (np.where(ok, v, 0) for v in (r0, r1, c0, c1))
+    centre_r, centre_c = np.where(ok, row.astype(int), 0), np.where(ok, col.astype(int) + pad, 0)
+    return ok & seen[r0, c0] & seen[r0, c1] & seen[r1, c0] & seen[r1, c1] & seen[centre_r, centre_c]
 
 
 def _plausible(a: Features, index_a: np.ndarray, rc_b: np.ndarray,
@@ -600,10 +672,9 @@ def _near_accepted(a: Features, free: np.ndarray, accepted: np.ndarray,
                    config: FeatureConfig) -> np.ndarray:
     """The free features with ``neighbours`` accepted matches within ``reach_px``: predicting
     the motion from far-away matches extrapolates it, so the others wait for a later round."""
-    distance = _pairwise_distance(a.rc[free], a.rc[accepted], a.cols)
     k = min(config.neighbours, accepted.size)
-    kth = np.partition(distance, k - 1, axis=1)[:, k - 1]
-    return free[kth <= config.reach_px]
+    distance, _ = _nearest(a.rc[free], a.rc[accepted], k, a.cols)
+    return free[distance[:, -1] <= config.reach_px]
 
 
 def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> Matches:

@@ -111,9 +111,11 @@ def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig
     def hypothesis(k):
         gumbel = jax.random.gumbel(k, (count,), rays_a.dtype)
         _, chosen = jax.lax.top_k(logits + gumbel, config.sample_size)
-        weights = jnp.zeros(count, rays_a.dtype).at[chosen].set(1.0)
-        params = _gauss_newton(start, weights, pose_a, pose_b, rays_a, rays_b, radius,
-                               config.hypothesis_steps, config.damping)
+        # Fit on the subset's rays alone: weighting all M with zeros would cost M / sample_size
+        # times the work for the same result.
+        params = _gauss_newton(start, jnp.ones(config.sample_size, rays_a.dtype), pose_a, pose_b,
+                               rays_a[chosen], rays_b[chosen], radius, config.hypothesis_steps,
+                               config.damping)
         support = jnp.sum(mask & (_distances(params, pose_a, pose_b, rays_a, rays_b, radius)
                                   < config.inlier_mm))
         return params, jnp.where(_plausible(params, pose_a, pose_b, radius, config), support, -1)
