@@ -1,4 +1,4 @@
-# Two commands: `make demo` and `make test`. Each creates .venv if missing and installs the
+# Two commands: `make demo` (a synthetic 3 m inspection through the whole pipeline) and `make test`.
 # project into it (again whenever pyproject.toml changes).
 PYTHON ?= python3
 VENV := .venv

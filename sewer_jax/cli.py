@@ -106,11 +106,21 @@ def cmd_demo(args) -> int:
     from sewer_jax.demo import run_demo
 
     config = _config(args)
-    result = run_demo(args.out, config, frames=args.frames, size=args.size, progress=_progress)
-    print(f"mean absolute error against the true wall (grey levels): axis assumption "
-          f"{result.axis_error:.2f}, true poses {result.true_pose_error:.2f}")
-    print(f"inspection:  {result.inspection}")
-    print(f"comparison:  {result.comparison}")
+    started = time.perf_counter()
+    result = run_demo(args.out, config, frames=args.frames, size=args.size, seed=args.seed,
+                      progress=_progress,
+                      log=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
+    poses = result.pose_summary
+    print(f"camera path against the truth: lateral {poses['lateral_mm_median']:.2f} mm, "
+          f"rotation {poses['rotation_deg_median']:.3f} deg (medians), axial at most "
+          f"{poses['axial_percent_of_distance_max']:.2f} % of {poses['distance_m']:.2f} m")
+    counts = ", ".join(f"{name} {n}" for name, n in sorted(result.class_counts.items()))
+    print(f"observations: {sum(result.class_counts.values())} ({counts or 'none'})")
+    stages = ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in result.run.seconds.items())
+    print(f"demo in {time.perf_counter() - started:.1f} s: render {result.rendered_s:.1f} s, "
+          f"{stages}")
+    print(f"inspection: {result.inspection}")
+    print(f"report:     {result.run.report_html}")
     return 0
 
 
@@ -157,7 +167,6 @@ def cmd_evaluate_poses(args) -> int:
 
     from sewer_jax import io
     from sewer_jax.errors import InputError
-    from sewer_jax.io._common import read_json_object
     from sewer_jax.tracking.evaluate import local_axis_truth, pose_errors
 
     _config(args)
@@ -174,10 +183,7 @@ def cmd_evaluate_poses(args) -> int:
     print(f"axial error at most {summary['axial_percent_of_distance_max']:.3f} % of the distance")
     sections_file = args.truth.parent / "sections.json"
     if sections_file.is_file():  # a synthetic truth: its pipe sections may be displaced
-        sections = read_json_object(sections_file).get("sections")
-        if not isinstance(sections, list) or not sections:
-            raise InputError("expected a non-empty list of sections", file=sections_file,
-                             key="sections")
+        sections = io.read_truth_sections(sections_file)
         local = pose_errors(estimate, local_axis_truth(truth, sections)).summary()
         print(f"relative to the local pipe axis ({sections_file.name}): lateral median "
               f"{local['lateral_mm_median']:.3f} mm, max {local['lateral_mm_max']:.3f} mm")
@@ -375,13 +381,19 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(run=cmd_run)
 
     demo = commands.add_parser(
-        "demo", help="render the analytic test pipe and unroll it two ways",
-        description="Render the analytic test pipe, unroll it with the axis assumption and "
-                    "with its true poses, and write comparison.png beside the true wall.")
+        "demo", help="synthesise a 3 m inspection and run the whole pipeline on it",
+        description="Render a synthetic 'paper' inspection (DN300 stoneware, JPEG q30, 5 cm "
+                    "spacing; about 3 m) into OUT/inspection and run the whole pipeline on "
+                    "it into OUT/run (like `sewer-jax run`); prints the estimated path's "
+                    "errors against the truth and where report.html is. Resumable.")
     demo.add_argument("--out", metavar="DIR", type=Path, default=Path("demo-out"),
                       help="output folder (default: demo-out)")
-    demo.add_argument("--frames", type=_int_at_least(2), default=40, help="frames to render (default: 40)")
-    demo.add_argument("--size", type=_int_at_least(64), default=1024, help="frame size in px (default: 1024)")
+    demo.add_argument("--frames", type=_int_at_least(2), default=60,
+                      help="frames to render (default: 60, i.e. 2.95 m at 5 cm)")
+    demo.add_argument("--size", type=_int_at_least(64), default=1024,
+                      help="frame size in px (default: 1024)")
+    demo.add_argument("--seed", type=_int_at_least(0), default=7,
+                      help="synthetic world seed (default: 7)")
     _add_config_options(demo)
     demo.set_defaults(run=cmd_demo)
 

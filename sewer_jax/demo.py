@@ -1,86 +1,103 @@
-"""``sewer-jax demo``: the analytic test pipe, unrolled with the axis assumption and with its
-true poses, side by side with the true wall."""
+"""``sewer-jax demo``: a synthetic ``paper`` inspection of about 3 m, run through the whole
+pipeline (poses → mosaic → labels → observations → report.html), with its ground truth for
+comparison.
+
+The inspection is rendered once into ``OUT/inspection`` and the run goes to ``OUT/run``; both
+are reused by a second demo on the same folder (the run resumes like ``sewer-jax run``), so an
+interrupted demo continues where it stopped.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import cv2
-import numpy as np
-
 from sewer_jax import io
 from sewer_jax.config import Config
-from sewer_jax.pipeline import Progress, UnrollResult, resolve_poses, run_unroll
-from sewer_jax.synth import demo_wall, render_truth_wall, write_analytic_inspection
+from sewer_jax.errors import InputError
+from sewer_jax.io._common import read_json_object
+from sewer_jax.run import ProgressFactory, RunResult, run_inspection
+from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+from sewer_jax.tracking.evaluate import local_axis_truth, pose_errors
 
-_CAPTION_PX = 60
+#: 60 frames 5 cm apart: 2.95 m of DN300 stoneware pipe, the paper's conditions (JPEG q30)
+DEMO_FRAMES = 60
+DEMO_SEED = 7
+DEMO_PRESET = "paper"
 
 
 @dataclass(frozen=True)
 class DemoResult:
     inspection: Path
-    axis: UnrollResult
-    true_poses: UnrollResult
-    comparison: Path
-    axis_error: float
-    true_pose_error: float
+    run: RunResult
+    rendered_s: float            # 0 when the inspection of an earlier demo was reused
+    pose_summary: dict           # estimated poses against the truth (local pipe axis)
+    class_counts: dict[str, int]  # observations per class
 
 
-def mosaic_error(mosaic_dir: Path) -> tuple[np.ndarray, float]:
-    """A mosaic of the analytic wall and its mean absolute error (grey levels) against it."""
-    mosaic, grid, _ = io.read_mosaic(mosaic_dir)
-    truth = render_truth_wall(grid, demo_wall)
-    return mosaic, float(np.mean(np.abs(mosaic.astype(np.float32) - truth)))
+def demo_spec(frames: int = DEMO_FRAMES, size: int = 1024, seed: int = DEMO_SEED) -> SynthSpec:
+    return SynthSpec(frames=frames, seed=seed, preset=DEMO_PRESET, size_px=size).resolved()
 
 
-def side_by_side(panels: list[tuple[str, np.ndarray]], scale: float = 0.5) -> np.ndarray:
-    """Panels (same height) next to each other, scaled, each under a caption bar."""
-    rows = min(p.shape[0] for _, p in panels)
-    columns = []
-    for caption, panel in panels:
-        panel = cv2.resize(panel[:rows], None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        bar = np.full((_CAPTION_PX, panel.shape[1], 3), 255, np.uint8)
-        cv2.putText(bar, caption, (10, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 0, 0), 2,
-                    cv2.LINE_AA)
-        gap = np.full((panel.shape[0] + _CAPTION_PX, 8, 3), 255, np.uint8)
-        columns += [np.concatenate([bar, panel]), gap]
-    return np.concatenate(columns[:-1], axis=1)
+def _rendered_as(inspection_dir: Path, spec: SynthSpec) -> bool:
+    """Whether ``inspection_dir`` holds a finished rendering of ``spec`` (inspection.json is
+    written last, so an interrupted rendering has none)."""
+    try:
+        document = read_json_object(inspection_dir / io.INSPECTION_JSON)
+    except InputError:
+        return False
+    synthetic = document.get("synthetic") or {}
+    camera = document.get("camera") or {}
+    frames = document.get("frames") or {}
+    return (synthetic.get("preset") == spec.preset and synthetic.get("seed") == spec.seed
+            and frames.get("count") == spec.frames and camera.get("width") == spec.size_px)
 
 
-def run_demo(out: str | Path, config: Config, *, frames: int = 40, size: int = 1024,
-             progress: Callable[[str], Progress] | None = None, log=print) -> DemoResult:
-    """Render (once) and unroll the analytic pipe under ``out``; ``progress(label)`` makes a
-    progress callback per stage.
+def truth_pose_summary(poses_csv: Path, truth_dir: Path) -> dict:
+    """Errors of an estimated path against a synthetic truth, relative to the axis of the pipe
+    section each camera looks at (``truth/sections.json``; the nominal axis without it)."""
+    truth = io.read_poses_csv(truth_dir / "poses.csv")
+    estimate = io.read_poses_csv(poses_csv, expected_count=len(truth))
+    sections_file = truth_dir / "sections.json"
+    if sections_file.is_file():
+        truth = local_axis_truth(truth, io.read_truth_sections(sections_file))
+    return pose_errors(estimate, truth).summary()
 
-    The mosaics are the plain straight cut: the demo measures the geometry (axis assumption
-    against true poses) in absolute grey levels of the analytic wall, which the lighting
-    correction would shift.
+
+def _class_counts(observations_json: Path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for record in read_json_object(observations_json).get("observations", []):
+        name = str(record.get("class", "?"))
+        counts[name] = counts.get(name, 0) + 1
+    return counts
+
+
+def run_demo(out: str | Path, config: Config, *, frames: int = DEMO_FRAMES, size: int = 1024,
+             seed: int = DEMO_SEED, progress: ProgressFactory | None = None,
+             log: Callable[[str], None] = print) -> DemoResult:
+    """Render (once) a ``paper`` inspection under ``out`` and run the pipeline on it.
+
+    ``progress(label, unit)`` makes a progress callback per stage; ``log`` gets one line per
+    step.
     """
-    config = replace(config, stitch=replace(config.stitch, lighting=False, seam=False,
-                                            poisson=False))
     out = Path(out)
     inspection_dir = out / "inspection"
-    if not (inspection_dir / "inspection.json").exists():
-        log(f"rendering the analytic test pipe ({frames} frames, {size}x{size}) -> {inspection_dir}")
-        write_analytic_inspection(inspection_dir, frames=frames, size=size)
+    spec = demo_spec(frames, size, seed)
+    rendered_s = 0.0
+    if not _rendered_as(inspection_dir, spec):
+        log(f"rendering a synthetic '{spec.preset}' inspection: {frames} frames "
+            f"({(frames - 1) * spec.spacing_mm / 1000:.2f} m of DN{spec.diameter_mm:g} "
+            f"{spec.material}, JPEG q{spec.jpeg_quality}, {size}x{size}) -> {inspection_dir}")
+        started = time.perf_counter()
+        write_synthetic_inspection(inspection_dir, spec,
+                                   progress=progress("render", "frames") if progress else None)
+        rendered_s = time.perf_counter() - started
     inspection = io.load_inspection(inspection_dir)
-    results = {}
-    for name, source in (("axis", "axis"), ("true-poses", inspection_dir / "truth" / "poses.csv")):
-        poses, description = resolve_poses(inspection, source)
-        log(f"unrolling with {name} poses -> {out / name}")
-        results[name] = run_unroll(inspection, poses, out / name, config,
-                                   poses_source=description,
-                                   progress=progress(f"unroll ({name})") if progress else None)
-    axis_mosaic, axis_error = mosaic_error(out / "axis")
-    true_mosaic, true_error = mosaic_error(out / "true-poses")
-    _, grid, _ = io.read_mosaic(out / "true-poses")
-    panels = [(f"axis assumption: error {axis_error:.1f}", axis_mosaic),
-              (f"true poses: error {true_error:.1f}", true_mosaic),
-              ("true wall", render_truth_wall(grid, demo_wall))]
-    comparison = out / "comparison.png"
-    io.write_image(comparison, side_by_side(panels))
-    return DemoResult(inspection=inspection_dir, axis=results["axis"],
-                      true_poses=results["true-poses"], comparison=comparison,
-                      axis_error=axis_error, true_pose_error=true_error)
+    log(f"running the pipeline -> {out / 'run'}")
+    result = run_inspection(inspection, out / "run", config, progress=progress, log=log)
+    return DemoResult(inspection=inspection_dir, run=result, rendered_s=rendered_s,
+                      pose_summary=truth_pose_summary(result.out_dir / "poses.csv",
+                                                      inspection_dir / "truth"),
+                      class_counts=_class_counts(result.out_dir / "observations.json"))

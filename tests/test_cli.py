@@ -169,14 +169,19 @@ def test_bad_poses_and_config_give_one_clear_line(inspection, tmp_path, capsys):
     one_line_error(code, err, "bad.yaml", "unroll.cols")
 
 
-def test_demo_renders_and_compares(tmp_path, capsys):
-    code, out, _ = run(capsys, "demo", "--out", tmp_path / "demo", "--frames", 6, "--size", 160,
-                       *SMALL)
+def test_demo_synthesises_runs_and_resumes(tmp_path, capsys):
+    demo = ["demo", "--out", tmp_path / "demo", "--frames", 5, "--size", 160, *SMALL]
+    code, out, _ = run(capsys, *demo)
     assert code == 0
-    comparison = io.read_image(tmp_path / "demo" / "comparison.png")
-    assert comparison.ndim == 3 and comparison.shape[1] > 3 * 150
-    axis_error, true_error = map(float, re.findall(r"\d+\.\d+", out.split("assumption")[1])[:2])
-    assert true_error < axis_error / 3
+    report = tmp_path / "demo" / "run" / "report.html"
+    assert f"report:     {report}" in out and report.is_file()
+    assert (tmp_path / "demo" / "inspection" / "truth" / "poses.csv").is_file()
+    lateral = float(re.search(r"lateral (\d+\.\d+) mm", out).group(1))
+    assert lateral < 20.0  # a sane path even at 160 px (the 1024 px demo: about a millimetre)
+    assert re.search(r"observations: \d+", out)
+    # Again on the same folder: nothing is rendered or recomputed.
+    code, out, err = run(capsys, *demo)
+    assert code == 0 and "render 0.0 s" in out and "poses: reused" in err
 
 
 def test_console_script_entry_point_runs():

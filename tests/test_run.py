@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from flax import nnx
@@ -57,8 +58,14 @@ def test_run_writes_every_output_and_resumes_after_an_interruption(inspection, t
     for name in ("poses.csv", "mosaic.json", "labels.json", "overlay.png", "observations.csv",
                  "observations.json", "report.html"):
         assert (out / name).is_file(), name
-    assert set(json.loads((out / "run.json").read_text())["stages"]) == {
-        "poses", "mosaic", "labels", "report"}
+    stages = json.loads((out / "run.json").read_text())["stages"]
+    assert set(stages) == {"poses", "mosaic", "labels", "report"}
+    # The report's summary times every stage of the run, not only its own.
+    html = (out / "report.html").read_text()
+    for name in ("time: pose estimation", "time: mosaic", "time: segmentation"):
+        assert name in html, name
+    seconds = re.search(r"processing time</th><td>([\d.]+) s", html)
+    assert seconds and float(seconds.group(1)) >= stages["mosaic"]["seconds"] - 0.05
 
     # A changed configuration is a different run: nothing is reused.
     capsys.readouterr()

@@ -24,12 +24,12 @@ from sewer_jax.io.inspection import (
     load_inspection,
     write_inspection_json,
 )
-from sewer_jax.io.poses import POSES_HEADER, read_poses_csv, write_poses_csv
+from sewer_jax.io.poses import POSES_HEADER, read_poses_csv, read_truth_sections, write_poses_csv
 
 __all__ = [
     "FORMAT", "INSPECTION_JSON", "POSES_HEADER", "FrameSource", "Inspection", "PatternFrames",
     "VideoFrames", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
     "encode_image", "load_inspection", "read_image", "read_mosaic", "read_poses_csv",
-    "read_sidecar", "rows_per_section", "sidecar_path", "write_image", "write_inspection_json",
+    "read_sidecar", "read_truth_sections", "rows_per_section", "sidecar_path", "write_image", "write_inspection_json",
     "write_mosaic", "write_poses_csv",
 ]

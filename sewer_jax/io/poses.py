@@ -19,7 +19,7 @@ import numpy as np
 
 from sewer_jax.errors import InputError
 from sewer_jax.geometry.pose import Pose, matrix_to_quaternion, quaternion_to_matrix
-from sewer_jax.io._common import read_bytes
+from sewer_jax.io._common import read_bytes, read_json_object
 from sewer_jax.io.atomic import atomic_write_text
 
 POSES_HEADER = "frame,x_m,y_m,z_m,qw,qx,qy,qz"
@@ -118,3 +118,22 @@ def read_poses_csv(path: str | PathLike, expected_count: int | None = None) -> P
     with jax.enable_x64(True):
         R = np.asarray(quaternion_to_matrix(jnp.asarray(values[:, 3:])))
     return Pose(R=R, t=values[:, :3].copy())
+
+
+def read_truth_sections(path: str | PathLike) -> list[dict]:
+    """The pipe sections of a synthetic truth (``truth/sections.json``, written by
+    ``sewer_jax.synth``): ``{"z0_m", "z1_m", "axis_offset_mm": [x, y]}`` in order along the
+    pipe, for :func:`sewer_jax.tracking.evaluate.local_axis_truth`."""
+    path = Path(path)
+    sections = read_json_object(path).get("sections")
+    if not isinstance(sections, list) or not sections:
+        raise InputError("expected a non-empty list of sections", file=path, key="sections")
+    for index, section in enumerate(sections):
+        offset = section.get("axis_offset_mm") if isinstance(section, dict) else None
+        if not (isinstance(offset, list) and len(offset) == 2
+                and all(isinstance(v, (int, float)) for v in offset)
+                and all(section.get(k) is None or isinstance(section.get(k), (int, float))
+                        for k in ("z0_m", "z1_m"))):
+            raise InputError("expected {z0_m, z1_m, axis_offset_mm: [x, y]}", file=path,
+                             key=f"sections[{index}]")
+    return sections

@@ -112,13 +112,38 @@ def _path_plot(run_dir: Path) -> Path | None:
     return path_png if path_png.is_file() else None
 
 
+#: what the summary calls the stages of ``run.json`` (sewer_jax.run)
+_STAGE_NAMES = {"poses": "pose estimation", "mosaic": "mosaic", "labels": "segmentation"}
+
+
+def _finite_seconds(value: Any) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
 def _recorded_timings(run_dir: Path) -> dict[str, float]:
-    tracking = run_dir / "tracking.json"
-    if tracking.is_file():
-        seconds = read_json_object(tracking).get("seconds")
-        if isinstance(seconds, (int, float)) and math.isfinite(seconds):
-            return {"pose estimation": float(seconds)}
-    return {}
+    """The earlier stages' times: from ``run.json`` when ``sewer-jax run`` made the folder,
+    else the pose estimation's from ``tracking.json``."""
+    from sewer_jax.run import RUN_JSON
+
+    timings: dict[str, float] = {}
+    if (run_dir / RUN_JSON).is_file():
+        try:
+            stages = read_json_object(run_dir / RUN_JSON).get("stages")
+        except InputError:  # a damaged record only costs the timings
+            stages = None
+        for stage, name in _STAGE_NAMES.items():
+            record = stages.get(stage) if isinstance(stages, Mapping) else None
+            seconds = _finite_seconds(record.get("seconds")) if isinstance(record, Mapping) else None
+            if seconds is not None:
+                timings[name] = seconds
+    if timings or not (run_dir / "tracking.json").is_file():
+        return timings
+    seconds = read_json_object(run_dir / "tracking.json").get("seconds")
+    parts = seconds.values() if isinstance(seconds, Mapping) else [seconds]
+    values = [_finite_seconds(v) for v in parts]
+    if values and all(v is not None for v in values):
+        timings["pose estimation"] = sum(values)
+    return timings
 
 
 def _model_info(labels_meta: Mapping[str, Any]) -> dict[str, Any] | None:
