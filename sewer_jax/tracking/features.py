@@ -610,8 +610,7 @@ def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
             area = cv2.getRectSubPix(image, (side, side), (col, row))
             scores[j] = cv2.matchTemplate(area, templates[j], cv2.TM_CCOEFF_NORMED)
 
-    for done in _WORKERS.map(run, range(0, templates.shape[0], _CHUNK)):
-        pass
+    list(_WORKERS.map(run, range(0, templates.shape[0], _CHUNK)))  # wait; re-raises errors
     return scores
 
 
