@@ -172,6 +172,16 @@ def test_both_jacobian_routes_solve_the_same(noisy, noisy_result):
                                atol=1e-14)
 
 
+def test_rms_and_max_termination_reach_the_same_poses(noisy, noisy_result):
+    _, rays_a, rays_b, mask, initial = noisy
+    strict = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=ChainConfig(norm="max"))
+    assert noisy_result.iterations <= strict.iterations
+    np.testing.assert_allclose(np.asarray(strict.poses.t), np.asarray(noisy_result.poses.t),
+                               atol=2e-6)
+    with pytest.raises(ValueError, match="norm"):
+        ChainConfig(norm="l1").validate()
+
+
 def test_marginal_covariance_equals_dense_inverse(linearised):
     inverse = np.linalg.inv(dense_normal(linearised["dense"]))
     with jax.enable_x64(True):

@@ -65,9 +65,15 @@ class ChainConfig:
         max_steps: Gauss-Newton steps per reweighting round (it converges in 3–5 from a
             pair-solver start; the cap only guards against a bad start).
         rtol, atol: optimistix's Cauchy termination on the deltas (rad, m) and the residuals
-            (mm): stop when both change by less than ``atol + rtol·|value|``. 1e-5 (10 µm,
-            10 µrad) converges in ~13 steps at K = 1000 to the same poses (to 1 µm) as 1e-10,
-            which never terminated there: over ~600k residuals some element always moved more.
+            (mm): stop when both change by less than ``atol + rtol·|value|``, element by
+            element, summarised by ``norm``. 1e-5 (10 µm, 10 µrad) converges at K = 1000 to
+            the same poses (to 1 µm) as 1e-10, which never terminated there.
+        norm: how the element ratios are summarised: ``"rms"`` (default) or ``"max"``. Over
+            ~600k residuals some element always moves more than the rest: at K = 1000 the
+            max norm stops after 13 steps, the RMS after 10, 0.8 µm from a 35-step reference.
+            (At K = 5000 both run to ``max_steps``: the chain's roll drifts in a weakly
+            determined mode that Gauss–Newton corrects by a few per cent a step; see
+            benchmarks/RESULTS.md.)
         loss: ``"cauchy"`` (outliers get almost no say: their influence falls like 1/r),
             ``"huber"`` (bounded but non-vanishing influence) or ``"none"``.
         robust_scale_mm: the robust loss's scale in the last round: about 2–3× the residual
@@ -96,6 +102,7 @@ class ChainConfig:
     max_steps: int = 20
     rtol: float = 1e-5
     atol: float = 1e-5
+    norm: Literal["rms", "max"] = "rms"
     loss: Literal["cauchy", "huber", "none"] = "cauchy"
     robust_scale_mm: float = 1.0
     initial_scale_mm: float = 10.0
@@ -112,6 +119,8 @@ class ChainConfig:
             raise ValueError(f"jacobian must be 'closed-form' or 'coloured-jvp', got {self.jacobian!r}")
         if self.loss not in ("cauchy", "huber", "none"):
             raise ValueError(f"loss must be 'cauchy', 'huber' or 'none', got {self.loss!r}")
+        if self.norm not in _NORMS:
+            raise ValueError(f"norm must be 'rms' or 'max', got {self.norm!r}")
         if self.rounds < 1 or self.max_steps < 1:
             raise ValueError("rounds and max_steps must be at least 1")
         if not (self.robust_scale_mm > 0 and self.initial_scale_mm > 0):
@@ -515,8 +524,9 @@ class ChainGaussNewton(optx.AbstractGaussNewton):
     search: optx.LearningRate
     verbose: Callable[..., None]
 
-    def __init__(self, rtol: float, atol: float, problem: ChainProblem):
-        self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
+    def __init__(self, rtol: float, atol: float, problem: ChainProblem,
+                 norm: Callable[[Any], jax.Array] = optx.rms_norm):
+        self.rtol, self.atol, self.norm = rtol, atol, norm
         self.descent = ChainNewtonDescent(problem)
         self.search = optx.LearningRate(1.0)
         self.verbose = lambda **kwargs: None
@@ -543,13 +553,16 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
     return problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
 
 
+_NORMS = {"rms": optx.rms_norm, "max": optx.max_norm}
+
+
 @functools.partial(jax.jit, static_argnames="config")
 def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig):
     """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed."""
     if config.jacobian == "closed-form":
-        solver = ChainGaussNewton(config.rtol, config.atol, problem)
+        solver = ChainGaussNewton(config.rtol, config.atol, problem, _NORMS[config.norm])
     else:
-        solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol,
+        solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol, norm=_NORMS[config.norm],
                                   linear_solver=BlockTridiagonalNormalCholesky())
     sol = optx.least_squares(chain_residuals, solver, y0, args=problem,
                              max_steps=config.max_steps, throw=False)
