@@ -205,10 +205,11 @@ def pair_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
         poses[:-1], poses[1:], problem.rays_a, problem.rays_b, problem.radius)
 
 
-def _wall_hit_jacobians(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array,
-                        radius) -> jax.Array:
-    """``∂p/∂delta`` ``[K, 6, 3, M]`` of the wall hits ``p`` of the rays ``[3, K, M]`` of
-    frames ``(R [K, 3, 3], t [K, 3])``, given ``dR[k, j] = ∂R_k/∂α_j``.
+def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array,
+                      radius) -> list[list[jax.Array]]:
+    """``∂p/∂delta`` of the wall hits ``p`` of the rays ``[3, K, M]`` of frames
+    ``(R [K, 3, 3], t [K, 3])``, given ``dR[k, j] = ∂R_k/∂α_j``: 6 columns (the deltas
+    αx, αy, αz, tx, ty, tz), each the 3 coordinates of the derivative, arrays ``[K, M]``.
 
     ``p = t + λ d`` with ``d = R·ray`` and ``λ`` such that ``p`` lies on the cylinder; moving
     ``t`` or turning ``d`` slides ``p`` along the wall: ``dp = P (dt + λ dd)`` with the
@@ -236,9 +237,7 @@ def _wall_hit_jacobians(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Arr
     zero, one = jnp.zeros_like(lam), jnp.ones_like(lam)
     columns = [slide([lam * c for c in rotated(dR[:, j])]) for j in range(3)]
     columns += [slide([one, zero, zero]), slide([zero, one, zero]), [zero, zero, one]]
-    columns = [[jnp.where(meets, c, 0.0) for c in column] for column in columns]
-    # Frame-major: each frame's 6 × 3 × M block is contiguous for the products that follow.
-    return jnp.stack([jnp.stack(c, axis=1) for c in columns], axis=1)
+    return [[jnp.where(meets, c, 0.0) for c in column] for column in columns]
 
 
 def _frame_rotation_derivatives(y: jax.Array, initial: Pose) -> jax.Array:
@@ -247,14 +246,16 @@ def _frame_rotation_derivatives(y: jax.Array, initial: Pose) -> jax.Array:
     return jnp.einsum("kabj,kbc->kjac", d_small, initial.R)
 
 
-def match_jacobians(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
-    """``∂(wall hit)/∂delta`` ``[K−1, 6, 3, M]`` (m per unit delta) of every match's ray in
-    frame ``k`` and in frame ``k+1``, in closed form (gauge slots not yet zeroed)."""
+def match_jacobians(y: jax.Array, problem: ChainProblem
+                    ) -> tuple[list[list[jax.Array]], list[list[jax.Array]]]:
+    """``∂(wall hit)/∂delta`` (m per unit delta) of every match's ray in frame ``k`` and in
+    frame ``k+1``, in closed form (gauge slots not yet zeroed), as :func:`_wall_hit_columns`:
+    ``[column j][coordinate c]`` arrays ``[K−1, M]``."""
     poses = gauged_poses(y, problem.initial)
     dR = _frame_rotation_derivatives(y * free_mask(y.shape[0], y.dtype), problem.initial)
     rays_a, rays_b = (jnp.moveaxis(r, -1, 0) for r in (problem.rays_a, problem.rays_b))
-    return (_wall_hit_jacobians(poses.R[:-1], poses.t[:-1], dR[:-1], rays_a, problem.radius),
-            _wall_hit_jacobians(poses.R[1:], poses.t[1:], dR[1:], rays_b, problem.radius))
+    return (_wall_hit_columns(poses.R[:-1], poses.t[:-1], dR[:-1], rays_a, problem.radius),
+            _wall_hit_columns(poses.R[1:], poses.t[1:], dR[1:], rays_b, problem.radius))
 
 
 def chain_residuals(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
@@ -303,11 +304,25 @@ def jacobian_blocks(operator: lx.AbstractLinearOperator) -> NormalBlocks:
                         DT=frame[colour, :, jnp.arange(count), :])
 
 
-def _gram(x: jax.Array, z: jax.Array) -> jax.Array:
-    """``Σ_{c,m} x[k, i, c, m] z[k, j, c, m]`` → ``[K, 6, 6]``: a broadcast product reduced
-    in one fused loop (each frame's block stays in cache), which XLA:CPU runs several times
-    faster than the same contraction as a batched matrix product."""
-    return jnp.sum(x[:, :, None] * z[:, None, :], axis=(3, 4))
+def _column_products(columns: list[list[jax.Array]], others: list[list[jax.Array]]
+                     ) -> jax.Array:
+    """``Σ_{c,m} columns[i][c][k, m] · others[j][c][k, m]`` → ``[K, I, J]``.
+
+    Each entry is a multiply-reduce over ``[K, M]`` arrays, which XLA:CPU fuses into a few
+    loops over the columns; stacking the columns into one ``[K, 12, 3, M]`` Jacobian first
+    (and reducing a broadcast product of it) copied and transposed 60 MB at K = 1000 and took
+    twice as long. Symmetric products are computed once.
+    """
+    same = others is columns
+    entries = {}
+    for i, u in enumerate(columns):
+        for j, v in enumerate(others):
+            if same and j < i:
+                entries[i, j] = entries[j, i]
+            else:
+                entries[i, j] = sum(jnp.sum(u[c] * v[c], axis=-1) for c in range(3))
+    return jnp.stack([jnp.stack([entries[i, j] for j in range(len(others))], axis=-1)
+                      for i in range(len(columns))], axis=-2)
 
 
 def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
@@ -320,17 +335,18 @@ def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
     count = y.shape[0]
     free = free_mask(count, y.dtype)
     scale = _prior_scale(problem.radius)
-    J_a, J_b = match_jacobians(y, problem)
-    weight = 1000.0 * problem.sqrt_weight[:, None, None, :]  # m → mm, robust weights
-    # Both frames' columns side by side, materialised once: one product below gives all
-    # three blocks, and XLA does not fuse (and repeat) the Jacobian computation into it.
-    J = jax.lax.optimization_barrier(jnp.concatenate(
-        [J_a * weight * free[:-1, :, None, None], -J_b * weight * free[1:, :, None, None]],
-        axis=1))                                                                   # [K−1, 12, 3, M]
-    gram = _gram(J, J)
+    columns_a, columns_b = match_jacobians(y, problem)
+    weight = 1000.0 * problem.sqrt_weight  # [K−1, M]: m → mm, robust weights
+    # Both frames' 12 columns, materialised once: every product below reads them, and XLA
+    # would otherwise fuse (and repeat) the Jacobian computation into each.
+    columns = jax.lax.optimization_barrier(
+        [[c * (weight * free[:-1, j, None]) for c in column] for j, column in enumerate(columns_a)]
+        + [[-c * (weight * free[1:, j, None]) for c in column]
+           for j, column in enumerate(columns_b)])
+    gram = _column_products(columns, columns)                                     # [K−1, 12, 12]
     pair, frame = residuals
-    matches = jnp.swapaxes(pair[:, :-FREE].reshape(count - 1, -1, 3), 1, 2)[:, None]  # [K−1, 1, 3, M]
-    projected = jnp.sum(J * matches, axis=(2, 3))                                  # [K−1, 12]
+    matches = pair[:, :-FREE].reshape(count - 1, -1, 3)                            # [K−1, M, 3]
+    projected = _column_products(columns, [[matches[..., c] for c in range(3)]])[..., 0]
     step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
     tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
     diagonal = jax.vmap(jnp.diag)
