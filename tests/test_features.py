@@ -196,42 +196,6 @@ def test_refinement_wraps_a_guess_that_crosses_the_seam(detected):
     np.testing.assert_allclose(across[1], plain[1])
 
 
-@pytest.mark.parametrize("detector", ["orb", "sift"])
-def test_candidate_matches_are_the_k_nearest_descriptors(detector):
-    rng = np.random.default_rng(4)
-    if detector == "orb":
-        a, b = (rng.integers(0, 256, (n, 32), dtype=np.uint8) for n in (40, 70))
-    else:
-        a, b = (rng.random((n, 128), np.float32) for n in (40, 70))
-    features = [F.Features(uv=np.zeros((len(d), 2)), rays=np.zeros((len(d), 3)),
-                           rc=np.zeros((len(d), 2)), descriptors=d, cols=100, rows=10,
-                           detector=detector, image=np.zeros((1, 1), np.float32),
-                           seen=np.zeros((1, 1), bool)) for d in (a, b)]
-    index, distance = F.candidate_matches(*features, k=5)
-    brute = F.descriptor_distances(a, b, detector)
-    np.testing.assert_allclose(distance, np.sort(brute, axis=1)[:, :5], rtol=1e-5)
-    np.testing.assert_allclose(np.take_along_axis(brute, index, axis=1), distance, rtol=1e-5)
-    assert F.candidate_matches(*features, k=500)[0].shape == (40, 70)  # k capped at len(b)
-
-
-def test_rejections_skip_only_searches_that_cannot_change_the_outcome():
-    rejections = F._Rejections(4, cols=100, scale=2)
-    index = np.arange(4)
-    guess = np.array([[10.0, 10.0], [10.0, 99.5], [20.0, 20.0], [30.0, 30.0]])
-    assert rejections.worth_searching(index, guess, 2.0).all()  # never searched
-    # 0: weak peak; 1: a look-alike peak 0.5 px away (across the seam); 2: a look-alike 2.5 px
-    # away; 3: a border peak (ncc −1), whose true maximum may lie beyond the window.
-    peaks = guess + np.array([[1.0, 0.0], [0.0, 0.5], [2.5, 0.0], [0.0, 0.0]])
-    rejections.record(index, guess, 4.0, peaks, np.array([0.5, 0.9, 0.9, -1.0]), min_ncc=0.7)
-    moved = guess + [0.5, 1.0]
-    np.testing.assert_array_equal(rejections.worth_searching(index, moved, 2.0),
-                                  [False, False, True, True])
-    # A window reaching beyond the old one may hold something new.
-    assert rejections.worth_searching(index, guess + [3.0, 0.0], 2.0).all()
-    rejections.forget(np.array([0]))  # dropped later by the neighbour check: search again
-    assert rejections.worth_searching(index[:1], moved[:1], 2.0).all()
-
-
 def test_concurrent_pairs_equal_pairs_matched_one_by_one(inspection, detected):
     ins, _ = inspection
     together = F.match_features(detected, ins.camera, ins.diameter_mm, CONFIG)

@@ -51,10 +51,6 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    its neighbourhood is known. The window narrows round by round as the growing set of
    matches predicts the local motion ever better, which keeps the correlation search from
    locking onto look-alike texture nearby.
-   A feature rejected in an earlier round is searched again only when the new window can
-   change the outcome: when it reaches beyond the old window, or when the old rejection's
-   peak lies outside it (``_Rejections``). That halves the later rounds' correlations and
-   leaves the matches as they were, up to the sub-pixel lattice of the search.
 
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
 neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
@@ -500,21 +496,15 @@ def dominant_motion(displacement: np.ndarray, weight: np.ndarray, rows: int, col
     return (displacement[near] * w[:, None]).sum(axis=0) / max(w.sum(), 1e-12)
 
 
-def candidate_matches(a: Features, b: Features, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each feature of a's ``k`` best descriptor partners in b, best first: indices and
-    distances ``[Na, k]`` (``k`` capped at ``len(b)``).
-
-    OpenCV's ``batchDistance`` keeps only the ``k`` nearest while it computes: the full
-    ``Na × Nb`` matrix and a partial sort over it cost several times as much.
-    """
-    k = min(k, len(b))
-    norm = cv2.NORM_HAMMING if a.detector == "orb" else cv2.NORM_L2
-    dtype = cv2.CV_32S if a.detector == "orb" else cv2.CV_32F
-    distance, index = cv2.batchDistance(a.descriptors, b.descriptors, dtype, normType=norm, K=k)
-    return index.astype(int), distance.astype(np.float64)
+def _candidates(distance: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each feature of a's ``k`` best partners in b: indices ``[Na, k]`` and ranks ``[Na, k]``."""
+    k = min(k, distance.shape[1])
+    part = np.argpartition(distance, k - 1, axis=1)[:, :k]
+    order = np.argsort(np.take_along_axis(distance, part, axis=1), axis=1)
+    return np.take_along_axis(part, order, axis=1), np.broadcast_to(np.arange(k), part.shape)
 
 
-def _vote_seeds(a: Features, b: Features, rows: int,
+def _vote_seeds(a: Features, b: Features, distance: np.ndarray, rows: int,
                 config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seeds from the dominant motion, voted per clock sector: each feature's best-ranked
     candidate that moves with its sector.
@@ -523,8 +513,7 @@ def _vote_seeds(a: Features, b: Features, rows: int,
     pixels between the crown and the invert), so one global mode would fit only part of it;
     each sector votes among the features of twice its width around it.
     """
-    cand, cand_distance = candidate_matches(a, b, config.vote_candidates)
-    rank = np.broadcast_to(np.arange(cand.shape[1]), cand.shape)
+    cand, rank = _candidates(distance, config.vote_candidates)
     disp = wrapped_delta(b.rc[cand], a.rc[:, None, :], a.cols)
     moved = np.linalg.norm(disp, axis=-1) >= config.min_shift_px
     if config.forward:
@@ -545,7 +534,7 @@ def _vote_seeds(a: Features, b: Features, rows: int,
     first = np.where(ok.any(axis=1), np.argmax(ok, axis=1), -1)  # best-ranked candidate in range
     index_a = np.flatnonzero(first >= 0)
     index_b = cand[index_a, first[index_a]]
-    d1 = cand_distance[index_a, first[index_a]]
+    d1 = distance[index_a, index_b]
     keep = _resolve_conflicts(index_a, index_b, d1)
     return index_a[keep], index_b[keep], d1[keep]
 
@@ -578,7 +567,7 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
     guess_b[:, 1] = np.mod(guess_b[:, 1], b.cols)  # a predicted position may cross the seam
     out, ncc = guess_b.copy(), np.full(guess_b.shape[0], -1.0)
     at_a, at_b = np.asarray(rc_a, np.float64).reshape(-1, 2) * f, guess_b * f
-    candidates = np.flatnonzero(_inside(a.seen, f, at_a, h) & _inside(b.seen, f, at_b, h + s))
+    candidates = np.flatnonzero(_inside(a, at_a, h) & _inside(b, at_b, h + s))
     if candidates.size == 0:
         return out, ncc
     pad, side = _PAD_COLS * f, 2 * h + 1
@@ -636,11 +625,11 @@ def _parabola(before: np.ndarray, peak: np.ndarray, after: np.ndarray) -> np.nda
     return np.where(curved, np.clip(offset, -0.5, 0.5), 0.0)
 
 
-def _inside(seen: np.ndarray, scale: int, rc: np.ndarray, half: int) -> np.ndarray:
-    """Which squares of half-size ``half`` around points ``rc [P, 2]`` (pixels of the
-    ``scale`` × unroll whose padded mask is ``seen``) were seen (corners and centre checked):
-    bool ``[P]``."""
-    pad = _PAD_COLS * scale
+def _inside(features: Features, rc: np.ndarray, half: int) -> np.ndarray:
+    """Which squares of half-size ``half`` around points ``rc [P, 2]`` (fine pixels) were
+    seen (corners and centre checked): bool ``[P]``."""
+    pad = _PAD_COLS * features.scale
+    seen = features.seen
     if half + 1 > pad:
         return np.zeros(rc.shape[0], bool)
     row, col = rc[:, 0], rc[:, 1]
@@ -667,10 +656,9 @@ def _plausible(a: Features, index_a: np.ndarray, rc_b: np.ndarray,
 
 def _accept(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, radius: float,
             config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Refine guesses by correlation: ``(ok [P], rc_b [P, 2], ncc [P])``. A match is ok when
-    it correlates well, moves plausibly and correlates back: b's patch at the peak, searched
-    in a, must lead back to a's feature within ``back_check_px`` (a look-alike found in b
-    rarely points back to the start)."""
+    """Refine guesses by correlation; keep those that correlate well, move plausibly and
+    correlate back: b's patch at the peak, searched in a, must lead back to a's feature
+    within ``back_check_px`` (a look-alike found in b rarely points back to the start)."""
     rc_b, ncc = refine(a, b, a.rc[index_a], guess_b, radius, config.patch_px)
     ok = (ncc >= config.min_ncc) & _plausible(a, index_a, rc_b, config)
     if config.back_check_px > 0 and ok.any():
@@ -678,49 +666,7 @@ def _accept(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, 
                                 config.patch_px)
         miss = np.linalg.norm(wrapped_delta(back, a.rc[index_a[ok]], a.cols), axis=1)
         ok[ok] = (back_ncc >= config.min_ncc) & (miss <= config.back_check_px)
-    return ok, rc_b, ncc
-
-
-class _Rejections:
-    """Where each feature of a was last searched in b and what rejected it.
-
-    A later round searches a feature again only where that can change the outcome. A new
-    window inside the old one holds nothing better than the old window's peak: if that
-    peak correlated too weakly, or if it (a look-alike that failed the motion or
-    back-correlation check) lies inside the new window, the search would reject the feature
-    again. A peak outside the new window is searched again: the narrower window may hold the
-    right partner instead. Skipping the rest saves about half the rounds' correlations.
-    """
-
-    def __init__(self, count: int, cols: int, scale: int):
-        self.guess = np.full((count, 2), np.nan)
-        self.radius = np.zeros(count)
-        self.peak = np.full((count, 2), np.nan)   # NaN: no interior peak (always search again)
-        self.weak = np.zeros(count, bool)
-        self.cols, self.fine_px = cols, 1.0 / scale
-
-    def record(self, index: np.ndarray, guess: np.ndarray, radius: float, peak: np.ndarray,
-               ncc: np.ndarray, min_ncc: float) -> None:
-        found = ncc > -1.0  # refine's −1: border peak, patch off the seen region, flat patch
-        self.guess[index], self.radius[index] = guess, radius
-        self.peak[index] = np.where(found[:, None], peak, np.nan)
-        self.weak[index] = found & (ncc < min_ncc)
-
-    def forget(self, index: np.ndarray) -> None:
-        """Matches dropped later by the neighbour check: their neighbourhood has changed."""
-        self.guess[index] = np.nan
-
-    def worth_searching(self, index: np.ndarray, guess: np.ndarray, radius: float) -> np.ndarray:
-        """Which of the features ``index`` a search around ``guess`` within ``radius`` could
-        accept (bool): see the class doc."""
-        old = self.guess[index]
-        known = np.isfinite(old[:, 0])
-        shift = np.abs(wrapped_delta(guess, np.where(known[:, None], old, guess), self.cols))
-        inside = known & (shift.max(axis=1) + radius <= self.radius[index])
-        peak = self.peak[index]
-        offset = np.abs(wrapped_delta(np.nan_to_num(peak), guess, self.cols)).max(axis=1)
-        same_peak = np.isfinite(peak[:, 0]) & (offset <= radius - self.fine_px)
-        return ~(inside & (self.weak[index] | same_peak))
+    return index_a[ok], rc_b[ok], ncc[ok]
 
 
 def _near_accepted(a: Features, free: np.ndarray, accepted: np.ndarray,
@@ -740,29 +686,17 @@ def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()
     """
     if a.cols != b.cols or a.detector != b.detector:
         raise ValueError("features of a pair must come from the same unroll grid and detector")
+    distance = descriptor_distances(a.descriptors, b.descriptors, a.detector)
     if config.rounds == 0 or len(a) == 0 or len(b) == 0:
-        distance = descriptor_distances(a.descriptors, b.descriptors, a.detector)
         index_a, index_b, ratio = seed_matches(distance, config.seed_ratio)
         moved = np.linalg.norm(wrapped_delta(b.rc[index_b], a.rc[index_a], a.cols),
                                axis=1) >= config.min_shift_px
         index_a, index_b, ratio = index_a[moved], index_b[moved], ratio[moved]
         return Matches(index_a=index_a, rc_b=b.rc[index_b].reshape(-1, 2), score=1.0 - ratio,
                        round=np.zeros(index_a.shape[0], int), per_round=(int(index_a.size),))
-    rejections = _Rejections(len(a), a.cols, a.scale)
-
-    def search(index: np.ndarray, guess: np.ndarray, radius: float):
-        ok, found, ncc = _accept(a, b, index, guess, radius, config)
-        rejections.record(index[~ok], guess[~ok], radius, found[~ok], ncc[~ok], config.min_ncc)
-        return index[ok], found[ok], ncc[ok]
-
-    def consistent(index: np.ndarray, found: np.ndarray, tolerance: float) -> np.ndarray:
-        keep = _consistent(a.rc[index], found, config.neighbours, a.cols, tolerance)
-        rejections.forget(index[~keep])
-        return keep
-
-    seed_a, seed_b, _ = _vote_seeds(a, b, a.rows, config)
-    index_a, rc_b, score = search(seed_a, b.rc[seed_b], config.refine_px)
-    keep = consistent(index_a, rc_b, config.seed_tolerance_px)
+    seed_a, seed_b, _ = _vote_seeds(a, b, distance, a.rows, config)
+    index_a, rc_b, score = _accept(a, b, seed_a, b.rc[seed_b], config.refine_px, config)
+    keep = _consistent(a.rc[index_a], rc_b, config.neighbours, a.cols, config.seed_tolerance_px)
     index_a, rc_b, score = index_a[keep], rc_b[keep], score[keep]
     rounds = np.zeros(index_a.shape[0], int)
     per_round = [int(index_a.size)]
@@ -775,13 +709,13 @@ def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()
             motion = wrapped_delta(rc_b, a.rc[index_a], a.cols)
             guess = a.rc[free] + predict_displacement(a.rc[free], a.rc[index_a], motion,
                                                       config.neighbours, a.cols)
-            worth = rejections.worth_searching(free, guess, window)
-            new_a, new_rc, new_score = search(free[worth], guess[worth], window)
+            new_a, new_rc, new_score = _accept(a, b, free, guess, window, config)
             index_a = np.concatenate([index_a, new_a])
             rc_b = np.concatenate([rc_b, new_rc])
             score = np.concatenate([score, new_score])
             rounds = np.concatenate([rounds, np.full(new_a.size, r)])
-        keep = consistent(index_a, rc_b, max(window, config.seed_tolerance_px / 2))
+        keep = _consistent(a.rc[index_a], rc_b, config.neighbours, a.cols,
+                           max(window, config.seed_tolerance_px / 2))
         index_a, rc_b, score, rounds = index_a[keep], rc_b[keep], score[keep], rounds[keep]
         per_round.append(int(index_a.size))
     return Matches(index_a=index_a.astype(int), rc_b=rc_b.reshape(-1, 2), score=score,
