@@ -1,12 +1,12 @@
 # Reproduces the segmentation model shipped in sewer_jax/segment/models/frrn-synthetic.frrn:
-#   sewer-jax synth-dataset data/synthetic --walls 5 --seed 0 --length-m 12
+#   sewer-jax synth-dataset data/synthetic --walls 10 --seed 0 --length-m 12
 #   sewer-jax train configs/train_synthetic.yaml          (run again to resume)
-# The shipped model is a CPU budget (see README "Segmentation"); on a GPU raise train.steps
-# (the data order does not depend on it, so a longer run continues this one).
+# The shipped model is a CPU budget (1501 steps, see README "Segmentation"); on a GPU raise
+# train.steps (the data order does not depend on it, so a longer run continues this one).
 train:
   dataset: data/synthetic
   out: runs/frrn-synthetic
-  steps: 500
+  steps: 1501
   batch_size: 1
   learning_rate: 1.0e-4
   loss: bootstrapped
@@ -18,6 +18,6 @@ train:
   frrus_per_level: 3
   seed: 0
   log_every: 10
-  checkpoint_every: 30
+  checkpoint_every: 50
   keep_checkpoints: 2
   eval_every: 0
