@@ -10,6 +10,7 @@ interrupted demo continues where it stopped.
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -67,11 +68,8 @@ def truth_pose_summary(poses_csv: Path, truth_dir: Path) -> dict:
 
 
 def _class_counts(observations_json: Path) -> dict[str, int]:
-    counts: dict[str, int] = {}
-    for record in read_json_object(observations_json).get("observations", []):
-        name = str(record.get("class", "?"))
-        counts[name] = counts.get(name, 0) + 1
-    return counts
+    records = read_json_object(observations_json).get("observations", [])
+    return dict(Counter(str(record.get("class", "?")) for record in records))
 
 
 def run_demo(out: str | Path, config: Config, *, frames: int = DEMO_FRAMES, size: int = 1024,

@@ -30,6 +30,6 @@ __all__ = [
     "FORMAT", "INSPECTION_JSON", "POSES_HEADER", "FrameSource", "Inspection", "PatternFrames",
     "VideoFrames", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
     "encode_image", "load_inspection", "read_image", "read_mosaic", "read_poses_csv",
-    "read_sidecar", "read_truth_sections", "rows_per_section", "sidecar_path", "write_image", "write_inspection_json",
-    "write_mosaic", "write_poses_csv",
+    "read_sidecar", "read_truth_sections", "rows_per_section", "sidecar_path", "write_image",
+    "write_inspection_json", "write_mosaic", "write_poses_csv",
 ]
