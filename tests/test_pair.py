@@ -103,3 +103,33 @@ def test_padded_slots_with_axial_rays_do_not_poison_the_solve():
     result = solve_pair(a, b, rays_a, rays_b, mask, RADIUS)
     assert bool(result.ok) and int(result.inlier_count) >= 90
     assert np.all(np.isfinite(np.asarray(result.pose_b.t)))
+
+
+def one_sided_pair(seed, count=90, arc_deg=70.0, noise_px=0.5):
+    """Matches on a narrow arc of the wall only (the rest of the pipe untextured): the pose is
+    then nearly degenerate, a fit can slide towards the wall."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(seed)
+        truth = robot_trajectory(TrajectorySpec(count=2, seed=seed, tilt_deg=4.0))
+        poses = Pose(jnp.asarray(truth.R), jnp.asarray(truth.t))
+        theta = rng.uniform(0, np.radians(arc_deg), count) + rng.uniform(0, 2 * np.pi)
+        z = float(poses.t[1, 2]) + rng.uniform(0.02, 0.12, count)
+        points = jnp.stack([RADIUS * np.sin(theta), -RADIUS * np.cos(theta), z], -1)
+        rays_a = observe(poses[0], points, rng, noise_px)
+        rays_b = observe(poses[1], points, rng, noise_px)
+        start_a = Pose(np.eye(3), np.array([0.0, 0.0, truth.t[0, 2]]))
+        start_b = Pose(np.eye(3), np.array([0.0, 0.0, truth.t[0, 2] + 0.05]))
+    return start_a, start_b, rays_a, rays_b
+
+
+@pytest.mark.parametrize("seed", [37, 39])  # seeds whose refit used to end on the wall
+def test_one_sided_matches_never_put_the_camera_on_the_wall(seed):
+    # A camera on the wall fits every match exactly (each ray meets the wall at the camera
+    # itself), so a refit that slid there looked perfect: all matches inliers, rms 0.
+    start_a, start_b, rays_a, rays_b = one_sided_pair(seed)
+    config = PairConfig()
+    result = solve_pair(start_a, start_b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS,
+                        config=config, seed=seed)
+    offsets = [np.hypot(*np.asarray(pose.t)[:2]) for pose in (result.pose_a, result.pose_b)]
+    assert max(offsets) < config.max_offset * RADIUS
+    assert float(result.rms_mm) > 0.05  # a real fit of noisy rays, not the degenerate one

@@ -122,13 +122,18 @@ def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig
 
     params, support = jax.vmap(hypothesis)(keys)
     best = params[jnp.argmax(support)]
+    found = jnp.max(support) >= 0  # some hypothesis was plausible
     for _ in range(config.refits):
         inliers = mask & (_distances(best, pose_a, pose_b, rays_a, rays_b, radius)
                           < config.inlier_mm)
-        best = _gauss_newton(best, inliers.astype(rays_a.dtype), pose_a, pose_b, rays_a, rays_b,
-                             radius, config.gauss_newton_steps, config.damping)
+        refit = _gauss_newton(best, inliers.astype(rays_a.dtype), pose_a, pose_b, rays_a, rays_b,
+                              radius, config.gauss_newton_steps, config.damping)
+        # Matches on one side of the pipe only leave the fit nearly degenerate, and the refit
+        # can slide off to a camera on the wall, where every ray meets it at the camera
+        # itself and all residuals vanish: keep the last plausible fit instead.
+        best = jnp.where(_plausible(refit, pose_a, pose_b, radius, config), refit, best)
     distances = _distances(best, pose_a, pose_b, rays_a, rays_b, radius)
-    inliers = mask & (distances < config.inlier_mm)
+    inliers = mask & (distances < config.inlier_mm) & found
     n = jnp.sum(inliers)
     rms = jnp.sqrt(jnp.sum(jnp.where(inliers, distances ** 2, 0.0)) / jnp.maximum(n, 1))
     a, b = pair_poses(pose_a, pose_b, best)
