@@ -40,6 +40,8 @@ tracking:
   min_shift_px: 3.0
   # frame pairs whose unrolls differ by less than this median grey level are still (a stop, a duplicate): no motion
   still_grey: 3.0
+  # matching: search radius of the pose-guided round, which looks for the features of sparsely matched clock sectors where the pair's pose puts them (detection-unroll pixels; 0 = off)
+  guided_px: 4.0
   # flag a frame whose estimated step differs from the odometer's spacing by more than this fraction of it (slip, skipped frame)
   odometry_tolerance: 0.5
 

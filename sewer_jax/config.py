@@ -212,6 +212,10 @@ class TrackingConfig(Section):
     still_grey: float = option(3.0, "frame pairs whose unrolls differ by less than this median "
                                     "grey level are still (a stop, a duplicate): no motion",
                                ge=0)
+    guided_px: float = option(4.0, "matching: search radius of the pose-guided round, which "
+                                   "looks for the features of sparsely matched clock sectors "
+                                   "where the pair's pose puts them (detection-unroll pixels; "
+                                   "0 = off)", ge=0)
     odometry_tolerance: float = option(0.5, "flag a frame whose estimated step differs from "
                                             "the odometer's spacing by more than this fraction "
                                             "of it (slip, skipped frame)", gt=0)

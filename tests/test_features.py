@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -11,6 +13,7 @@ from sewer_jax import io
 from sewer_jax.geometry import Pose, wall_point
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 from sewer_jax.tracking import features as F
+from sewer_jax.tracking.residuals import wall_hits
 
 CONFIG = F.FeatureConfig()
 
@@ -200,6 +203,70 @@ def test_concurrent_pairs_equal_pairs_matched_one_by_one(inspection, detected):
     ins, _ = inspection
     together = F.match_features(detected, ins.camera, ins.diameter_mm, CONFIG)
     for k in range(1, len(detected)):
-        alone = F._pair_entry(detected[k - 1], detected[k], ins.camera, ins.diameter_mm, CONFIG)
+        alone = F._pair_entry(detected[k - 1], detected[k], ins.camera, ins.diameter_mm, CONFIG,
+                              guide=None)
         np.testing.assert_array_equal(together.mask[k - 1], alone["mask"])
         np.testing.assert_array_equal(together.rays_b[k - 1], alone["rays_b"])
+
+
+def _true_pair(truth, k):
+    return Pose(truth.R[k], truth.t[k]), Pose(truth.R[k + 1], truth.t[k + 1])
+
+
+def test_pose_prediction_lands_on_the_pixel_that_sees_the_wall_point(inspection, detected):
+    ins, truth = inspection
+    a = detected[0]
+    pose_a, pose_b = _true_pair(truth, 0)
+    rc = F.predict_rc(a.rays, pose_a, pose_b, ins.diameter_mm, CONFIG)
+    # Independently: the wall point a's ray meets, seen by camera b, is the fisheye pixel
+    # that b's axis unroll samples at the predicted coordinate.
+    with jax.enable_x64(True):
+        points = np.asarray(wall_hits(Pose(jnp.asarray(pose_a.R), jnp.asarray(pose_a.t)),
+                                      jnp.asarray(a.rays), ins.radius_m))
+    seen_from_b = (points - pose_b.t) @ np.asarray(pose_b.R)
+    grid = CONFIG.grid(ins.diameter_mm).at(0.0)
+    theta, z = grid.coords_of(rc[:, 0], rc[:, 1])
+    uv_sampled = np.asarray(ins.camera.project(wall_point(theta, z, ins.radius_m)))
+    uv_seen = np.asarray(ins.camera.project(jnp.asarray(seen_from_b, jnp.float32)))
+    assert np.median(np.linalg.norm(uv_sampled - uv_seen, axis=1)) < 0.05
+    # and the camera moved forward: the wall comes closer, towards smaller rows
+    assert np.median(rc[:, 0] - a.rc[:, 0]) < -10
+
+
+def test_guided_round_refills_sectors_the_rounds_left_empty(inspection, detected):
+    ins, truth = inspection
+    a, b = detected[0], detected[1]
+    matches = F.match_pair(a, b, CONFIG)
+    sector = F.clock_sector(a.rc[matches.index_a, 1], a.cols)
+    emptied = sector < 6  # half the pipe: as if its motion vote had found nothing
+    sparse = F.Matches(index_a=matches.index_a[~emptied], rc_b=matches.rc_b[~emptied],
+                       score=matches.score[~emptied], round=matches.round[~emptied],
+                       per_round=matches.per_round)
+    assert F.sparse_sector_features(a, sparse, CONFIG).size > 0
+    guided = F.guided_round(a, b, sparse, *_true_pair(truth, 0), ins.diameter_mm, CONFIG)
+    refilled = F.clock_sector(a.rc[guided.index_a, 1], a.cols) < 6
+    assert refilled.sum() >= 0.5 * emptied.sum()
+    assert len(guided.per_round) == len(matches.per_round) + 1
+    assert set(guided.round[refilled]) == {CONFIG.rounds + 1}
+    _, rays_b = F.unroll_to_camera(guided.rc_b[refilled], ins.camera, ins.diameter_mm, CONFIG)
+    errors = F.match_errors_mm(a.rays[guided.index_a[refilled]], rays_b, *_true_pair(truth, 0),
+                               ins.radius_m)
+    assert np.mean(errors < F.CORRECT_MM) >= 0.8
+
+
+def test_guide_is_asked_only_for_pairs_with_sparse_sectors(inspection, detected):
+    ins, truth = inspection
+    asked = []
+
+    def guide(rays_a, rays_b, mask):
+        asked.append(int(mask.sum()))
+        return _true_pair(truth, 0)
+
+    full = dataclasses.replace(CONFIG, guided_sector_matches=0)  # no sector is ever sparse
+    F._pair_entry(detected[0], detected[1], ins.camera, ins.diameter_mm, full, guide)
+    assert asked == []
+    eager = dataclasses.replace(CONFIG, guided_sector_matches=10 ** 6)
+    entry = F._pair_entry(detected[0], detected[1], ins.camera, ins.diameter_mm, eager, guide)
+    plain = F._pair_entry(detected[0], detected[1], ins.camera, ins.diameter_mm, eager, None)
+    assert len(asked) == 1 and asked[0] == plain["mask"].sum()
+    assert entry["mask"].sum() >= plain["mask"].sum()

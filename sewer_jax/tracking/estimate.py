@@ -18,7 +18,7 @@ import numpy as np
 
 from sewer_jax.geometry import FisheyeCamera, Pose, from_roll_yaw_pitch, roll_yaw_pitch
 from sewer_jax.tracking.chain import ChainConfig, ChainResult, solve_chain
-from sewer_jax.tracking.features import FeatureConfig, MatchSet, match_sequence
+from sewer_jax.tracking.features import FeatureConfig, MatchSet, PairGuide, match_sequence
 from sewer_jax.tracking.pair import PairConfig, PairResult, solve_pair
 
 Progress = Callable[[int, int], None]
@@ -115,11 +115,22 @@ def stage_configs(tracking) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
     """The stages' settings from the ``tracking`` config section (:class:`TrackingConfig`)."""
     return (FeatureConfig(detector=tracking.detector, max_features=tracking.max_features,
                           max_matches=tracking.max_matches, min_shift_px=tracking.min_shift_px,
-                          still_grey=tracking.still_grey),
+                          still_grey=tracking.still_grey, guided_px=tracking.guided_px),
             PairConfig(inlier_mm=tracking.pair_inlier_mm, hypotheses=tracking.ransac_hypotheses,
                        min_inliers=tracking.min_inliers),
             ChainConfig(robust_scale_mm=tracking.robust_scale_mm, rounds=tracking.chain_rounds,
                         min_inliers=tracking.min_inliers))
+
+
+def pair_guide(radius: float, spacing_m: float, config: PairConfig = PairConfig()) -> PairGuide:
+    """The pair solver as the matcher's pose guide (:data:`~sewer_jax.tracking.features.PairGuide`):
+    both poses from the axis + odometry start, or None where RANSAC finds too few inliers."""
+    start_a, start_b = _axis_start(0.0, spacing_m)
+
+    def guide(rays_a, rays_b, mask):
+        result = solve_pair(start_a, start_b, rays_a, rays_b, mask, radius, config=config)
+        return (result.pose_a, result.pose_b) if bool(result.ok) else None
+    return guide
 
 
 def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm: float, *,
@@ -136,7 +147,8 @@ def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm
     spacing_m = spacing_mm / 1000.0
     seconds = {}
     started = time.perf_counter()
-    matches = match_sequence(frames, camera, diameter_mm, features, progress=progress)
+    matches = match_sequence(frames, camera, diameter_mm, features, progress=progress,
+                             guide=pair_guide(radius, spacing_m, pair))
     seconds["features"] = time.perf_counter() - started
 
     started = time.perf_counter()

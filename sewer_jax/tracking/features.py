@@ -52,6 +52,15 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    matches predicts the local motion ever better, which keeps the correlation search from
    locking onto look-alike texture nearby.
 
+4. *Pose-guided round* (when a ``guide`` is given, e.g. the pair solver). Where the rounds
+   left a clock sector nearly empty — a seamless stretch of wall, a sector whose motion vote
+   found nothing — the neighbourhoods cannot reach it, yet those sectors are what pins a
+   camera's lateral position and tilts down: matches on one side of the pipe leave the pose
+   nearly degenerate. So the pair's pose is solved from the matches so far, every free feature
+   of those sectors is predicted into b through the wall (ray → wall under pose a → camera
+   b → b's unroll), and searched within ``guided_px`` of the prediction, accepted as in 2.;
+   then all matches are re-checked against their neighbours once more.
+
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
 neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
 
@@ -76,7 +85,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sewer_jax.geometry import FisheyeCamera, Pose, wall_point
+from sewer_jax.geometry import FisheyeCamera, Pose, wall_coords, wall_point
 from sewer_jax.tracking.residuals import wall_hits
 from sewer_jax.unroll import UnrollGrid, unroll
 
@@ -87,6 +96,9 @@ _SECTORS = 12           # clock sectors for spreading the kept matches around th
 CORRECT_MM = 2.0        # evaluate_matches: a match is correct within this wall distance
 
 Progress = Callable[[int, int], None]
+#: one pair's padded ``(rays_a [M, 3], rays_b [M, 3], mask [M])`` → the two frames' poses (any
+#: common gauge), or None where they cannot be told (too few or inconsistent matches)
+PairGuide = Callable[[np.ndarray, np.ndarray, np.ndarray], "tuple[Pose, Pose] | None"]
 
 
 # ---------------------------------------------------------------------- configuration
@@ -140,6 +152,12 @@ class FeatureConfig:
             the texture by a pixel and differs by far more; sensor noise and JPEG alone stay
             below it. Matching skips still pairs: every match would sit at zero motion,
             where the fixed-pattern filter (``min_shift_px``) rejects it.
+        guided_px: search radius (unroll pixels) of the pose-guided round (module doc, 4.):
+            features in clock sectors the rounds left with fewer than
+            ``guided_sector_matches`` matches are searched around where the pair's pose
+            puts them. 0 disables the round. It runs only where a ``guide`` is given
+            (:func:`sewer_jax.tracking.estimate.estimate_poses` gives the pair solver).
+        guided_sector_matches: see ``guided_px`` (of :data:`_SECTORS` sectors).
     """
 
     detector: str = "orb"
@@ -171,6 +189,8 @@ class FeatureConfig:
     max_matches: int = 400
     refine_scale: int = 2
     still_grey: float = 3.0
+    guided_px: float = 4.0
+    guided_sector_matches: int = 12
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -727,13 +747,68 @@ def plain_config(config: FeatureConfig = FeatureConfig(), ratio: float = 0.8) ->
     return dataclasses.replace(config, seed_ratio=ratio, rounds=0)
 
 
+# ---------------------------------------------------------------------- the pose-guided round
+def clock_sector(col: np.ndarray, cols: int) -> np.ndarray:
+    """Which of the :data:`_SECTORS` clock sectors unroll columns ``col`` lie in."""
+    return np.minimum(np.floor(np.mod(col, cols) * _SECTORS / cols).astype(int), _SECTORS - 1)
+
+
+@jax.jit
+def _predicted_rc(rays_a: jax.Array, pose_a: Pose, pose_b: Pose, grid, radius) -> jax.Array:
+    points = pose_b.apply_inverse(wall_hits(pose_a, rays_a, radius))  # in camera b
+    # b's axis unroll samples the pixel of a wall point along the same ray from the origin.
+    on_axis_wall = points * (radius / jnp.hypot(points[:, 0], points[:, 1]))[:, None]
+    row, col = grid.pixel_of(*wall_coords(on_axis_wall))
+    return jnp.stack([row, col], axis=-1)
+
+
+def predict_rc(rays_a: np.ndarray, pose_a: Pose, pose_b: Pose, diameter_mm: float,
+               config: FeatureConfig) -> np.ndarray:
+    """Where the wall points a's rays ``[N, 3]`` see (under ``pose_a``) appear in b's
+    detection unroll (``pose_b``): fractional ``(row, col)`` ``[N, 2]``."""
+    count = len(rays_a)
+    padded = np.tile(np.float32([1.0, 0.0, 0.0]), (_bucket(count), 1))  # meets the wall
+    padded[:count] = rays_a
+    as32 = lambda pose: Pose(jnp.asarray(pose.R, jnp.float32), jnp.asarray(pose.t, jnp.float32))  # noqa: E731
+    rc = _predicted_rc(jnp.asarray(padded), as32(pose_a), as32(pose_b),
+                       config.grid(diameter_mm).at(0.0), jnp.float32(diameter_mm / 2000.0))
+    return np.asarray(rc, np.float64)[:count]
+
+
+def sparse_sector_features(a: Features, matches: Matches, config: FeatureConfig) -> np.ndarray:
+    """a's unmatched features in clock sectors with fewer than ``guided_sector_matches``
+    matches (indices)."""
+    counts = np.bincount(clock_sector(a.rc[matches.index_a, 1], a.cols), minlength=_SECTORS)
+    free = np.setdiff1d(np.arange(len(a)), matches.index_a)
+    return free[counts[clock_sector(a.rc[free, 1], a.cols)] < config.guided_sector_matches]
+
+
+def guided_round(a: Features, b: Features, matches: Matches, pose_a: Pose, pose_b: Pose,
+                 diameter_mm: float, config: FeatureConfig) -> Matches:
+    """``matches`` plus the sparse sectors' features found where the poses predict them
+    (module doc, 4.), all re-checked against their neighbours."""
+    free = sparse_sector_features(a, matches, config)
+    if free.size == 0:
+        return matches
+    guess = predict_rc(a.rays[free], pose_a, pose_b, diameter_mm, config)
+    new_a, new_rc, new_score = _accept(a, b, free, guess, config.guided_px, config)
+    index_a = np.concatenate([matches.index_a, new_a])
+    rc_b = np.concatenate([matches.rc_b, new_rc])
+    score = np.concatenate([matches.score, new_score])
+    rounds = np.concatenate([matches.round, np.full(new_a.size, config.rounds + 1)])
+    keep = _consistent(a.rc[index_a], rc_b, config.neighbours, a.cols,
+                       max(config.guided_px, config.seed_tolerance_px / 2))
+    return Matches(index_a=index_a[keep], rc_b=rc_b[keep], score=score[keep],
+                   round=rounds[keep], per_round=matches.per_round + (int(keep.sum()),))
+
+
 # ---------------------------------------------------------------------- padding, sequences
 def select_spread(score: np.ndarray, col: np.ndarray, cols: int, limit: int) -> np.ndarray:
     """Indices of at most ``limit`` matches: best scores first, taken round-robin over clock
     sectors so a full pair still constrains the pose all around the pipe."""
     if score.shape[0] <= limit:
         return np.argsort(-score, kind="stable")
-    sector = np.floor(np.mod(col, cols) * _SECTORS / cols).astype(int)
+    sector = clock_sector(col, cols)
     order = np.lexsort((-score, sector))
     rank = np.empty(order.shape[0], int)
     starts = np.searchsorted(sector[order], np.arange(_SECTORS))
@@ -768,11 +843,18 @@ def is_still(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) 
 
 
 def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: float,
-                config: FeatureConfig) -> dict[str, np.ndarray]:
+                config: FeatureConfig, guide: PairGuide | None) -> dict[str, np.ndarray]:
     """One pair's padded matches and its still flag (a still pair gets no matches)."""
     still = is_still(a, b, config)
     matches = _no_matches() if still else match_pair(a, b, config)
-    return {**pad_matches(a, matches, camera, diameter_mm, config), "still": np.array(still)}
+    padded = pad_matches(a, matches, camera, diameter_mm, config)
+    if (guide is not None and config.guided_px > 0 and len(matches)
+            and sparse_sector_features(a, matches, config).size):
+        poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"])
+        if poses is not None:
+            matches = guided_round(a, b, matches, *poses, diameter_mm, config)
+            padded = pad_matches(a, matches, camera, diameter_mm, config)
+    return {**padded, "still": np.array(still)}
 
 
 def _no_matches() -> Matches:
@@ -791,8 +873,8 @@ _PAIR_WORKERS = ThreadPoolExecutor(max_workers=_IN_FLIGHT)
 
 
 def _match_pairs(next_features: Callable[[int], Features], count: int, camera: FisheyeCamera,
-                 diameter_mm: float, config: FeatureConfig, progress: Progress | None
-                 ) -> tuple[list[dict[str, np.ndarray]], float, float]:
+                 diameter_mm: float, config: FeatureConfig, progress: Progress | None,
+                 guide: PairGuide | None) -> tuple[list[dict[str, np.ndarray]], float, float]:
     """Every consecutive pair of ``count`` frames matched, ``_IN_FLIGHT`` pairs at a time.
 
     ``next_features(k)`` gives frame k's features, in order. Two pairs run concurrently:
@@ -823,7 +905,7 @@ def _match_pairs(next_features: Callable[[int], Features], count: int, camera: F
     for k in range(1, count):
         current = features_of(k)
         pending.append(_PAIR_WORKERS.submit(_pair_entry, previous, current, camera, diameter_mm,
-                                            config))
+                                            config, guide))
         previous = current
         while len(pending) >= _IN_FLIGHT:
             collect_oldest()
@@ -834,12 +916,12 @@ def _match_pairs(next_features: Callable[[int], Features], count: int, camera: F
 
 def match_features(features: Sequence[Features], camera: FisheyeCamera, diameter_mm: float,
                    config: FeatureConfig = FeatureConfig(),
-                   progress: Progress | None = None) -> MatchSet:
+                   progress: Progress | None = None, guide: PairGuide | None = None) -> MatchSet:
     """Matches of every consecutive pair of already detected frames (see :func:`match_sequence`)."""
     if len(features) < 2:
         raise ValueError(f"need at least 2 frames, got {len(features)}")
     pairs, _, match_seconds = _match_pairs(features.__getitem__, len(features), camera,
-                                           diameter_mm, config, progress)
+                                           diameter_mm, config, progress, guide)
     return _stack_pairs(pairs, 0.0, 1000.0 * match_seconds / len(pairs))
 
 
@@ -854,11 +936,13 @@ def detect_all(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter_mm:
 
 def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter_mm: float,
                    config: FeatureConfig = FeatureConfig(),
-                   progress: Progress | None = None) -> MatchSet:
+                   progress: Progress | None = None, guide: PairGuide | None = None) -> MatchSet:
     """Matches of every consecutive pair, each frame detected once and used for both pairs.
 
     ``frames`` is anything indexable with ``len`` (an :class:`~sewer_jax.io.FrameSource`, a
     list, an array ``[K, H, W(, 3)]``). ``progress(done, total)`` is called after each pair.
+    ``guide`` (a pose solver, :data:`PairGuide`) enables the pose-guided round; it is called
+    from the matching threads, so it must be thread-safe (jitted JAX functions are).
     Streams: only the features (with their unrolls) of the pairs in flight are held. The
     detection of the next frame overlaps the matching of the pairs before it, so
     ``detect_ms`` and ``match_ms`` are wall times of each, per frame and per pair.
@@ -868,7 +952,7 @@ def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter
         raise ValueError(f"need at least 2 frames, got {count}")
     pairs, detect_seconds, match_seconds = _match_pairs(
         lambda k: detect(frames[k], camera, diameter_mm, config), count, camera, diameter_mm,
-        config, progress)
+        config, progress, guide)
     return _stack_pairs(pairs, 1000.0 * detect_seconds / count,
                         1000.0 * match_seconds / (count - 1))
 
