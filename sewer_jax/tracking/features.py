@@ -784,10 +784,12 @@ def sparse_sector_features(a: Features, matches: Matches, config: FeatureConfig)
 
 
 def guided_round(a: Features, b: Features, matches: Matches, pose_a: Pose, pose_b: Pose,
-                 diameter_mm: float, config: FeatureConfig) -> Matches:
+                 diameter_mm: float, config: FeatureConfig,
+                 free: np.ndarray | None = None) -> Matches:
     """``matches`` plus the sparse sectors' features found where the poses predict them
-    (module doc, 4.), all re-checked against their neighbours."""
-    free = sparse_sector_features(a, matches, config)
+    (module doc, 4.), all re-checked against their neighbours. ``free``: those features, if
+    the caller has them already (:func:`sparse_sector_features`)."""
+    free = sparse_sector_features(a, matches, config) if free is None else free
     if free.size == 0:
         return matches
     guess = predict_rc(a.rays[free], pose_a, pose_b, diameter_mm, config)
@@ -848,11 +850,11 @@ def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: fl
     still = is_still(a, b, config)
     matches = _no_matches() if still else match_pair(a, b, config)
     padded = pad_matches(a, matches, camera, diameter_mm, config)
-    if (guide is not None and config.guided_px > 0 and len(matches)
-            and sparse_sector_features(a, matches, config).size):
-        poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"])
+    if guide is not None and config.guided_px > 0 and len(matches):
+        free = sparse_sector_features(a, matches, config)
+        poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"]) if free.size else None
         if poses is not None:
-            matches = guided_round(a, b, matches, *poses, diameter_mm, config)
+            matches = guided_round(a, b, matches, *poses, diameter_mm, config, free)
             padded = pad_matches(a, matches, camera, diameter_mm, config)
     return {**padded, "still": np.array(still)}
 
