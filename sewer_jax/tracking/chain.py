@@ -304,25 +304,27 @@ def jacobian_blocks(operator: lx.AbstractLinearOperator) -> NormalBlocks:
                         DT=frame[colour, :, jnp.arange(count), :])
 
 
-def _column_products(columns: list[list[jax.Array]], others: list[list[jax.Array]]
-                     ) -> jax.Array:
-    """``Σ_{c,m} columns[i][c][k, m] · others[j][c][k, m]`` → ``[K, I, J]``.
+def _match_sums(columns: list[list[jax.Array]], residual: list[jax.Array]
+                ) -> tuple[jax.Array, jax.Array]:
+    """``Σ_{c,m} u_i[c] u_j[c]`` → ``[K, I, I]`` and ``Σ_{c,m} u_i[c] r[c]`` → ``[K, I]`` for the
+    columns ``u_i[c]`` and residual coordinates ``r[c]`` (arrays ``[K, M]``).
 
-    Each entry is a multiply-reduce over ``[K, M]`` arrays, which XLA:CPU fuses into a few
-    loops over the columns; stacking the columns into one ``[K, 12, 3, M]`` Jacobian first
-    (and reducing a broadcast product of it) copied and transposed 60 MB at K = 1000 and took
-    twice as long. Symmetric products are computed once.
+    All ``I(I+1)/2 + I`` sums are one variadic reduction: XLA:CPU emits it as a single loop
+    over the matches with every accumulator in it, so each column is read once (and its
+    computation fuses into that loop). Written as separate reductions, every sum re-read two
+    columns from memory (≈ 750 MB a step at K = 1000, 5× slower); stacked into one array for
+    a batched matrix product, the interleaving copy cost more than the product saved.
     """
-    same = others is columns
-    entries = {}
-    for i, u in enumerate(columns):
-        for j, v in enumerate(others):
-            if same and j < i:
-                entries[i, j] = entries[j, i]
-            else:
-                entries[i, j] = sum(jnp.sum(u[c] * v[c], axis=-1) for c in range(3))
-    return jnp.stack([jnp.stack([entries[i, j] for j in range(len(others))], axis=-1)
-                      for i in range(len(columns))], axis=-2)
+    size = len(columns)
+    dot = lambda u, v: sum(u[c] * v[c] for c in range(3))  # noqa: E731
+    upper = [(i, j) for i in range(size) for j in range(i, size)]
+    terms = [dot(columns[i], columns[j]) for i, j in upper] + [dot(u, residual) for u in columns]
+    sums = jax.lax.reduce(tuple(terms), tuple(jnp.zeros((), t.dtype) for t in terms),
+                          lambda a, b: tuple(x + z for x, z in zip(a, b)), (terms[0].ndim - 1,))
+    entries = dict(zip(upper, sums))
+    gram = jnp.stack([jnp.stack([entries[min(i, j), max(i, j)] for j in range(size)], axis=-1)
+                      for i in range(size)], axis=-2)
+    return gram, jnp.stack(sums[len(upper):], axis=-1)
 
 
 def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
@@ -337,16 +339,11 @@ def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
     scale = _prior_scale(problem.radius)
     columns_a, columns_b = match_jacobians(y, problem)
     weight = 1000.0 * problem.sqrt_weight  # [K−1, M]: m → mm, robust weights
-    # Both frames' 12 columns, materialised once: every product below reads them, and XLA
-    # would otherwise fuse (and repeat) the Jacobian computation into each.
-    columns = jax.lax.optimization_barrier(
-        [[c * (weight * free[:-1, j, None]) for c in column] for j, column in enumerate(columns_a)]
-        + [[-c * (weight * free[1:, j, None]) for c in column]
-           for j, column in enumerate(columns_b)])
-    gram = _column_products(columns, columns)                                     # [K−1, 12, 12]
+    columns = [[c * (weight * free[:-1, j, None]) for c in column] for j, column in enumerate(columns_a)] \
+        + [[-c * (weight * free[1:, j, None]) for c in column] for j, column in enumerate(columns_b)]
     pair, frame = residuals
     matches = pair[:, :-FREE].reshape(count - 1, -1, 3)                            # [K−1, M, 3]
-    projected = _column_products(columns, [[matches[..., c] for c in range(3)]])[..., 0]
+    gram, projected = _match_sums(columns, [matches[..., c] for c in range(3)])  # [K−1, 12, 12], [K−1, 12]
     step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
     tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
     diagonal = jax.vmap(jnp.diag)
