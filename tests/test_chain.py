@@ -16,11 +16,14 @@ from sewer_jax.tracking.chain import (
     block_solve,
     chain_residuals,
     closed_form_normal,
+    gauged_poses,
     make_problem,
     marginal_covariance,
     normal_equations,
+    pair_residuals,
     solve_chain,
 )
+from sewer_jax.tracking.residuals import match_residuals
 from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 
 K, M, RADIUS = 8, 40, 0.15
@@ -135,6 +138,24 @@ def test_block_solve_equals_dense_solve(linearised):
                                      BlockTridiagonalNormalCholesky()).value
     np.testing.assert_allclose(np.asarray(via_lineax).ravel(), expected, rtol=1e-9,
                                atol=1e-9 * np.abs(expected).max())
+
+
+def test_chain_residuals_are_the_pair_residuals_of_every_pair(noisy, linearised):
+    """The chain's struct-of-arrays residuals are match_residuals, pair by pair, and the
+    weighted pair rows hold them coordinate-major."""
+    _, rays_a, rays_b, mask, _ = noisy
+    y, problem = linearised["y"], linearised["problem"]
+    with jax.enable_x64(True):
+        chain = np.asarray(pair_residuals(y, problem))                # [3, K−1, M]
+        poses = gauged_poses(y, problem.initial)
+        for k in range(K - 1):
+            real = np.asarray(mask[k], bool)
+            expected = match_residuals(poses[k], poses[k + 1], jnp.asarray(rays_a[k], jnp.float64),
+                                       jnp.asarray(rays_b[k], jnp.float64), RADIUS)
+            np.testing.assert_allclose(chain[:, k, real].T, np.asarray(expected)[real], atol=1e-9)
+        weighted = np.asarray(linearised["residual"][0])[:, :-6].reshape(K - 1, 3, -1)
+        np.testing.assert_allclose(weighted, np.moveaxis(chain, 0, 1)
+                                   * np.asarray(problem.sqrt_weight)[:, None], atol=1e-12)
 
 
 def test_closed_form_normal_equations_equal_dense(linearised):

@@ -174,8 +174,8 @@ class ChainProblem(NamedTuple):
     """Everything the residual function needs besides the deltas (a pytree of arrays)."""
 
     initial: Pose           # [K]
-    rays_a: jax.Array       # [K−1, M, 3]
-    rays_b: jax.Array       # [K−1, M, 3]
+    rays_a: jax.Array       # [3, K−1, M]: coordinate-major, so every array below is [K−1, M]
+    rays_b: jax.Array       # [3, K−1, M]
     sqrt_weight: jax.Array  # [K−1, M]: mask × √(robust weight)
     step_weight: jax.Array  # [K−1]: first-difference prior weight per pair
     tikhonov: jax.Array     # scalar
@@ -198,11 +198,29 @@ def gauged_poses(y: jax.Array, initial: Pose) -> Pose:
     return apply_delta(initial, y * free_mask(y.shape[0], y.dtype))
 
 
+def _wall_hits(R: jax.Array, t: jax.Array, rays: jax.Array, radius
+               ) -> tuple[list[jax.Array], jax.Array, list[jax.Array]]:
+    """Directions ``d = R·ray``, distances ``λ`` and wall points ``p = t + λ d`` of the rays
+    ``[3, K, M]`` of frames ``(R [K, 3, 3], t [K, 3])``, each coordinate an array ``[K, M]``.
+    Written per coordinate: XLA:CPU runs these tiny 3 × 3 products as fused loops, where a
+    trailing axis of 3 (or einsums over it) would not vectorise."""
+    d = _rotated(R, rays)
+    lam = ray_cylinder_xy(t[:, 0, None], t[:, 1, None], d[0], d[1], radius)
+    return d, lam, [t[:, a, None] + lam * d[a] for a in range(3)]
+
+
+def _rotated(matrix: jax.Array, rays: jax.Array) -> list[jax.Array]:
+    """``matrix [K, 3, 3]`` applied to every ray ``[3, K, M]`` → 3 arrays ``[K, M]``."""
+    return [sum(matrix[:, a, b, None] * rays[b] for b in range(3)) for a in range(3)]
+
+
 def pair_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
-    """Unweighted match residuals ``[K−1, M, 3]`` in mm at the deltas ``y``."""
+    """Unweighted match residuals ``[3, K−1, M]`` in mm at the deltas ``y`` (the
+    :func:`~sewer_jax.tracking.residuals.match_residuals` of every pair)."""
     poses = gauged_poses(y, problem.initial)
-    return jax.vmap(match_residuals, in_axes=(0, 0, 0, 0, None))(
-        poses[:-1], poses[1:], problem.rays_a, problem.rays_b, problem.radius)
+    _, _, p_a = _wall_hits(poses.R[:-1], poses.t[:-1], problem.rays_a, problem.radius)
+    _, _, p_b = _wall_hits(poses.R[1:], poses.t[1:], problem.rays_b, problem.radius)
+    return 1000.0 * (jnp.stack(p_a) - jnp.stack(p_b))
 
 
 def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array,
@@ -215,15 +233,8 @@ def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array
     ``t`` or turning ``d`` slides ``p`` along the wall: ``dp = P (dt + λ dd)`` with the
     oblique projection ``P v = v − d (n·v) / (n·d)`` onto the wall's tangent plane along the
     ray (``n = (p_x, p_y, 0)`` the wall normal), from differentiating ``|p_xy|² = r²``.
-    Written per coordinate (arrays ``[K, M]``): XLA:CPU runs these tiny 3 × 3 products as
-    fused loops, where einsums over them become thousands of slow small matrix products.
     """
-    def rotated(matrix):  # matrix [K, 3, 3] applied to every ray → 3 arrays [K, M]
-        return [sum(matrix[:, a, b, None] * rays[b] for b in range(3)) for a in range(3)]
-
-    d = rotated(R)
-    lam = ray_cylinder_xy(t[:, 0, None], t[:, 1, None], d[0], d[1], radius)
-    p = [t[:, a, None] + lam * d[a] for a in range(3)]
+    d, lam, p = _wall_hits(R, t, rays, radius)
     n_dot_d = p[0] * d[0] + p[1] * d[1]
     # A ray along the axis never meets the wall (λ = inf): no derivative, rather than NaN.
     meets = jnp.isfinite(lam) & (jnp.abs(n_dot_d) > 1e-12)
@@ -235,7 +246,7 @@ def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array
         return [v[a] - along[a] * n_dot_v for a in range(3)]
 
     zero, one = jnp.zeros_like(lam), jnp.ones_like(lam)
-    columns = [slide([lam * c for c in rotated(dR[:, j])]) for j in range(3)]
+    columns = [slide([lam * c for c in _rotated(dR[:, j], rays)]) for j in range(3)]
     columns += [slide([one, zero, zero]), slide([zero, one, zero]), [zero, zero, one]]
     return [[jnp.where(meets, c, 0.0) for c in column] for column in columns]
 
@@ -253,22 +264,22 @@ def match_jacobians(y: jax.Array, problem: ChainProblem
     ``[column j][coordinate c]`` arrays ``[K−1, M]``."""
     poses = gauged_poses(y, problem.initial)
     dR = _frame_rotation_derivatives(y * free_mask(y.shape[0], y.dtype), problem.initial)
-    rays_a, rays_b = (jnp.moveaxis(r, -1, 0) for r in (problem.rays_a, problem.rays_b))
-    return (_wall_hit_columns(poses.R[:-1], poses.t[:-1], dR[:-1], rays_a, problem.radius),
-            _wall_hit_columns(poses.R[1:], poses.t[1:], dR[1:], rays_b, problem.radius))
+    return (_wall_hit_columns(poses.R[:-1], poses.t[:-1], dR[:-1], problem.rays_a, problem.radius),
+            _wall_hit_columns(poses.R[1:], poses.t[1:], dR[1:], problem.rays_b, problem.radius))
 
 
 def chain_residuals(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
     """The weighted residual vector optimistix minimises, in the layout the solver expects.
 
-    Returns ``(pair [K−1, 3M + 6], frame [K, 6])``: per pair its weighted match residuals and
-    its first-difference prior, per frame its Tikhonov term (all in mm).
+    Returns ``(pair [K−1, 3M + 6], frame [K, 6])``: per pair its weighted match residuals
+    (coordinate-major: the M x, then the M y, then the M z components) and its
+    first-difference prior, per frame its Tikhonov term (all in mm).
     """
     d = y * free_mask(y.shape[0], y.dtype)
     scale = _prior_scale(problem.radius)
-    matches = pair_residuals(y, problem) * problem.sqrt_weight[..., None]
+    matches = pair_residuals(y, problem) * problem.sqrt_weight
     step = problem.step_weight[:, None] * scale * (d[1:] - d[:-1])
-    pair = jnp.concatenate([matches.reshape(matches.shape[0], -1), step], axis=1)
+    pair = jnp.concatenate([*matches, step], axis=1)
     return pair, problem.tikhonov * scale * d
 
 
@@ -342,8 +353,8 @@ def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
     columns = [[c * (weight * free[:-1, j, None]) for c in column] for j, column in enumerate(columns_a)] \
         + [[-c * (weight * free[1:, j, None]) for c in column] for j, column in enumerate(columns_b)]
     pair, frame = residuals
-    matches = pair[:, :-FREE].reshape(count - 1, -1, 3)                            # [K−1, M, 3]
-    gram, projected = _match_sums(columns, [matches[..., c] for c in range(3)])  # [K−1, 12, 12], [K−1, 12]
+    matches = jnp.split(pair[:, :-FREE], 3, axis=1)                                # 3 × [K−1, M]
+    gram, projected = _match_sums(columns, matches)                  # [K−1, 12, 12], [K−1, 12]
     step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
     tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
     diagonal = jax.vmap(jnp.diag)
@@ -558,7 +569,7 @@ def _robust_weight(norm_mm: jax.Array, scale_mm: jax.Array, loss: str) -> jax.Ar
 @functools.partial(jax.jit, static_argnames="config")
 def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> ChainProblem:
     """Fix the robust weights and the priors' weights from the residuals at ``y``."""
-    norm = jnp.linalg.norm(pair_residuals(y, problem), axis=-1)
+    norm = jnp.linalg.norm(pair_residuals(y, problem), axis=0)
     weight = mask * _robust_weight(norm, scale_mm, config.loss)
     inlier = mask if config.loss == "none" else mask * (norm < config.inlier_factor * scale_mm)
     inliers = jnp.sum(inlier, axis=-1)
@@ -582,11 +593,10 @@ def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig):
     return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
-@functools.partial(jax.jit, static_argnames="config")
 def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str, jax.Array]:
     """Quality, weak flags and marginal covariance at the solution (all O(K))."""
     count = y.shape[0]
-    norm = jnp.linalg.norm(pair_residuals(y, problem), axis=-1)
+    norm = jnp.linalg.norm(pair_residuals(y, problem), axis=0)
     inlier = mask if config.loss == "none" else \
         mask * (norm < config.inlier_factor * config.robust_scale_mm)
     pair_inliers = jnp.sum(inlier, axis=-1)
@@ -634,14 +644,33 @@ def _validate(initial: Pose, rays_a, rays_b, mask) -> int:
 def make_problem(initial: Pose, rays_a, rays_b, mask, radius) -> tuple[ChainProblem, jax.Array]:
     """Float64 problem with plain (unit) weights, and the mask as 0/1 floats. Padded rays are
     replaced by a harmless ray (their weight is 0, but ``0 · inf`` would still be NaN)."""
-    mask = jnp.asarray(mask, jnp.float64)
-    safe = jnp.asarray(_SAFE_RAY, jnp.float64)
-    rays = [jnp.where(mask[..., None] > 0, jnp.asarray(r, jnp.float64), safe) for r in (rays_a, rays_b)]
-    initial = Pose(jnp.asarray(initial.R, jnp.float64), jnp.asarray(initial.t, jnp.float64))
+    with jax.enable_x64(True):
+        return _make_problem(Pose(jnp.asarray(initial.R, jnp.float64), jnp.asarray(initial.t, jnp.float64)),
+                             jnp.asarray(rays_a, jnp.float64), jnp.asarray(rays_b, jnp.float64),
+                             jnp.asarray(mask, jnp.float64), jnp.asarray(radius, jnp.float64))
+
+
+@jax.jit
+def _make_problem(initial: Pose, rays_a, rays_b, mask, radius) -> tuple[ChainProblem, jax.Array]:
+    safe = jnp.asarray(_SAFE_RAY, rays_a.dtype)
+    rays = [jnp.moveaxis(jnp.where(mask[..., None] > 0, r, safe), -1, 0) for r in (rays_a, rays_b)]
     count = initial.t.shape[0]
-    problem = ChainProblem(initial, rays[0], rays[1], mask, jnp.zeros(count - 1), jnp.asarray(0.0),
-                           jnp.asarray(radius, jnp.float64))
+    problem = ChainProblem(initial, rays[0], rays[1], mask, jnp.zeros(count - 1, radius.dtype),
+                           jnp.zeros((), radius.dtype), radius)
     return problem, mask
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _finish(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str, Any]:
+    """The summary of :func:`_summarise`, with the poses and their covariance in the SPEC
+    gauge (one compiled call: done op by op, the re-gauging cost more than the summary)."""
+    summary = _summarise(y, problem, mask, config)
+    solved = gauged_poses(y, problem.initial)
+    poses = to_spec_gauge(solved)
+    summary["covariance"] = _rotate_covariance(summary["covariance"], poses.R[0] @ solved.R[0].T)
+    summary["sigma"] = jnp.sqrt(jnp.maximum(jnp.diagonal(summary["covariance"], axis1=-2, axis2=-1), 0.0))
+    summary["poses"] = poses
+    return summary
 
 
 def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
@@ -677,18 +706,14 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
                 break
             y, problem = solved_y, reweighted
             converged &= bool(ok)
-        summary = _summarise(y, problem, mask, config)
-        solved = gauged_poses(y, problem.initial)
-        poses = to_spec_gauge(solved)
-        turn = poses.R[0] @ solved.R[0].T
-        covariance = _rotate_covariance(summary["covariance"], turn)
+        summary = jax.device_get(_finish(y, problem, mask, config))
         return ChainResult(
-            poses=Pose(np.asarray(poses.R), np.asarray(poses.t)),
+            poses=Pose(np.asarray(summary["poses"].R), np.asarray(summary["poses"].t)),
             inliers=np.asarray(summary["inliers"]).astype(int),
             pair_inliers=np.asarray(summary["pair_inliers"]).astype(int),
             rms_mm=np.asarray(summary["rms_mm"]),
-            covariance=np.asarray(covariance),
-            sigma=np.sqrt(np.maximum(np.diagonal(np.asarray(covariance), axis1=-2, axis2=-1), 0.0)),
+            covariance=np.asarray(summary["covariance"]),
+            sigma=np.asarray(summary["sigma"]),
             sigma0_mm=float(summary["sigma0_mm"]),
             weak=np.asarray(summary["weak"]),
             iterations=steps,
