@@ -3,13 +3,21 @@ normal-equation solver) against scipy.optimize.least_squares (trf, jac_sparsity 
 chain structure, the same jitted residuals), on synthetic chains with 200 matches a pair.
 
 Both minimise the same plain least-squares objective (one round, no robust loss), so the
-comparison is per iteration and per solve. Side by side: our default (``ChainGaussNewton``,
-closed-form Jacobians), the generic route (``optx.GaussNewton`` + the lineax block solver,
+comparison is per iteration and per solve. Side by side: plain Gauss–Newton
+(``ChainGaussNewton`` with closed-form Jacobians, no Newton–CG refinement: the per-iteration
+number), the same with the default refinement towards the exact Newton step once
+Gauss–Newton slows down (the converged solve), the robust default (4 reweighting
+rounds), the generic route (``optx.GaussNewton`` + the lineax block solver,
 Jacobian blocks from 12 coloured JVPs), optimistix's default Gauss-Newton (lineax's
 AutoLinearSolver: a dense QR, K ≤ 100 only: ~29 GB at K = 1000) and scipy (K ≤ 1000: it
 takes minutes beyond). Peak RSS is the process's high-water mark after each case.
 
     python benchmarks/chain.py [--frames K ...] [--out FILE] [--json] [--no-scipy]
+                               [--scipy-max-nfev N] [--repeat R]
+
+Times are the median of ``--repeat`` warm runs. ``--scipy-max-nfev`` caps SciPy's
+iterations (it needs 151 and 15 minutes at K = 1000): its time per iteration is then
+measured on the capped run and its solve time is not a converged one.
 
 ``--json`` prints, as the last line, one JSON object for the last K with at least
 ``ms_per_iteration`` and ``scipy_ms_per_iteration``.
@@ -40,7 +48,8 @@ MATCHES = 200
 RADIUS = 0.15
 SCIPY_MAX_FRAMES = 1000
 DENSE_MAX_FRAMES = 100
-PLAIN = ChainConfig(rounds=1, loss="none", min_inliers=0)
+NEWTON = ChainConfig(rounds=1, loss="none", min_inliers=0)
+PLAIN = dataclasses.replace(NEWTON, newton_iterations=0)
 GENERIC = dataclasses.replace(PLAIN, jacobian="coloured-jvp")
 
 
@@ -48,13 +57,17 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def time_jax(initial, rays_a, rays_b, mask, config: ChainConfig) -> dict:
-    """Warm (compiled) solve time; ms per GN iteration = solve time / iterations."""
+def time_jax(initial, rays_a, rays_b, mask, config: ChainConfig, repeat: int) -> dict:
+    """Warm (compiled) solve time, the median of ``repeat`` runs; ms per iteration = solve
+    time / iterations (so the set-up and the closing covariance count against it)."""
     solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=config)  # compile
-    start = time.perf_counter()
-    result = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=config)
-    total = (time.perf_counter() - start) * 1000.0
-    return {"solve_ms": total, "iterations": result.iterations,
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        result = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=config)
+        times.append((time.perf_counter() - start) * 1000.0)
+    total = float(np.median(times))
+    return {"solve_ms": total, "iterations": result.iterations, "converged": result.converged,
             "ms_per_iteration": total / max(result.iterations, 1), "cost": result.cost}
 
 
@@ -104,7 +117,7 @@ def time_optx_dense(initial, rays_a, rays_b, mask) -> dict:
             "cost": float(0.5 * jnp.sum(flat(value) ** 2))}
 
 
-def time_scipy(initial, rays_a, rays_b, mask) -> dict:
+def time_scipy(initial, rays_a, rays_b, mask, max_nfev: int | None) -> dict:
     count = len(initial.t)
     with jax.enable_x64(True):
         flat, unknowns = _flat_problem(initial, rays_a, rays_b, mask)
@@ -117,9 +130,9 @@ def time_scipy(initial, rays_a, rays_b, mask) -> dict:
         sparsity = chain_sparsity(count, rows)
         start = time.perf_counter()
         out = scipy.optimize.least_squares(fun, x0, jac_sparsity=sparsity, method="trf",
-                                           x_scale="jac")
+                                           x_scale="jac", max_nfev=max_nfev)
         total = (time.perf_counter() - start) * 1000.0
-    return {"solve_ms": total, "iterations": int(out.njev),
+    return {"solve_ms": total, "iterations": int(out.njev), "converged": bool(out.status > 0),
             "ms_per_iteration": total / max(int(out.njev), 1), "cost": float(out.cost)}
 
 
@@ -130,20 +143,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", action="store_true",
                         help="print the last K's numbers as one JSON object (last line)")
     parser.add_argument("--no-scipy", action="store_true")
+    parser.add_argument("--scipy-max-nfev", type=int, default=None,
+                        help="cap SciPy's function evaluations (its per-iteration time only)")
+    parser.add_argument("--repeat", type=int, default=3, help="warm runs per case (median)")
     args = parser.parse_args(argv)
     rows = []
     for count in args.frames:
         truth, rays_a, rays_b, mask = synthetic_chain(count, MATCHES, seed=0, pixel_noise_px=0.5)
         initial = perturb(truth, seed=1)
         row = {"frames": count, "matches_per_pair": MATCHES,
-               "jax_plain": time_jax(initial, rays_a, rays_b, mask, PLAIN),
-               "jax_generic": time_jax(initial, rays_a, rays_b, mask, GENERIC),
-               "jax_robust_default": time_jax(initial, rays_a, rays_b, mask, ChainConfig())}
+               "jax_plain": time_jax(initial, rays_a, rays_b, mask, PLAIN, args.repeat),
+               "jax_newton": time_jax(initial, rays_a, rays_b, mask, NEWTON, args.repeat),
+               "jax_generic": time_jax(initial, rays_a, rays_b, mask, GENERIC, 1),
+               "jax_robust_default": time_jax(initial, rays_a, rays_b, mask, ChainConfig(),
+                                              args.repeat)}
         row["rss_after_jax_mb"] = peak_rss_mb()
         if count <= DENSE_MAX_FRAMES:
             row["optx_dense_qr"] = time_optx_dense(initial, rays_a, rays_b, mask)
         if not args.no_scipy and count <= SCIPY_MAX_FRAMES:
-            row["scipy_trf"] = time_scipy(initial, rays_a, rays_b, mask)
+            row["scipy_trf"] = time_scipy(initial, rays_a, rays_b, mask, args.scipy_max_nfev)
             row["rss_after_scipy_mb"] = peak_rss_mb()
         rows.append(row)
         print_row(row)
@@ -154,9 +172,14 @@ def main(argv: list[str] | None = None) -> None:
             "frames": last["frames"], "matches_per_pair": MATCHES,
             "ms_per_iteration": last["jax_plain"]["ms_per_iteration"],
             "solve_ms": last["jax_plain"]["solve_ms"],
+            "converged": last["jax_plain"]["converged"],
+            "newton_solve_ms": last["jax_newton"]["solve_ms"],
+            "newton_iterations": last["jax_newton"]["iterations"],
+            "newton_converged": last["jax_newton"]["converged"],
             "generic_ms_per_iteration": last["jax_generic"]["ms_per_iteration"],
             "scipy_ms_per_iteration": last.get("scipy_trf", {}).get("ms_per_iteration"),
             "scipy_solve_ms": last.get("scipy_trf", {}).get("solve_ms"),
+            "scipy_converged": last.get("scipy_trf", {}).get("converged"),
             "optx_dense_ms_per_iteration": last.get("optx_dense_qr", {}).get("ms_per_iteration"),
             "peak_rss_mb": peak_rss_mb()}))
 
@@ -164,8 +187,12 @@ def main(argv: list[str] | None = None) -> None:
 def print_row(row: dict) -> None:
     def cell(key):
         r = row.get(key)
-        return "—" if r is None else f"{r['ms_per_iteration']:9.1f} ms/it {r['solve_ms']:9.0f} ms ({r['iterations']} it)"
-    print(f"K={row['frames']:5d}  jax GN plain: {cell('jax_plain')} | generic (JVP blocks): "
+        if r is None:
+            return "—"
+        done = "" if r.get("converged", True) else ", not converged"
+        return f"{r['ms_per_iteration']:9.1f} ms/it {r['solve_ms']:9.0f} ms ({r['iterations']} it{done})"
+    print(f"K={row['frames']:5d}  jax GN plain: {cell('jax_plain')} | with Newton-CG: "
+          f"{cell('jax_newton')} | generic (JVP blocks): "
           f"{cell('jax_generic')} | jax robust (4 rounds): {cell('jax_robust_default')} | "
           f"optx dense QR: {cell('optx_dense_qr')} | scipy trf: {cell('scipy_trf')} | peak RSS "
           f"{max(row['rss_after_jax_mb'], row.get('rss_after_scipy_mb', 0)):.0f} MB", flush=True)

@@ -3,6 +3,8 @@ references, the robust loss, weak pairs and the marginal covariance."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -14,11 +16,14 @@ from sewer_jax.tracking.chain import (
     ChainConfig,
     block_cholesky,
     block_solve,
+    chain_gradient,
     chain_residuals,
     closed_form_normal,
     gauged_poses,
+    hessian_product,
     make_problem,
     marginal_covariance,
+    newton_cg,
     normal_equations,
     pair_residuals,
     solve_chain,
@@ -201,6 +206,63 @@ def test_rms_and_max_termination_reach_the_same_poses(noisy, noisy_result):
                                atol=2e-6)
     with pytest.raises(ValueError, match="norm"):
         ChainConfig(norm="l1").validate()
+
+
+def test_gradient_and_hessian_products_equal_autodiff(linearised):
+    """The closed-form gradient and its JVP are ∇f and ∇²f·v of f = ½‖r‖² (gauge slots 0)."""
+    y, problem = linearised["y"], linearised["problem"]
+    free = np.ones((K, 6))
+    free[0, [2, 5]] = 0.0
+    v = np.random.default_rng(2).normal(size=(K, 6)) * free
+    with jax.enable_x64(True):
+        cost = lambda z: 0.5 * sum(jnp.sum(r ** 2) for r in chain_residuals(z, problem))  # noqa: E731
+        autodiff = jax.jit(lambda z, u: jax.jvp(jax.grad(cost), (z,), (u,)))
+        ours = jax.jit(lambda z, u: (chain_gradient(z, problem), hessian_product(z, problem, u)))
+        gradient, product = (np.asarray(x) * free for x in autodiff(y, jnp.asarray(v)))
+        closed_gradient, closed_product = ours(y, jnp.asarray(v))
+        np.testing.assert_allclose(np.asarray(closed_gradient), gradient,
+                                   rtol=1e-10, atol=1e-10 * np.abs(gradient).max())
+        np.testing.assert_allclose(np.asarray(closed_product), product,
+                                   rtol=1e-10, atol=1e-10 * np.abs(product).max())
+
+
+def test_newton_cg_approaches_the_exact_newton_step(linearised):
+    """Preconditioned CG from the Gauss–Newton step towards ∇²f⁻¹∇f: closer with every
+    iteration, exact (to rounding) with as many iterations as unknowns."""
+    y, problem = linearised["y"], linearised["problem"]
+    free = np.ones(K * 6, bool)
+    free[[2, 5]] = False
+    with jax.enable_x64(True):
+        cost = lambda z: 0.5 * sum(jnp.sum(r ** 2) for r in chain_residuals(z, problem))  # noqa: E731
+        hessian = np.asarray(jax.jit(jax.hessian(cost))(y)).reshape(K * 6, K * 6)[np.ix_(free, free)]
+
+        @jax.jit
+        def refined(iterations):
+            diag, upper, rhs = closed_form_normal(y, problem, chain_residuals(y, problem))
+            factor = block_cholesky(diag, upper)
+            gauss_newton = block_solve(factor, rhs) * jnp.asarray(free.reshape(K, 6), rhs.dtype)
+            return newton_cg(y, problem, factor, rhs, gauss_newton, iterations), rhs
+
+        exact = np.linalg.solve(hessian, np.asarray(refined(0)[1]).ravel()[free])
+        errors = [np.abs(np.asarray(refined(n)[0]).ravel()[free] - exact).max() for n in (0, 2, K * 6)]
+    assert errors[0] > 1e-3 * np.abs(exact).max()  # the second-order term matters here
+    assert errors[1] < 0.5 * errors[0]
+    assert errors[2] < 1e-8 * np.abs(exact).max()
+
+
+def test_newton_cg_converges_a_chain_where_gauss_newton_crawls():
+    """600 frames, 20 noisy matches a pair: Gauss–Newton alone stops at max_steps, still
+    creeping along the chain's weak drift; refined towards the Newton step it converges, to
+    a lower cost."""
+    truth, rays_a, rays_b, mask = synthetic_chain(600, 20, seed=0, pixel_noise_px=2.0)
+    initial = perturb(truth, seed=1)
+    plain = ChainConfig(rounds=1, loss="none", min_inliers=0)
+    crawl = solve_chain(initial, rays_a, rays_b, mask, RADIUS,
+                        config=dataclasses.replace(plain, newton_iterations=0))
+    newton = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=plain)
+    assert not crawl.converged and crawl.iterations == plain.max_steps
+    assert newton.converged and newton.iterations < plain.max_steps // 2
+    assert newton.cost < crawl.cost - 1e-3
 
 
 def test_marginal_covariance_equals_dense_inverse(linearised):

@@ -19,6 +19,11 @@ Residual layout (what the solver relies on): the residual function returns a tup
 a third leaf ``[K−2, P2]`` and three colours (``k mod 3``), giving a block-pentadiagonal
 system; only the tridiagonal case is implemented.
 
+Long chains: the step is refined towards the exact Newton step (``JᵀJ`` plus the residuals'
+second-order term) by a few conjugate-gradient iterations preconditioned by the block
+Cholesky factor, with exact Hessian-vector products from forward-mode autodiff of the
+closed-form gradient (:func:`hessian_product`) — once Gauss–Newton alone has slowed down.
+
 Robust loss: iteratively reweighted least squares in an outer loop. Each round fixes the
 per-match weights from the residual norms at the current solution (Cauchy, or Huber, at a
 scale annealed geometrically from ``initial_scale_mm`` to ``robust_scale_mm``) and runs one
@@ -70,9 +75,6 @@ class ChainConfig:
         norm: how the element ratios are summarised: ``"rms"`` (default) or ``"max"``. Over
             ~600k residuals some element always moves more than the rest: at K = 1000 the
             max norm stops after 13 steps, the RMS after 10, 0.8 µm from a 35-step reference.
-            (At K = 5000 both run to ``max_steps``: the chain's roll drifts in a weakly
-            determined mode that Gauss–Newton corrects by a few per cent a step; see
-            benchmarks/RESULTS.md.)
         loss: ``"cauchy"`` (outliers get almost no say: their influence falls like 1/r),
             ``"huber"`` (bounded but non-vanishing influence) or ``"none"``.
         robust_scale_mm: the robust loss's scale in the last round: about 2–3× the residual
@@ -96,6 +98,15 @@ class ChainConfig:
             ``"coloured-jvp"`` (``optx.GaussNewton`` with the lineax solver
             :class:`BlockTridiagonalNormalCholesky`, which recovers them from 12 JVPs of any
             residual function of the chain's layout; slower, kept as the generic reference).
+        newton_iterations: conjugate-gradient iterations that refine each step towards the
+            exact Newton step (:func:`newton_cg`) once Gauss–Newton has slowed down; 0: plain
+            Gauss–Newton. On long chains the residuals' second-order term, which Gauss–Newton
+            drops, is not small against the weakest modes (the drifts of roll and distance):
+            at K = 5000 Gauss–Newton alone still moved 2–4 % a step after 20 steps and stopped
+            150 µm from the optimum; refined, it converges in 9. Closed-form Jacobians only.
+        slow_ratio: Gauss–Newton counts as slowed down, from then on for the rest of the
+            solve, once a step is more than this fraction of the one before (at K = 1000 it
+            never is before convergence, so those solves stay plain Gauss–Newton).
     """
 
     max_steps: int = 20
@@ -112,6 +123,8 @@ class ChainConfig:
     weak_prior_weight: float = 1.0
     tikhonov_weight: float = 1e-4
     jacobian: Literal["closed-form", "coloured-jvp"] = "closed-form"
+    newton_iterations: int = 3
+    slow_ratio: float = 0.5
 
     def validate(self) -> None:
         if self.jacobian not in ("closed-form", "coloured-jvp"):
@@ -124,6 +137,9 @@ class ChainConfig:
             raise ValueError("rounds and max_steps must be at least 1")
         if not (self.robust_scale_mm > 0 and self.initial_scale_mm > 0):
             raise ValueError("robust_scale_mm and initial_scale_mm must be positive")
+        if self.newton_iterations < 0 or not 0 < self.slow_ratio < 1:
+            raise ValueError("newton_iterations must be at least 0 and slow_ratio in (0, 1), got "
+                             f"{self.newton_iterations}, {self.slow_ratio}")
         if min(self.step_prior_weight, self.weak_prior_weight, self.tikhonov_weight) < 0:
             raise ValueError("prior weights must not be negative")
 
@@ -314,10 +330,28 @@ def jacobian_blocks(operator: lx.AbstractLinearOperator) -> NormalBlocks:
                         DT=frame[colour, :, jnp.arange(count), :])
 
 
-def _match_sums(columns: list[list[jax.Array]], residual: list[jax.Array]
-                ) -> tuple[jax.Array, jax.Array]:
+@jax.custom_jvp
+def _sum_over_matches(terms: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
+    """Each ``[K, M]`` term summed over its last axis, all in one variadic reduction.
+
+    The sum is linear, so its JVP is the same reduction of the tangents (declared here:
+    JAX's generic JVP of a variadic ``lax.reduce`` builds a pairwise tree of full-size
+    intermediates, which made the Hessian-vector product 3× slower than autodiff's).
+    """
+    return jax.lax.reduce(terms, tuple(jnp.zeros((), t.dtype) for t in terms),
+                          lambda a, b: tuple(x + z for x, z in zip(a, b)), (terms[0].ndim - 1,))
+
+
+@_sum_over_matches.defjvp
+def _sum_over_matches_jvp(primals, tangents):
+    return _sum_over_matches(*primals), _sum_over_matches(*tangents)
+
+
+def _match_sums(columns: list[list[jax.Array]], residual: list[jax.Array], *, gram: bool = True
+                ) -> tuple[jax.Array | None, jax.Array]:
     """``Σ_{c,m} u_i[c] u_j[c]`` → ``[K, I, I]`` and ``Σ_{c,m} u_i[c] r[c]`` → ``[K, I]`` for the
-    columns ``u_i[c]`` and residual coordinates ``r[c]`` (arrays ``[K, M]``).
+    columns ``u_i[c]`` and residual coordinates ``r[c]`` (arrays ``[K, M]``); with
+    ``gram=False`` only the second (the first is ``None``).
 
     All ``I(I+1)/2 + I`` sums are one variadic reduction: XLA:CPU emits it as a single loop
     over the matches with every accumulator in it, so each column is read once (and its
@@ -327,14 +361,15 @@ def _match_sums(columns: list[list[jax.Array]], residual: list[jax.Array]
     """
     size = len(columns)
     dot = lambda u, v: sum(u[c] * v[c] for c in range(3))  # noqa: E731
-    upper = [(i, j) for i in range(size) for j in range(i, size)]
+    upper = [(i, j) for i in range(size) for j in range(i, size)] if gram else []
     terms = [dot(columns[i], columns[j]) for i, j in upper] + [dot(u, residual) for u in columns]
-    sums = jax.lax.reduce(tuple(terms), tuple(jnp.zeros((), t.dtype) for t in terms),
-                          lambda a, b: tuple(x + z for x, z in zip(a, b)), (terms[0].ndim - 1,))
+    sums = _sum_over_matches(tuple(terms))
+    projected = jnp.stack(sums[len(upper):], axis=-1)
+    if not gram:
+        return None, projected
     entries = dict(zip(upper, sums))
-    gram = jnp.stack([jnp.stack([entries[min(i, j), max(i, j)] for j in range(size)], axis=-1)
-                      for i in range(size)], axis=-2)
-    return gram, jnp.stack(sums[len(upper):], axis=-1)
+    return jnp.stack([jnp.stack([entries[min(i, j), max(i, j)] for j in range(size)], axis=-1)
+                      for i in range(size)], axis=-2), projected
 
 
 def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
@@ -344,6 +379,24 @@ def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
     with residuals ``r`` — from the closed-form match Jacobians (:func:`match_jacobians`),
     never from JVPs (each of the 12 would be a multiply-add pass over every match for one
     column per pair)."""
+    return _assemble(y, problem, residuals, gram=True)
+
+
+def chain_gradient(y: jax.Array, problem: ChainProblem) -> jax.Array:
+    """``∇(½‖r‖²) = Jᵀr`` ``[K, 6]`` of :func:`chain_residuals` at ``y`` (gauge slots 0), in
+    closed form. Its forward-mode derivative is the exact Hessian-vector product
+    (:func:`hessian_product`)."""
+    return _assemble(y, problem, chain_residuals(y, problem), gram=False)[2]
+
+
+def hessian_product(y: jax.Array, problem: ChainProblem, v: jax.Array) -> jax.Array:
+    """``∇²(½‖r‖²)·v`` at ``y``: ``JᵀJ v`` plus the residuals' second-order term, which
+    Gauss–Newton drops; one JVP of :func:`chain_gradient` (a few passes over the matches,
+    where reverse-over-forward through the residuals cost ~15× more at K = 5000)."""
+    return jax.jvp(lambda z: chain_gradient(z, problem), (y,), (v,))[1]
+
+
+def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
     count = y.shape[0]
     free = free_mask(count, y.dtype)
     scale = _prior_scale(problem.radius)
@@ -353,21 +406,21 @@ def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
         + [[-c * (weight * free[1:, j, None]) for c in column] for j, column in enumerate(columns_b)]
     pair, frame = residuals
     matches = jnp.split(pair[:, :-FREE], 3, axis=1)                                # 3 × [K−1, M]
-    gram, projected = _match_sums(columns, matches)                  # [K−1, 12, 12], [K−1, 12]
+    products, projected = _match_sums(columns, matches, gram=gram)  # [K−1, 12, 12], [K−1, 12]
     step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
-    tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
-    diagonal = jax.vmap(jnp.diag)
-
-    diag = diagonal(tikhonov_sq)
-    diag = diag.at[:-1].add(gram[:, :FREE, :FREE] + diagonal(step_sq * free[:-1]))
-    diag = diag.at[1:].add(gram[:, FREE:, FREE:] + diagonal(step_sq * free[1:]))
-    diag = diag.at[0].add(jnp.diag(1.0 - free[0]))
-    upper = gram[:, :FREE, FREE:] - diagonal(step_sq * free[:-1] * free[1:])
-
     step_r = problem.step_weight[:, None] * scale * pair[:, -FREE:]  # ∂step/∂y_{k+1} · r
     rhs = problem.tikhonov * scale * free * frame
     rhs = rhs.at[:-1].add(projected[:, :FREE] - step_r * free[:-1])
     rhs = rhs.at[1:].add(projected[:, FREE:] + step_r * free[1:])
+    if not gram:
+        return None, None, rhs
+    tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
+    diagonal = jax.vmap(jnp.diag)
+    diag = diagonal(tikhonov_sq)
+    diag = diag.at[:-1].add(products[:, :FREE, :FREE] + diagonal(step_sq * free[:-1]))
+    diag = diag.at[1:].add(products[:, FREE:, FREE:] + diagonal(step_sq * free[1:]))
+    diag = diag.at[0].add(jnp.diag(1.0 - free[0]))
+    upper = products[:, :FREE, FREE:] - diagonal(step_sq * free[:-1] * free[1:])
     return diag, upper, rhs
 
 
@@ -506,15 +559,58 @@ class BlockTridiagonalNormalCholesky(lx.AbstractLinearSolver):
         return False  # the gauge columns are zero: the safe answer for lineax's autodiff
 
 
+def newton_cg(y: jax.Array, problem: ChainProblem, factor: BlockCholesky, gradient: jax.Array,
+              start: jax.Array, iterations: int) -> jax.Array:
+    """Refine ``start`` towards the Newton step ``∇²f⁻¹ ∇f`` (``f = ½‖r‖²``) by at most
+    ``iterations`` steps of conjugate gradients, preconditioned by the Gauss–Newton factor.
+
+    The exact Hessian differs from ``JᵀJ`` by the residuals' second-order term; on a long
+    chain that term is not small against the weakest modes (the drifts of roll and
+    distance), so Gauss–Newton alone converges there by a few per cent a step. With ``JᵀJ``
+    as preconditioner the rest of the spectrum is already ~1, and a few iterations fix
+    those modes. On negative curvature (far from a minimum) it stops and keeps what it has:
+    with ``start`` the Gauss–Newton step, the worst case is that step.
+    """
+    free = free_mask(y.shape[0], y.dtype)
+    product = lambda v: hessian_product(y, problem, v) * free  # noqa: E731
+    precondition = lambda v: block_solve(factor, v) * free      # noqa: E731
+    residual = gradient - product(start)
+    direction = precondition(residual)
+    initial = (0, start, residual, direction, jnp.vdot(residual, direction), jnp.asarray(False))
+
+    def unfinished(carry):
+        count, *_, done = carry
+        return (count < iterations) & ~done
+
+    def iterate(carry):
+        count, x, residual, direction, rz, _ = carry
+        curved = product(direction)
+        curvature = jnp.vdot(direction, curved)
+        done = (curvature <= 0) | (rz <= 0)
+        alpha = jnp.where(done, 0.0, rz / jnp.where(done, 1.0, curvature))
+        x = x + alpha * direction
+        residual = residual - alpha * curved
+        z = precondition(residual)
+        rz_next = jnp.vdot(residual, z)
+        beta = jnp.where(done, 0.0, rz_next / jnp.where(rz > 0, rz, 1.0))
+        return count + 1, x, residual, z + beta * direction, rz_next, done
+
+    return jax.lax.while_loop(unfinished, iterate, initial)[1]
+
+
 class _ChainDescentState(eqx.Module):
     newton: jax.Array
     result: optx.RESULTS
+    gauss_newton_rms: jax.Array  # of the last Gauss–Newton step (inf before the first)
+    slow: jax.Array              # Gauss–Newton has stopped converging fast: refine with CG
 
 
 class ChainNewtonDescent(optx.AbstractDescent):
     """The Gauss–Newton step of the chain, ``(JᵀJ)⁻¹ Jᵀ r``, with ``JᵀJ`` and ``Jᵀr``
     assembled from closed-form Jacobians (:func:`closed_form_normal`), factored by block
-    Cholesky.
+    Cholesky; once the Gauss–Newton steps stop shrinking fast (the next is more than
+    ``slow_ratio`` of the last), every later step is refined towards the exact Newton step
+    (:func:`newton_cg`, ``newton_iterations`` CG iterations; 0: plain Gauss–Newton).
 
     optimistix hands a descent the residuals and a matrix-free Jacobian operator; this one
     uses the residuals and, for the Jacobian, the problem it carries: the chain's structure
@@ -522,16 +618,26 @@ class ChainNewtonDescent(optx.AbstractDescent):
     """
 
     problem: ChainProblem
+    newton_iterations: int = eqx.field(static=True, default=0)
+    slow_ratio: float = eqx.field(static=True, default=0.5)
 
     def init(self, y, f_info_struct) -> _ChainDescentState:
         del f_info_struct
-        return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful)
+        return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful,
+                                  jnp.asarray(jnp.inf, y.dtype), jnp.asarray(False))
 
-    def query(self, y, f_info, state) -> _ChainDescentState:
-        del state
+    def query(self, y, f_info, state: _ChainDescentState) -> _ChainDescentState:
         diag, upper, rhs = closed_form_normal(y, self.problem, f_info.residual)
-        newton = block_solve(block_cholesky(diag, upper), rhs) * free_mask(y.shape[0], y.dtype)
-        return _ChainDescentState(newton, optx.RESULTS.successful)
+        factor = block_cholesky(diag, upper)
+        step = block_solve(factor, rhs) * free_mask(y.shape[0], y.dtype)
+        size = optx.rms_norm(step)
+        if self.newton_iterations == 0:
+            return _ChainDescentState(step, optx.RESULTS.successful, size, state.slow)
+        slow = state.slow | (size > self.slow_ratio * state.gauss_newton_rms)
+        step = jax.lax.cond(
+            slow, lambda: newton_cg(y, self.problem, factor, rhs, step, self.newton_iterations),
+            lambda: step)
+        return _ChainDescentState(step, optx.RESULTS.successful, size, slow)
 
     def step(self, step_size, state: _ChainDescentState):
         return -step_size * state.newton, state.result
@@ -548,9 +654,10 @@ class ChainGaussNewton(optx.AbstractGaussNewton):
     verbose: Callable[..., None]
 
     def __init__(self, rtol: float, atol: float, problem: ChainProblem,
-                 norm: Callable[[Any], jax.Array] = optx.rms_norm):
+                 norm: Callable[[Any], jax.Array] = optx.rms_norm, newton_iterations: int = 0,
+                 slow_ratio: float = 0.5):
         self.rtol, self.atol, self.norm = rtol, atol, norm
-        self.descent = ChainNewtonDescent(problem)
+        self.descent = ChainNewtonDescent(problem, newton_iterations, slow_ratio)
         self.search = optx.LearningRate(1.0)
         self.verbose = lambda **kwargs: None
 
@@ -583,7 +690,8 @@ _NORMS = {"rms": optx.rms_norm, "max": optx.max_norm}
 def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig):
     """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed."""
     if config.jacobian == "closed-form":
-        solver = ChainGaussNewton(config.rtol, config.atol, problem, _NORMS[config.norm])
+        solver = ChainGaussNewton(config.rtol, config.atol, problem, _NORMS[config.norm],
+                                  config.newton_iterations, config.slow_ratio)
     else:
         solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol, norm=_NORMS[config.norm],
                                   linear_solver=BlockTridiagonalNormalCholesky())
