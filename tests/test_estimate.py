@@ -102,11 +102,14 @@ def test_dark_frame_is_bridged_and_flagged(drive):
 
 
 def test_missing_frame_is_flagged_by_the_odometer(drive):
+    """Frame 4 was never stored: frames 3 and 5 are 98 mm apart, twice the spacing. (Frame 3
+    of this drive lies only 13.5 mm past frame 2, so without it the step is 64 mm, within the
+    odometer's tolerance, and the matcher measures it.)"""
     ins, frames, truth = drive
-    estimate = _estimate(ins, frames[:3] + frames[4:])  # frame 3 was never stored
+    estimate = _estimate(ins, frames[:4] + frames[5:])
     assert estimate.flagged[3] and (estimate.flags["odometry"][3] or estimate.flags["bridged"][3])
     assert not estimate.flagged[1]
-    _assert_sane(estimate, _subset(truth, [0, 1, 2]), [0, 1, 2], axial_mm=5.0)
+    _assert_sane(estimate, _subset(truth, [0, 1, 2, 3]), [0, 1, 2, 3], axial_mm=5.0)
 
 
 def test_connections_and_roots_in_view_do_not_break_the_estimate(tmp_path, monkeypatch):

@@ -270,3 +270,32 @@ def test_guide_is_asked_only_for_pairs_with_sparse_sectors(inspection, detected)
     plain = F._pair_entry(detected[0], detected[1], ins.camera, ins.diameter_mm, eager, None)
     assert len(asked) == 1 and asked[0] == plain["mask"].sum()
     assert entry["mask"].sum() >= plain["mask"].sum()
+
+
+def test_prior_round_starts_a_pair_whose_own_matches_are_too_few(inspection, detected):
+    """Where the guide cannot solve the pair from the rounds' matches, the sparse sectors
+    are searched where the prior (the axis, the odometer's spacing) puts them, and the guide
+    is asked again with what that found."""
+    ins, truth = inspection
+    a, b = detected[0], detected[1]
+    asked = []
+
+    def guide(rays_a, rays_b, mask):  # refuses the rounds' matches, as for a weak pair
+        asked.append(int(mask.sum()))
+        return None if len(asked) == 1 else _true_pair(truth, 0)
+
+    eager = dataclasses.replace(CONFIG, guided_sector_matches=10 ** 6)
+    without = F._pair_entry(a, b, ins.camera, ins.diameter_mm, eager, guide)
+    assert len(asked) == 1 and without["mask"].sum() == asked[0]
+    asked.clear()
+    prior = (Pose(np.eye(3), np.zeros(3)), Pose(np.eye(3), np.array([0.0, 0.0, ins.spacing_mm / 1000])))
+    entry = F._pair_entry(a, b, ins.camera, ins.diameter_mm, eager, guide, prior)
+    assert len(asked) == 2 and asked[1] > asked[0]
+    mask = entry["mask"]
+    errors = F.match_errors_mm(entry["rays_a"][mask], entry["rays_b"][mask], *_true_pair(truth, 0),
+                               ins.radius_m)
+    assert np.mean(errors < F.CORRECT_MM) >= 0.8
+    off = dataclasses.replace(eager, prior_px=0.0)
+    asked.clear()
+    F._pair_entry(a, b, ins.camera, ins.diameter_mm, off, guide, prior)
+    assert len(asked) == 1

@@ -115,7 +115,8 @@ def stage_configs(tracking) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
     """The stages' settings from the ``tracking`` config section (:class:`TrackingConfig`)."""
     return (FeatureConfig(detector=tracking.detector, max_features=tracking.max_features,
                           max_matches=tracking.max_matches, min_shift_px=tracking.min_shift_px,
-                          still_grey=tracking.still_grey, guided_px=tracking.guided_px),
+                          still_grey=tracking.still_grey, guided_px=tracking.guided_px,
+                          prior_px=tracking.prior_px),
             PairConfig(inlier_mm=tracking.pair_inlier_mm, hypotheses=tracking.ransac_hypotheses,
                        min_inliers=tracking.min_inliers),
             ChainConfig(robust_scale_mm=tracking.robust_scale_mm, rounds=tracking.chain_rounds,
@@ -147,14 +148,14 @@ def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm
     spacing_m = spacing_mm / 1000.0
     seconds = {}
     started = time.perf_counter()
+    # Every pair starts from the axis + odometry; the chain ties their gauges together.
+    start_a, start_b = _axis_start(0.0, spacing_m)
     matches = match_sequence(frames, camera, diameter_mm, features, progress=progress,
-                             guide=pair_guide(radius, spacing_m, pair))
+                             guide=pair_guide(radius, spacing_m, pair), prior=(start_a, start_b))
     seconds["features"] = time.perf_counter() - started
 
     started = time.perf_counter()
     pairs = []
-    # Every pair starts from the axis + odometry; the chain ties their gauges together.
-    start_a, start_b = _axis_start(0.0, spacing_m)
     for k in range(len(matches.counts)):
         pairs.append(solve_pair(start_a, start_b, matches.rays_a[k], matches.rays_b[k],
                                 matches.mask[k], radius, config=pair, seed=k))

@@ -59,7 +59,11 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    nearly degenerate. So the pair's pose is solved from the matches so far, every free feature
    of those sectors is predicted into b through the wall (ray → wall under pose a → camera
    b → b's unroll), and searched within ``guided_px`` of the prediction, accepted as in 2.;
-   then all matches are re-checked against their neighbours once more.
+   then all matches are re-checked against their neighbours once more. Where the rounds
+   found too few matches for the pair's pose at all (a poorly textured pair whose seeds
+   failed), the features of every sparse sector are first searched within ``prior_px``
+   of where a ``prior`` pose puts them (the axis and the odometer's spacing: consecutive
+   frames move 5 cm along the pipe and little else), and the pose is solved from those.
 
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
 neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
@@ -99,6 +103,9 @@ Progress = Callable[[int, int], None]
 #: one pair's padded ``(rays_a [M, 3], rays_b [M, 3], mask [M])`` → the two frames' poses (any
 #: common gauge), or None where they cannot be told (too few or inconsistent matches)
 PairGuide = Callable[[np.ndarray, np.ndarray, np.ndarray], "tuple[Pose, Pose] | None"]
+#: the poses a pair is assumed to have before any of its matches are known (e.g. both on the
+#: axis, the odometer's spacing apart)
+PairPrior = "tuple[Pose, Pose]"
 
 
 # ---------------------------------------------------------------------- configuration
@@ -158,6 +165,10 @@ class FeatureConfig:
             puts them. 0 disables the round. It runs only where a ``guide`` is given
             (:func:`sewer_jax.tracking.estimate.estimate_poses` gives the pair solver).
         guided_sector_matches: see ``guided_px`` (of :data:`_SECTORS` sectors).
+        prior_px: search radius (unroll pixels) around where a ``prior`` pose puts the
+            sparse sectors' features, for a pair whose own matches are too few for its pose
+            (module doc, 4.); wider than ``guided_px``: a camera off the axis or tilted, or
+            a wheel slip, moves the wall a few millimetres from the prior. 0 disables it.
     """
 
     detector: str = "orb"
@@ -191,6 +202,7 @@ class FeatureConfig:
     still_grey: float = 3.0
     guided_px: float = 4.0
     guided_sector_matches: int = 12
+    prior_px: float = 8.0
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -613,6 +625,7 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
 _WORKERS = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
 _CHUNK = 64  # correlations per task: enough to amortise the hand-over
 _IN_FLIGHT = 2  # pairs matched concurrently (see _match_pairs)
+_PRIOR_TRIES = 4  # re-centrings of the prior round (see prior_round)
 
 
 def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
@@ -793,13 +806,47 @@ def guided_round(a: Features, b: Features, matches: Matches, pose_a: Pose, pose_
     if free.size == 0:
         return matches
     guess = predict_rc(a.rays[free], pose_a, pose_b, diameter_mm, config)
-    new_a, new_rc, new_score = _accept(a, b, free, guess, config.guided_px, config)
+    found = _accept(a, b, free, guess, config.guided_px, config)
+    return _merged(a, matches, found, config.guided_px, config)
+
+
+def prior_round(a: Features, b: Features, matches: Matches, pose_a: Pose, pose_b: Pose,
+                diameter_mm: float, config: FeatureConfig, free: np.ndarray) -> Matches:
+    """``matches`` plus the features ``free`` found within ``prior_px`` of where the prior
+    poses put them (module doc, 4.), re-centred on what was found until it is centred.
+
+    A wrong prior (a skipped frame: the wall moved twice the spacing) would otherwise still
+    yield matches: on faint, smooth texture the correlation rises towards the true motion,
+    and a slightly noisy slope peaks just inside the search area's border — consistently for
+    every feature, so the neighbourhood check keeps them. Found matches whose median offset
+    from the prediction is more than half the radius say the prior is off by that offset:
+    the search moves by it and runs again (at most ``_PRIOR_TRIES`` times, else nothing is
+    added).
+    """
+    guess = predict_rc(a.rays[free], pose_a, pose_b, diameter_mm, config)
+    for _ in range(_PRIOR_TRIES):
+        found = _accept(a, b, free, guess, config.prior_px, config)
+        if found[0].size == 0:
+            return matches
+        at = guess[np.searchsorted(free, found[0])]
+        offset = np.median(wrapped_delta(found[1], at, a.cols), axis=0)
+        if np.hypot(*offset) <= config.prior_px / 2:
+            return _merged(a, matches, found, config.prior_px, config)
+        guess = guess + offset
+    return matches
+
+
+def _merged(a: Features, matches: Matches, found: tuple[np.ndarray, np.ndarray, np.ndarray],
+            radius_px: float, config: FeatureConfig) -> Matches:
+    """``matches`` and the ``found`` ones of a pose-guided search, re-checked together
+    against their neighbours; the new ones are counted as one more round."""
+    new_a, new_rc, new_score = found
     index_a = np.concatenate([matches.index_a, new_a])
     rc_b = np.concatenate([matches.rc_b, new_rc])
     score = np.concatenate([matches.score, new_score])
     rounds = np.concatenate([matches.round, np.full(new_a.size, config.rounds + 1)])
     keep = _consistent(a.rc[index_a], rc_b, config.neighbours, a.cols,
-                       max(config.guided_px, config.seed_tolerance_px / 2))
+                       max(radius_px, config.seed_tolerance_px / 2))
     return Matches(index_a=index_a[keep], rc_b=rc_b[keep], score=score[keep],
                    round=rounds[keep], per_round=matches.per_round + (int(keep.sum()),))
 
@@ -845,15 +892,22 @@ def is_still(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) 
 
 
 def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: float,
-                config: FeatureConfig, guide: PairGuide | None) -> dict[str, np.ndarray]:
+                config: FeatureConfig, guide: PairGuide | None, prior: PairPrior | None = None
+                ) -> dict[str, np.ndarray]:
     """One pair's padded matches and its still flag (a still pair gets no matches)."""
     still = is_still(a, b, config)
     matches = _no_matches() if still else match_pair(a, b, config)
     padded = pad_matches(a, matches, camera, diameter_mm, config)
-    if guide is not None and config.guided_px > 0 and len(matches):
+    if guide is not None and config.guided_px > 0 and not still:
         free = sparse_sector_features(a, matches, config)
         poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"]) if free.size else None
-        if poses is not None:
+        if poses is None and free.size and prior is not None and config.prior_px > 0:
+            # Too few matches for the pair's own pose: look where the prior puts them first.
+            matches = prior_round(a, b, matches, *prior, diameter_mm, config, free)
+            padded = pad_matches(a, matches, camera, diameter_mm, config)
+            poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"])
+            free = sparse_sector_features(a, matches, config)
+        if poses is not None and free.size:
             matches = guided_round(a, b, matches, *poses, diameter_mm, config, free)
             padded = pad_matches(a, matches, camera, diameter_mm, config)
     return {**padded, "still": np.array(still)}
@@ -876,7 +930,8 @@ _PAIR_WORKERS = ThreadPoolExecutor(max_workers=_IN_FLIGHT)
 
 def _match_pairs(next_features: Callable[[int], Features], count: int, camera: FisheyeCamera,
                  diameter_mm: float, config: FeatureConfig, progress: Progress | None,
-                 guide: PairGuide | None) -> tuple[list[dict[str, np.ndarray]], float, float]:
+                 guide: PairGuide | None, prior: PairPrior | None = None
+                 ) -> tuple[list[dict[str, np.ndarray]], float, float]:
     """Every consecutive pair of ``count`` frames matched, ``_IN_FLIGHT`` pairs at a time.
 
     ``next_features(k)`` gives frame k's features, in order. Two pairs run concurrently:
@@ -907,7 +962,7 @@ def _match_pairs(next_features: Callable[[int], Features], count: int, camera: F
     for k in range(1, count):
         current = features_of(k)
         pending.append(_PAIR_WORKERS.submit(_pair_entry, previous, current, camera, diameter_mm,
-                                            config, guide))
+                                            config, guide, prior))
         previous = current
         while len(pending) >= _IN_FLIGHT:
             collect_oldest()
@@ -918,12 +973,13 @@ def _match_pairs(next_features: Callable[[int], Features], count: int, camera: F
 
 def match_features(features: Sequence[Features], camera: FisheyeCamera, diameter_mm: float,
                    config: FeatureConfig = FeatureConfig(),
-                   progress: Progress | None = None, guide: PairGuide | None = None) -> MatchSet:
+                   progress: Progress | None = None, guide: PairGuide | None = None,
+                   prior: PairPrior | None = None) -> MatchSet:
     """Matches of every consecutive pair of already detected frames (see :func:`match_sequence`)."""
     if len(features) < 2:
         raise ValueError(f"need at least 2 frames, got {len(features)}")
     pairs, _, match_seconds = _match_pairs(features.__getitem__, len(features), camera,
-                                           diameter_mm, config, progress, guide)
+                                           diameter_mm, config, progress, guide, prior)
     return _stack_pairs(pairs, 0.0, 1000.0 * match_seconds / len(pairs))
 
 
@@ -938,14 +994,16 @@ def detect_all(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter_mm:
 
 def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter_mm: float,
                    config: FeatureConfig = FeatureConfig(),
-                   progress: Progress | None = None, guide: PairGuide | None = None) -> MatchSet:
+                   progress: Progress | None = None, guide: PairGuide | None = None,
+                   prior: PairPrior | None = None) -> MatchSet:
     """Matches of every consecutive pair, each frame detected once and used for both pairs.
 
     ``frames`` is anything indexable with ``len`` (an :class:`~sewer_jax.io.FrameSource`, a
     list, an array ``[K, H, W(, 3)]``). ``progress(done, total)`` is called after each pair.
     ``guide`` (a pose solver, :data:`PairGuide`) enables the pose-guided round; it is called
     from the matching threads, so it must be thread-safe (jitted JAX functions are).
-    Streams: only the features (with their unrolls) of the pairs in flight are held. The
+    ``prior`` (:data:`PairPrior`) lets that round start on pairs whose own matches are too
+    few for the guide. Streams: only the features (with their unrolls) of the pairs in flight are held. The
     detection of the next frame overlaps the matching of the pairs before it, so
     ``detect_ms`` and ``match_ms`` are wall times of each, per frame and per pair.
     """
@@ -954,7 +1012,7 @@ def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter
         raise ValueError(f"need at least 2 frames, got {count}")
     pairs, detect_seconds, match_seconds = _match_pairs(
         lambda k: detect(frames[k], camera, diameter_mm, config), count, camera, diameter_mm,
-        config, progress, guide)
+        config, progress, guide, prior)
     return _stack_pairs(pairs, 1000.0 * detect_seconds / count,
                         1000.0 * match_seconds / (count - 1))
 
