@@ -113,8 +113,9 @@ def time_optx_dense(initial, rays_a, rays_b, mask) -> dict:
         value, steps = jax.block_until_ready(solve(x0))
         total = (time.perf_counter() - start) * 1000.0
         steps = int(steps)
+        cost = float(0.5 * jnp.sum(flat(value) ** 2))
     return {"solve_ms": total, "iterations": steps, "ms_per_iteration": total / max(steps, 1),
-            "cost": float(0.5 * jnp.sum(flat(value) ** 2))}
+            "cost": cost}
 
 
 def time_scipy(initial, rays_a, rays_b, mask, max_nfev: int | None) -> dict:

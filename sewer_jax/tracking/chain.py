@@ -124,7 +124,7 @@ class ChainConfig:
     tikhonov_weight: float = 1e-4
     jacobian: Literal["closed-form", "coloured-jvp"] = "closed-form"
     newton_iterations: int = 3
-    slow_ratio: float = 0.5
+    slow_ratio: float = 0.8
 
     def validate(self) -> None:
         if self.jacobian not in ("closed-form", "coloured-jvp"):
@@ -619,7 +619,7 @@ class ChainNewtonDescent(optx.AbstractDescent):
 
     problem: ChainProblem
     newton_iterations: int = eqx.field(static=True, default=0)
-    slow_ratio: float = eqx.field(static=True, default=0.5)
+    slow_ratio: float = eqx.field(static=True, default=ChainConfig.slow_ratio)
 
     def init(self, y, f_info_struct) -> _ChainDescentState:
         del f_info_struct
@@ -655,7 +655,7 @@ class ChainGaussNewton(optx.AbstractGaussNewton):
 
     def __init__(self, rtol: float, atol: float, problem: ChainProblem,
                  norm: Callable[[Any], jax.Array] = optx.rms_norm, newton_iterations: int = 0,
-                 slow_ratio: float = 0.5):
+                 slow_ratio: float = ChainConfig.slow_ratio):
         self.rtol, self.atol, self.norm = rtol, atol, norm
         self.descent = ChainNewtonDescent(problem, newton_iterations, slow_ratio)
         self.search = optx.LearningRate(1.0)
