@@ -299,3 +299,25 @@ def test_prior_round_starts_a_pair_whose_own_matches_are_too_few(inspection, det
     asked.clear()
     F._pair_entry(a, b, ins.camera, ins.diameter_mm, off, guide, prior)
     assert len(asked) == 1
+
+
+@pytest.mark.parametrize("error_mm", [0.0, 30.0, 60.0])
+def test_prior_round_adds_only_correct_matches_whatever_the_prior_error(inspection, detected,
+                                                                        error_mm):
+    """A prior off along the axis (a wheel slip, a skipped frame) must not make the round
+    accept the look-alikes it searches among: it re-centres on what it finds, or adds
+    nothing; a right prior adds many."""
+    ins, truth = inspection
+    a, b = detected[0], detected[1]
+    none = F.Matches(index_a=np.zeros(0, int), rc_b=np.zeros((0, 2)), score=np.zeros(0),
+                     round=np.zeros(0, int), per_round=(0,))
+    pose_a, pose_b = _true_pair(truth, 0)
+    shifted = Pose(pose_b.R, pose_b.t + np.array([0.0, 0.0, error_mm / 1000.0]))
+    free = np.arange(len(a))
+    found = F.prior_round(a, b, none, pose_a, shifted, ins.diameter_mm, CONFIG, free)
+    if error_mm == 0.0:
+        assert len(found.index_a) >= 50
+    if len(found.index_a):
+        _, rays_b = F.unroll_to_camera(found.rc_b, ins.camera, ins.diameter_mm, CONFIG)
+        errors = F.match_errors_mm(a.rays[found.index_a], rays_b, pose_a, pose_b, ins.radius_m)
+        assert np.mean(errors < F.CORRECT_MM) >= 0.9, (error_mm, len(errors))

@@ -626,6 +626,7 @@ _WORKERS = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
 _CHUNK = 64  # correlations per task: enough to amortise the hand-over
 _IN_FLIGHT = 2  # pairs matched concurrently (see _match_pairs)
 _PRIOR_TRIES = 4  # re-centrings of the prior round (see prior_round)
+_PRIOR_MIN_MATCHES = 12  # fewer found by the prior round: look-alikes (see prior_round)
 
 
 def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
@@ -821,12 +822,13 @@ def prior_round(a: Features, b: Features, matches: Matches, pose_a: Pose, pose_b
     every feature, so the neighbourhood check keeps them. Found matches whose median offset
     from the prediction is more than half the radius say the prior is off by that offset:
     the search moves by it and runs again (at most ``_PRIOR_TRIES`` times, else nothing is
-    added).
+    added). Fewer than ``_PRIOR_MIN_MATCHES`` found, out of every feature searched, are
+    look-alikes around a wrong prior, not the wall: nothing is added either.
     """
     guess = predict_rc(a.rays[free], pose_a, pose_b, diameter_mm, config)
     for _ in range(_PRIOR_TRIES):
         found = _accept(a, b, free, guess, config.prior_px, config)
-        if found[0].size == 0:
+        if found[0].size < _PRIOR_MIN_MATCHES:
             return matches
         at = guess[np.searchsorted(free, found[0])]
         offset = np.median(wrapped_delta(found[1], at, a.cols), axis=0)
