@@ -5,9 +5,9 @@ chain structure, the same jitted residuals), on synthetic chains with 200 matche
 Both minimise the same plain least-squares objective (one round, no robust loss), so the
 comparison is per iteration and per solve. Side by side: plain Gauss–Newton
 (``ChainGaussNewton`` with closed-form Jacobians, no Newton–CG refinement: the per-iteration
-number), the same with the default refinement towards the exact Newton step once
-Gauss–Newton slows down (the converged solve), the robust default (4 reweighting
-rounds), the generic route (``optx.GaussNewton`` + the lineax block solver,
+number), the default (the same, but a solve that does not converge within ``max_steps`` is
+finished by steps refined towards the exact Newton step: long chains), the robust default
+(4 reweighting rounds), the generic route (``optx.GaussNewton`` + the lineax block solver,
 Jacobian blocks from 12 coloured JVPs), optimistix's default Gauss-Newton (lineax's
 AutoLinearSolver: a dense QR, K ≤ 100 only: ~29 GB at K = 1000) and scipy (K ≤ 1000: it
 takes minutes beyond). Peak RSS is the process's high-water mark after each case.

@@ -252,8 +252,8 @@ def test_newton_cg_approaches_the_exact_newton_step(linearised):
 
 def test_newton_cg_converges_a_chain_where_gauss_newton_crawls():
     """600 frames, 20 noisy matches a pair: Gauss–Newton alone stops at max_steps, still
-    creeping along the chain's weak drift; refined towards the Newton step it converges, to
-    a lower cost."""
+    creeping along the chain's weak drift; finished with steps refined towards the Newton
+    step it converges, in a few more, to a lower cost."""
     truth, rays_a, rays_b, mask = synthetic_chain(600, 20, seed=0, pixel_noise_px=2.0)
     initial = perturb(truth, seed=1)
     plain = ChainConfig(rounds=1, loss="none", min_inliers=0)
@@ -261,7 +261,7 @@ def test_newton_cg_converges_a_chain_where_gauss_newton_crawls():
                         config=dataclasses.replace(plain, newton_iterations=0))
     newton = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=plain)
     assert not crawl.converged and crawl.iterations == plain.max_steps
-    assert newton.converged and newton.iterations < plain.max_steps // 2
+    assert newton.converged and newton.iterations - plain.max_steps < plain.max_steps // 2
     assert newton.cost < crawl.cost - 1e-3
 
 

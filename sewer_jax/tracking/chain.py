@@ -19,10 +19,11 @@ Residual layout (what the solver relies on): the residual function returns a tup
 a third leaf ``[K−2, P2]`` and three colours (``k mod 3``), giving a block-pentadiagonal
 system; only the tridiagonal case is implemented.
 
-Long chains: the step is refined towards the exact Newton step (``JᵀJ`` plus the residuals'
-second-order term) by a few conjugate-gradient iterations preconditioned by the block
-Cholesky factor, with exact Hessian-vector products from forward-mode autodiff of the
-closed-form gradient (:func:`hessian_product`) — once Gauss–Newton alone has slowed down.
+Long chains: where a Gauss–Newton solve does not converge within ``max_steps``, a second
+solve finishes it with every step refined towards the exact Newton step (``JᵀJ`` plus the
+residuals' second-order term) by a few conjugate-gradient iterations preconditioned by the
+block Cholesky factor, with exact Hessian-vector products from forward-mode autodiff of the
+closed-form gradient (:func:`hessian_product`).
 
 Robust loss: iteratively reweighted least squares in an outer loop. Each round fixes the
 per-match weights from the residual norms at the current solution (Cauchy, or Huber, at a
@@ -98,15 +99,14 @@ class ChainConfig:
             ``"coloured-jvp"`` (``optx.GaussNewton`` with the lineax solver
             :class:`BlockTridiagonalNormalCholesky`, which recovers them from 12 JVPs of any
             residual function of the chain's layout; slower, kept as the generic reference).
-        newton_iterations: conjugate-gradient iterations that refine each step towards the
-            exact Newton step (:func:`newton_cg`) once Gauss–Newton has slowed down; 0: plain
-            Gauss–Newton. On long chains the residuals' second-order term, which Gauss–Newton
-            drops, is not small against the weakest modes (the drifts of roll and distance):
-            at K = 5000 Gauss–Newton alone still moved 2–4 % a step after 20 steps and stopped
-            150 µm from the optimum; refined, it converges in 9. Closed-form Jacobians only.
-        slow_ratio: Gauss–Newton counts as slowed down, from then on for the rest of the
-            solve, once a step is more than this fraction of the one before (at K = 1000 it
-            never is before convergence, so those solves stay plain Gauss–Newton).
+        newton_iterations: conjugate-gradient iterations refining each step towards the
+            exact Newton step (:func:`newton_cg`) in the solves that finish a round whose
+            Gauss–Newton solve did not converge within ``max_steps``; 0: Gauss–Newton only.
+            On long chains the residuals' second-order term, which Gauss–Newton drops, is
+            not small against the weakest modes (the drifts of roll and distance): at
+            K = 5000 Gauss–Newton alone still moved 2–4 % a step after 20 steps and stopped
+            150 µm from the optimum. Short chains converge before, so the refinement (and its
+            compilation) is never needed there. Closed-form Jacobians only.
     """
 
     max_steps: int = 20
@@ -124,7 +124,6 @@ class ChainConfig:
     tikhonov_weight: float = 1e-4
     jacobian: Literal["closed-form", "coloured-jvp"] = "closed-form"
     newton_iterations: int = 3
-    slow_ratio: float = 0.8
 
     def validate(self) -> None:
         if self.jacobian not in ("closed-form", "coloured-jvp"):
@@ -137,9 +136,8 @@ class ChainConfig:
             raise ValueError("rounds and max_steps must be at least 1")
         if not (self.robust_scale_mm > 0 and self.initial_scale_mm > 0):
             raise ValueError("robust_scale_mm and initial_scale_mm must be positive")
-        if self.newton_iterations < 0 or not 0 < self.slow_ratio < 1:
-            raise ValueError("newton_iterations must be at least 0 and slow_ratio in (0, 1), got "
-                             f"{self.newton_iterations}, {self.slow_ratio}")
+        if self.newton_iterations < 0:
+            raise ValueError(f"newton_iterations must be at least 0, got {self.newton_iterations}")
         if min(self.step_prior_weight, self.weak_prior_weight, self.tikhonov_weight) < 0:
             raise ValueError("prior weights must not be negative")
 
@@ -601,16 +599,13 @@ def newton_cg(y: jax.Array, problem: ChainProblem, factor: BlockCholesky, gradie
 class _ChainDescentState(eqx.Module):
     newton: jax.Array
     result: optx.RESULTS
-    gauss_newton_rms: jax.Array  # of the last Gauss–Newton step (inf before the first)
-    slow: jax.Array              # Gauss–Newton has stopped converging fast: refine with CG
 
 
 class ChainNewtonDescent(optx.AbstractDescent):
     """The Gauss–Newton step of the chain, ``(JᵀJ)⁻¹ Jᵀ r``, with ``JᵀJ`` and ``Jᵀr``
     assembled from closed-form Jacobians (:func:`closed_form_normal`), factored by block
-    Cholesky; once the Gauss–Newton steps stop shrinking fast (the next is more than
-    ``slow_ratio`` of the last), every later step is refined towards the exact Newton step
-    (:func:`newton_cg`, ``newton_iterations`` CG iterations; 0: plain Gauss–Newton).
+    Cholesky; with ``newton_iterations > 0`` refined towards the exact Newton step
+    (:func:`newton_cg`).
 
     optimistix hands a descent the residuals and a matrix-free Jacobian operator; this one
     uses the residuals and, for the Jacobian, the problem it carries: the chain's structure
@@ -619,25 +614,19 @@ class ChainNewtonDescent(optx.AbstractDescent):
 
     problem: ChainProblem
     newton_iterations: int = eqx.field(static=True, default=0)
-    slow_ratio: float = eqx.field(static=True, default=ChainConfig.slow_ratio)
 
     def init(self, y, f_info_struct) -> _ChainDescentState:
         del f_info_struct
-        return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful,
-                                  jnp.asarray(jnp.inf, y.dtype), jnp.asarray(False))
+        return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful)
 
     def query(self, y, f_info, state: _ChainDescentState) -> _ChainDescentState:
+        del state
         diag, upper, rhs = closed_form_normal(y, self.problem, f_info.residual)
         factor = block_cholesky(diag, upper)
         step = block_solve(factor, rhs) * free_mask(y.shape[0], y.dtype)
-        size = optx.rms_norm(step)
-        if self.newton_iterations == 0:
-            return _ChainDescentState(step, optx.RESULTS.successful, size, state.slow)
-        slow = state.slow | (size > self.slow_ratio * state.gauss_newton_rms)
-        step = jax.lax.cond(
-            slow, lambda: newton_cg(y, self.problem, factor, rhs, step, self.newton_iterations),
-            lambda: step)
-        return _ChainDescentState(step, optx.RESULTS.successful, size, slow)
+        if self.newton_iterations:
+            step = newton_cg(y, self.problem, factor, rhs, step, self.newton_iterations)
+        return _ChainDescentState(step, optx.RESULTS.successful)
 
     def step(self, step_size, state: _ChainDescentState):
         return -step_size * state.newton, state.result
@@ -654,10 +643,9 @@ class ChainGaussNewton(optx.AbstractGaussNewton):
     verbose: Callable[..., None]
 
     def __init__(self, rtol: float, atol: float, problem: ChainProblem,
-                 norm: Callable[[Any], jax.Array] = optx.rms_norm, newton_iterations: int = 0,
-                 slow_ratio: float = ChainConfig.slow_ratio):
+                 norm: Callable[[Any], jax.Array] = optx.rms_norm, newton_iterations: int = 0):
         self.rtol, self.atol, self.norm = rtol, atol, norm
-        self.descent = ChainNewtonDescent(problem, newton_iterations, slow_ratio)
+        self.descent = ChainNewtonDescent(problem, newton_iterations)
         self.search = optx.LearningRate(1.0)
         self.verbose = lambda **kwargs: None
 
@@ -686,12 +674,17 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
 _NORMS = {"rms": optx.rms_norm, "max": optx.max_norm}
 
 
-@functools.partial(jax.jit, static_argnames="config")
-def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig):
-    """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed."""
+def _refines(config: ChainConfig) -> bool:
+    return config.newton_iterations > 0 and config.jacobian == "closed-form"
+
+
+@functools.partial(jax.jit, static_argnames=("config", "newton"))
+def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig, newton: bool = False):
+    """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed; with
+    ``newton``, every step refined by ``config.newton_iterations`` CG iterations."""
     if config.jacobian == "closed-form":
         solver = ChainGaussNewton(config.rtol, config.atol, problem, _NORMS[config.norm],
-                                  config.newton_iterations, config.slow_ratio)
+                                  config.newton_iterations if newton else 0)
     else:
         solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol, norm=_NORMS[config.norm],
                                   linear_solver=BlockTridiagonalNormalCholesky())
@@ -806,6 +799,10 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
             reweighted = _reweight(y, problem, mask, jnp.asarray(scale), config)
             solved_y, num_steps, ok = _gauss_newton(y, reweighted, config)
             steps += int(num_steps)
+            if not bool(ok) and _refines(config) and bool(jnp.all(jnp.isfinite(solved_y))):
+                # Gauss–Newton crawled (a long chain's weak modes): finish with Newton–CG.
+                solved_y, num_steps, ok = _gauss_newton(solved_y, reweighted, config, True)
+                steps += int(num_steps)
             if not bool(jnp.all(jnp.isfinite(solved_y))):
                 # A diverged round (degenerate weak pairs) must not turn every pose into NaN:
                 # keep the last finite solution, and say it did not converge.
