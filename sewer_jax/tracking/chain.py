@@ -799,11 +799,13 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
             reweighted = _reweight(y, problem, mask, jnp.asarray(scale), config)
             solved_y, num_steps, ok = _gauss_newton(y, reweighted, config)
             steps += int(num_steps)
-            if not bool(ok) and _refines(config) and bool(jnp.all(jnp.isfinite(solved_y))):
+            finite = bool(jnp.all(jnp.isfinite(solved_y)))
+            if finite and not bool(ok) and _refines(config):
                 # Gauss–Newton crawled (a long chain's weak modes): finish with Newton–CG.
                 solved_y, num_steps, ok = _gauss_newton(solved_y, reweighted, config, True)
                 steps += int(num_steps)
-            if not bool(jnp.all(jnp.isfinite(solved_y))):
+                finite = bool(jnp.all(jnp.isfinite(solved_y)))
+            if not finite:
                 # A diverged round (degenerate weak pairs) must not turn every pose into NaN:
                 # keep the last finite solution, and say it did not converge.
                 converged = False

@@ -813,7 +813,8 @@ def guided_round(a: Features, b: Features, matches: Matches, pose_a: Pose, pose_
 
 def prior_round(a: Features, b: Features, matches: Matches, pose_a: Pose, pose_b: Pose,
                 diameter_mm: float, config: FeatureConfig, free: np.ndarray) -> Matches:
-    """``matches`` plus the features ``free`` found within ``prior_px`` of where the prior
+    """``matches`` plus the features ``free`` (sorted indices, as
+    :func:`sparse_sector_features` gives them) found within ``prior_px`` of where the prior
     poses put them (module doc, 4.), re-centred on what was found until it is centred.
 
     A wrong prior (a skipped frame: the wall moved twice the spacing) would otherwise still
@@ -1005,8 +1006,9 @@ def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter
     ``guide`` (a pose solver, :data:`PairGuide`) enables the pose-guided round; it is called
     from the matching threads, so it must be thread-safe (jitted JAX functions are).
     ``prior`` (:data:`PairPrior`) lets that round start on pairs whose own matches are too
-    few for the guide. Streams: only the features (with their unrolls) of the pairs in flight are held. The
-    detection of the next frame overlaps the matching of the pairs before it, so
+    few for the guide. Streams: only the features (with their unrolls) of the pairs in
+    flight are held. The detection of the next frame overlaps the matching of the pairs
+    before it, so
     ``detect_ms`` and ``match_ms`` are wall times of each, per frame and per pair.
     """
     count = len(frames)
