@@ -108,6 +108,75 @@ def test_nearest_matches_brute_force_wrap_aware_distances(exclude_self):
         assert not np.any(index == np.arange(len(query))[:, None])
 
 
+@pytest.mark.parametrize("detector", ["orb", "sift"])
+def test_candidates_are_the_nearest_descriptors(detector):
+    rng = np.random.default_rng(5)
+    if detector == "orb":
+        a, b = (rng.integers(0, 256, (n, 32), dtype=np.uint8) for n in (60, 90))
+    else:
+        a, b = (rng.random((n, 128), np.float32) for n in (60, 90))
+    index, rank, distance = F._candidates(a, b, detector, 8)
+    dense = F.descriptor_distances(a, b, detector)
+    np.testing.assert_allclose(distance, np.sort(dense, axis=1)[:, :8], rtol=1e-5)
+    np.testing.assert_allclose(np.take_along_axis(dense, index, axis=1), distance, rtol=1e-5)
+    np.testing.assert_array_equal(rank, np.broadcast_to(np.arange(8), (60, 8)))
+    assert F._candidates(a, b[:3], detector, 8)[0].shape == (60, 3)  # fewer than k in b
+
+
+def test_search_memory_repeats_only_searches_that_could_end_differently():
+    cols, min_ncc = 600, 0.7
+    memory = F._Searched(5)
+    guess = np.array([[50.0, 10.0], [50.0, 20.0], [50.0, 30.0], [50.0, 40.0], [50.0, 599.5]])
+    rc_b = guess + [[0.0, 0.0], [0.0, 0.0], [-1.5, 0.0], [0.0, 0.0], [0.0, 0.5]]
+    ncc = np.array([0.5, -1.0, 0.9, 0.8, 0.85])   # weak, border, strong, strong, strong
+    passed = np.array([False, False, True, False, True])   # 3: did not point back
+    memory.record(np.arange(5), guess, 4.0, rc_b, ncc, passed, min_ncc)
+    # The same guesses and a narrower window: only the border maximum is searched again;
+    # the passed peaks inside the window come back without correlating.
+    search, recall = memory.plan(np.arange(5), guess, 3.0, cols)
+    np.testing.assert_array_equal(search, [False, True, False, False, False])
+    np.testing.assert_array_equal(recall, [False, False, True, False, True])  # 4: via the seam
+    np.testing.assert_allclose(memory.recalled(np.array([2]))[1], rc_b[[2]])
+    # A peak outside the new window, or a prediction that moved out of the old window, and
+    # features never searched are searched.
+    search, recall = memory.plan(np.arange(5), guess, 1.0, cols)
+    np.testing.assert_array_equal(search, [False, True, True, False, False])
+    moved = guess + [2.0, 0.0]
+    assert memory.plan(np.arange(5), moved, 3.0, cols)[0].all()
+    assert F._Searched(2).plan(np.arange(2), guess[:2], 2.0, cols)[0].all()
+    assert not memory.plan(np.arange(5), moved, 3.0, cols)[1].any()
+
+
+def test_search_memory_keeps_the_correct_matches(inspection, detected, monkeypatch):
+    """The rounds with the memory find what repeating every search finds, with fewer
+    correlations."""
+    ins, truth = inspection
+    a, b = detected[1], detected[2]
+    pose_a, pose_b = Pose(truth.R[1], truth.t[1]), Pose(truth.R[2], truth.t[2])
+    searched = []
+    search = F._search
+
+    def counting(a, b, index_a, *args):
+        searched.append(index_a.size)
+        return search(a, b, index_a, *args)
+
+    def correct_and_searched():
+        searched.clear()
+        m = F.match_pair(a, b, CONFIG)
+        _, rays_b = F.unroll_to_camera(m.rc_b, ins.camera, ins.diameter_mm, CONFIG)
+        errors = F.match_errors_mm(a.rays[m.index_a], rays_b, pose_a, pose_b, ins.radius_m)
+        return int((errors <= F.CORRECT_MM).sum()), sum(searched)
+
+    monkeypatch.setattr(F, "_search", counting)
+    with_memory, searches = correct_and_searched()
+    monkeypatch.setattr(F._Searched, "plan",
+                        lambda self, index, *_: (np.ones(index.size, bool),
+                                                 np.zeros(index.size, bool)))
+    without, searches_without = correct_and_searched()
+    assert with_memory >= 0.95 * without > 0
+    assert searches < 0.9 * searches_without
+
+
 def _synthetic_features(rc: np.ndarray, image: np.ndarray, descriptors: np.ndarray) -> F.Features:
     n = rc.shape[0]
     padded = F._pad_circular(image)

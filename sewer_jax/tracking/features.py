@@ -528,15 +528,23 @@ def dominant_motion(displacement: np.ndarray, weight: np.ndarray, rows: int, col
     return (displacement[near] * w[:, None]).sum(axis=0) / max(w.sum(), 1e-12)
 
 
-def _candidates(distance: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each feature of a's ``k`` best partners in b: indices ``[Na, k]`` and ranks ``[Na, k]``."""
-    k = min(k, distance.shape[1])
-    part = np.argpartition(distance, k - 1, axis=1)[:, :k]
-    order = np.argsort(np.take_along_axis(distance, part, axis=1), axis=1)
-    return np.take_along_axis(part, order, axis=1), np.broadcast_to(np.arange(k), part.shape)
+def _candidates(a: np.ndarray, b: np.ndarray, detector: str, k: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each descriptor of a's ``k`` nearest in b: indices ``[Na, k]``, ranks ``[Na, k]`` and
+    distances ``[Na, k]`` (as :func:`descriptor_distances`), nearest first.
+
+    OpenCV's brute-force k-nearest search (popcount for ORB) does in one pass what the dense
+    distance matrix and a partial sort per row did in three; the distance matrix of a pair
+    was a fifth of its matching time.
+    """
+    k = min(k, b.shape[0])
+    norm = cv2.NORM_HAMMING if detector == "orb" else cv2.NORM_L2
+    distance, index = cv2.batchDistance(a, b, cv2.CV_32S if detector == "orb" else cv2.CV_32F,
+                                        normType=norm, K=k)
+    return index.astype(int), np.broadcast_to(np.arange(k), index.shape), distance
 
 
-def _vote_seeds(a: Features, b: Features, distance: np.ndarray, rows: int,
+def _vote_seeds(a: Features, b: Features, rows: int,
                 config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seeds from the dominant motion, voted per clock sector: each feature's best-ranked
     candidate that moves with its sector.
@@ -545,7 +553,8 @@ def _vote_seeds(a: Features, b: Features, distance: np.ndarray, rows: int,
     pixels between the crown and the invert), so one global mode would fit only part of it;
     each sector votes among the features of twice its width around it.
     """
-    cand, rank = _candidates(distance, config.vote_candidates)
+    cand, rank, cand_distance = _candidates(a.descriptors, b.descriptors, a.detector,
+                                            config.vote_candidates)
     disp = wrapped_delta(b.rc[cand], a.rc[:, None, :], a.cols)
     moved = np.linalg.norm(disp, axis=-1) >= config.min_shift_px
     if config.forward:
@@ -566,7 +575,7 @@ def _vote_seeds(a: Features, b: Features, distance: np.ndarray, rows: int,
     first = np.where(ok.any(axis=1), np.argmax(ok, axis=1), -1)  # best-ranked candidate in range
     index_a = np.flatnonzero(first >= 0)
     index_b = cand[index_a, first[index_a]]
-    d1 = distance[index_a, index_b]
+    d1 = cand_distance[index_a, first[index_a]]
     keep = _resolve_conflicts(index_a, index_b, d1)
     return index_a[keep], index_b[keep], d1[keep]
 
@@ -688,11 +697,12 @@ def _plausible(a: Features, index_a: np.ndarray, rc_b: np.ndarray,
     return ok & (motion[:, 0] <= -config.min_shift_px) if config.forward else ok
 
 
-def _accept(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, radius: float,
+def _search(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, radius: float,
             config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Refine guesses by correlation; keep those that correlate well, move plausibly and
-    correlate back: b's patch at the peak, searched in a, must lead back to a's feature
-    within ``back_check_px`` (a look-alike found in b rarely points back to the start)."""
+    """Refine guesses by correlation (:func:`refine`'s ``rc_b``, ``ncc``) and tell which
+    pass: those that correlate well, move plausibly and correlate back — b's patch at the
+    peak, searched in a, must lead back to a's feature within ``back_check_px`` (a
+    look-alike found in b rarely points back to the start)."""
     rc_b, ncc = refine(a, b, a.rc[index_a], guess_b, radius, config.patch_px)
     ok = (ncc >= config.min_ncc) & _plausible(a, index_a, rc_b, config)
     if config.back_check_px > 0 and ok.any():
@@ -700,6 +710,13 @@ def _accept(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, 
                                 config.patch_px)
         miss = np.linalg.norm(wrapped_delta(back, a.rc[index_a[ok]], a.cols), axis=1)
         ok[ok] = (back_ncc >= config.min_ncc) & (miss <= config.back_check_px)
+    return rc_b, ncc, ok
+
+
+def _accept(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, radius: float,
+            config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The guesses that pass :func:`_search`: ``(index_a, rc_b, ncc)``."""
+    rc_b, ncc, ok = _search(a, b, index_a, guess_b, radius, config)
     return index_a[ok], rc_b[ok], ncc[ok]
 
 
@@ -712,6 +729,57 @@ def _near_accepted(a: Features, free: np.ndarray, accepted: np.ndarray,
     return free[distance[:, -1] <= config.reach_px]
 
 
+class _Searched:
+    """The rounds' memory of their searches, so a later round does not repeat one.
+
+    Each round searches every free feature of a near its predicted position; most of a
+    poorly textured pair's features stay free, and the next round searched them again in a
+    window narrowed by a pixel or not at all, around a prediction that had hardly moved.
+    When the new window lies inside the last one (within ``_SLACK_PX``), the outcome is
+    known wherever the last search's maximum was an interior peak: a peak below ``min_ncc``
+    means nothing in the smaller window reaches it either, and a strong peak inside the new
+    window is again the smaller window's maximum, so it moves, points back and correlates
+    as before. Such a peak, if it passed, is handed to the neighbour check again without
+    correlating (its neighbours may have changed since they rejected it). A maximum on the
+    window's border is searched again: narrowing the window to exclude a stronger
+    look-alike next to the right peak is what the rounds are for.
+    """
+
+    _SLACK_PX = 0.5  # how far the new window may stick out (bilinear samples, not peaks)
+
+    def __init__(self, count: int):
+        self.guess = np.full((count, 2), np.nan)   # nan: never searched
+        self.window = np.zeros(count)
+        self.weak = np.zeros(count, bool)          # interior maximum below min_ncc
+        self.peak = np.full((count, 2), np.nan)    # interior maximum at or above it
+        self.score = np.zeros(count)
+        self.passed = np.zeros(count, bool)        # ... that moved plausibly and pointed back
+
+    def plan(self, index: np.ndarray, guess: np.ndarray, window: float, cols: int
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Of the features ``index`` with their new guesses: which to search and which to
+        take from their last search (two bool masks; the rest would fail again)."""
+        moved = np.abs(wrapped_delta(guess, self.guess[index], cols)).max(axis=1)
+        contained = moved <= self.window[index] - window + self._SLACK_PX  # False: nan
+        peak_inside = np.abs(wrapped_delta(self.peak[index], guess, cols)).max(axis=1) < window
+        known = contained & (self.weak[index] | peak_inside)
+        recall = known & peak_inside & self.passed[index]
+        return ~known, recall
+
+    def recalled(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The passed peaks of ``index`` as :func:`_accept` gives them."""
+        return index, self.peak[index], self.score[index]
+
+    def record(self, index: np.ndarray, guess: np.ndarray, window: float, rc_b: np.ndarray,
+               ncc: np.ndarray, passed: np.ndarray, min_ncc: float) -> None:
+        """Remember the searches of ``index`` around ``guess``: :func:`_search`'s output."""
+        self.guess[index], self.window[index] = guess, window
+        strong = ncc >= min_ncc
+        self.weak[index] = (ncc > -1.0) & ~strong   # −1: border, outside or textureless
+        self.peak[index] = np.where(strong[:, None], rc_b, np.nan)
+        self.score[index], self.passed[index] = ncc, passed
+
+
 def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> Matches:
     """Seeds, then ``config.rounds`` neighbourhood-constrained rounds (see the module doc).
 
@@ -720,20 +788,21 @@ def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()
     """
     if a.cols != b.cols or a.detector != b.detector:
         raise ValueError("features of a pair must come from the same unroll grid and detector")
-    distance = descriptor_distances(a.descriptors, b.descriptors, a.detector)
     if config.rounds == 0 or len(a) == 0 or len(b) == 0:
+        distance = descriptor_distances(a.descriptors, b.descriptors, a.detector)
         index_a, index_b, ratio = seed_matches(distance, config.seed_ratio)
         moved = np.linalg.norm(wrapped_delta(b.rc[index_b], a.rc[index_a], a.cols),
                                axis=1) >= config.min_shift_px
         index_a, index_b, ratio = index_a[moved], index_b[moved], ratio[moved]
         return Matches(index_a=index_a, rc_b=b.rc[index_b].reshape(-1, 2), score=1.0 - ratio,
                        round=np.zeros(index_a.shape[0], int), per_round=(int(index_a.size),))
-    seed_a, seed_b, _ = _vote_seeds(a, b, distance, a.rows, config)
+    seed_a, seed_b, _ = _vote_seeds(a, b, a.rows, config)
     index_a, rc_b, score = _accept(a, b, seed_a, b.rc[seed_b], config.refine_px, config)
     keep = _consistent(a.rc[index_a], rc_b, config.neighbours, a.cols, config.seed_tolerance_px)
     index_a, rc_b, score = index_a[keep], rc_b[keep], score[keep]
     rounds = np.zeros(index_a.shape[0], int)
     per_round = [int(index_a.size)]
+    searched = _Searched(len(a))
     for r in range(1, config.rounds + 1):
         window = config.windows_px[r - 1]
         free = np.setdiff1d(np.arange(len(a)), index_a)
@@ -743,7 +812,14 @@ def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()
             motion = wrapped_delta(rc_b, a.rc[index_a], a.cols)
             guess = a.rc[free] + predict_displacement(a.rc[free], a.rc[index_a], motion,
                                                       config.neighbours, a.cols)
-            new_a, new_rc, new_score = _accept(a, b, free, guess, window, config)
+            search, recall = searched.plan(free, guess, window, a.cols)
+            found_rc, found_ncc, passed = _search(a, b, free[search], guess[search], window,
+                                                  config)
+            searched.record(free[search], guess[search], window, found_rc, found_ncc, passed,
+                            config.min_ncc)
+            new_a, new_rc, new_score = (np.concatenate(pair) for pair in zip(
+                (free[search][passed], found_rc[passed], found_ncc[passed]),
+                searched.recalled(free[recall])))
             index_a = np.concatenate([index_a, new_a])
             rc_b = np.concatenate([rc_b, new_rc])
             score = np.concatenate([score, new_score])
