@@ -129,10 +129,11 @@ def test_search_memory_repeats_only_searches_that_could_end_differently():
     guess = np.array([[50.0, 10.0], [50.0, 20.0], [50.0, 30.0], [50.0, 40.0], [50.0, 599.5]])
     rc_b = guess + [[0.0, 0.0], [0.0, 0.0], [-1.5, 0.0], [0.0, 0.0], [0.0, 0.5]]
     ncc = np.array([0.5, -1.0, 0.9, 0.8, 0.85])   # weak, border, strong, strong, strong
+    maximum = np.array([0.5, 0.8, 0.9, 0.8, 0.85])
     passed = np.array([False, False, True, False, True])   # 3: did not point back
-    memory.record(np.arange(5), guess, 4.0, rc_b, ncc, passed, min_ncc)
-    # The same guesses and a narrower window: only the border maximum is searched again;
-    # the passed peaks inside the window come back without correlating.
+    memory.record(np.arange(5), guess, 4.0, rc_b, ncc, passed, maximum, min_ncc)
+    # The same guesses and a narrower window: only the strong border maximum is searched
+    # again; the passed peaks inside the window come back without correlating.
     search, recall = memory.plan(np.arange(5), guess, 3.0, cols)
     np.testing.assert_array_equal(search, [False, True, False, False, False])
     np.testing.assert_array_equal(recall, [False, False, True, False, True])  # 4: via the seam
@@ -145,6 +146,12 @@ def test_search_memory_repeats_only_searches_that_could_end_differently():
     assert memory.plan(np.arange(5), moved, 3.0, cols)[0].all()
     assert F._Searched(2).plan(np.arange(2), guess[:2], 2.0, cols)[0].all()
     assert not memory.plan(np.arange(5), moved, 3.0, cols)[1].any()
+    # A weak maximum on the border is as good as any weak one; none computed (NaN) is not.
+    weak_border = F._Searched(2)
+    weak_border.record(np.arange(2), guess[:2], 4.0, guess[:2], np.array([-1.0, -1.0]),
+                       np.zeros(2, bool), np.array([0.6, np.nan]), min_ncc)
+    np.testing.assert_array_equal(weak_border.plan(np.arange(2), guess[:2], 3.0, cols)[0],
+                                  [False, True])
 
 
 def test_search_memory_keeps_the_correct_matches(inspection, detected, monkeypatch):

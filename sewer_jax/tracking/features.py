@@ -602,15 +602,25 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
     pixels. Peaks on the border of the search area, patches leaving the seen region and
     textureless patches get ``ncc = −1``.
     """
+    rc_b, ncc, _ = _refine_with_maximum(a, b, rc_a, guess_b, radius, patch_px)
+    return rc_b, ncc
+
+
+def _refine_with_maximum(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray,
+                         radius: float, patch_px: int
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`refine`, and each search area's correlation maximum, on its border or not
+    (NaN where none was computed)."""
     f = a.scale
     h, s = int(patch_px * f), int(math.ceil(radius * f))
     guess_b = np.array(guess_b, np.float64).reshape(-1, 2)
     guess_b[:, 1] = np.mod(guess_b[:, 1], b.cols)  # a predicted position may cross the seam
     out, ncc = guess_b.copy(), np.full(guess_b.shape[0], -1.0)
+    best = np.full(guess_b.shape[0], np.nan)
     at_a, at_b = np.asarray(rc_a, np.float64).reshape(-1, 2) * f, guess_b * f
     candidates = np.flatnonzero(_inside(a, at_a, h) & _inside(b, at_b, h + s))
     if candidates.size == 0:
-        return out, ncc
+        return out, ncc, best
     pad, side = _PAD_COLS * f, 2 * h + 1
     templates = np.stack([cv2.getRectSubPix(a.image, (side, side), (c + pad, r))
                           for r, c in at_a[candidates]])
@@ -618,6 +628,7 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
     candidates, templates = candidates[textured], templates[textured]
     scores = _correlate(b.image, templates, at_b[candidates] + [0.0, pad], s)
     peak = np.argmax(scores.reshape(candidates.size, -1), axis=1)
+    best[candidates] = scores.reshape(candidates.size, -1)[np.arange(candidates.size), peak]
     pr, pc = np.divmod(peak, 2 * s + 1)
     interior = (pr > 0) & (pr < 2 * s) & (pc > 0) & (pc < 2 * s)  # a border peak may lie beyond
     j, pr, pc = np.flatnonzero(interior), pr[interior], pc[interior]
@@ -628,12 +639,12 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
     out[kept, 1] = (at_b[kept, 1] + pc - s + col_offset) / f
     ncc[kept] = scores[j, pr, pc]
     out[:, 1] = np.mod(out[:, 1], b.cols)
-    return out, ncc
+    return out, ncc, best
 
 
 _WORKERS = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
 _CHUNK = 64  # correlations per task: enough to amortise the hand-over
-_IN_FLIGHT = 2  # pairs matched concurrently (see _match_pairs)
+_IN_FLIGHT = 3  # pairs matched concurrently (see _match_pairs)
 _PRIOR_TRIES = 4  # re-centrings of the prior round (see prior_round)
 _PRIOR_MIN_MATCHES = 12  # fewer found by the prior round: look-alikes (see prior_round)
 
@@ -702,21 +713,23 @@ def _search(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, 
     """Refine guesses by correlation (:func:`refine`'s ``rc_b``, ``ncc``) and tell which
     pass: those that correlate well, move plausibly and correlate back — b's patch at the
     peak, searched in a, must lead back to a's feature within ``back_check_px`` (a
-    look-alike found in b rarely points back to the start)."""
-    rc_b, ncc = refine(a, b, a.rc[index_a], guess_b, radius, config.patch_px)
+    look-alike found in b rarely points back to the start). Also returns each search's
+    correlation maximum (:func:`_refine_with_maximum`)."""
+    rc_b, ncc, best = _refine_with_maximum(a, b, a.rc[index_a], guess_b, radius,
+                                           config.patch_px)
     ok = (ncc >= config.min_ncc) & _plausible(a, index_a, rc_b, config)
     if config.back_check_px > 0 and ok.any():
         back, back_ncc = refine(b, a, rc_b[ok], a.rc[index_a[ok]], config.refine_px,
                                 config.patch_px)
         miss = np.linalg.norm(wrapped_delta(back, a.rc[index_a[ok]], a.cols), axis=1)
         ok[ok] = (back_ncc >= config.min_ncc) & (miss <= config.back_check_px)
-    return rc_b, ncc, ok
+    return rc_b, ncc, ok, best
 
 
 def _accept(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, radius: float,
             config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The guesses that pass :func:`_search`: ``(index_a, rc_b, ncc)``."""
-    rc_b, ncc, ok = _search(a, b, index_a, guess_b, radius, config)
+    rc_b, ncc, ok, _ = _search(a, b, index_a, guess_b, radius, config)
     return index_a[ok], rc_b[ok], ncc[ok]
 
 
@@ -736,11 +749,11 @@ class _Searched:
     poorly textured pair's features stay free, and the next round searched them again in a
     window narrowed by a pixel or not at all, around a prediction that had hardly moved.
     When the new window lies inside the last one (within ``_SLACK_PX``), the outcome is
-    known wherever the last search's maximum was an interior peak: a peak below ``min_ncc``
-    means nothing in the smaller window reaches it either, and a strong peak inside the new
-    window is again the smaller window's maximum, so it moves, points back and correlates
-    as before. Such a peak, if it passed, is handed to the neighbour check again without
-    correlating (its neighbours may have changed since they rejected it). A maximum on the
+    often known: a maximum below ``min_ncc``, on the border or not, means nothing in the
+    smaller window reaches it either, and a strong interior peak inside the new window is
+    again the smaller window's maximum, so it moves, points back and correlates as before.
+    Such a peak, if it passed, is handed to the neighbour check again without correlating
+    (its neighbours may have changed since they rejected it). A strong maximum on the
     window's border is searched again: narrowing the window to exclude a stronger
     look-alike next to the right peak is what the rounds are for.
     """
@@ -750,7 +763,7 @@ class _Searched:
     def __init__(self, count: int):
         self.guess = np.full((count, 2), np.nan)   # nan: never searched
         self.window = np.zeros(count)
-        self.weak = np.zeros(count, bool)          # interior maximum below min_ncc
+        self.weak = np.zeros(count, bool)          # maximum below min_ncc
         self.peak = np.full((count, 2), np.nan)    # interior maximum at or above it
         self.score = np.zeros(count)
         self.passed = np.zeros(count, bool)        # ... that moved plausibly and pointed back
@@ -771,11 +784,12 @@ class _Searched:
         return index, self.peak[index], self.score[index]
 
     def record(self, index: np.ndarray, guess: np.ndarray, window: float, rc_b: np.ndarray,
-               ncc: np.ndarray, passed: np.ndarray, min_ncc: float) -> None:
+               ncc: np.ndarray, passed: np.ndarray, maximum: np.ndarray, min_ncc: float
+               ) -> None:
         """Remember the searches of ``index`` around ``guess``: :func:`_search`'s output."""
         self.guess[index], self.window[index] = guess, window
         strong = ncc >= min_ncc
-        self.weak[index] = (ncc > -1.0) & ~strong   # −1: border, outside or textureless
+        self.weak[index] = maximum < min_ncc   # NaN (outside, textureless): not known
         self.peak[index] = np.where(strong[:, None], rc_b, np.nan)
         self.score[index], self.passed[index] = ncc, passed
 
@@ -813,10 +827,10 @@ def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()
             guess = a.rc[free] + predict_displacement(a.rc[free], a.rc[index_a], motion,
                                                       config.neighbours, a.cols)
             search, recall = searched.plan(free, guess, window, a.cols)
-            found_rc, found_ncc, passed = _search(a, b, free[search], guess[search], window,
-                                                  config)
+            found_rc, found_ncc, passed, maximum = _search(a, b, free[search], guess[search],
+                                                           window, config)
             searched.record(free[search], guess[search], window, found_rc, found_ncc, passed,
-                            config.min_ncc)
+                            maximum, config.min_ncc)
             new_a, new_rc, new_score = (np.concatenate(pair) for pair in zip(
                 (free[search][passed], found_rc[passed], found_ncc[passed]),
                 searched.recalled(free[recall])))
@@ -1013,10 +1027,11 @@ def _match_pairs(next_features: Callable[[int], Features], count: int, camera: F
                  ) -> tuple[list[dict[str, np.ndarray]], float, float]:
     """Every consecutive pair of ``count`` frames matched, ``_IN_FLIGHT`` pairs at a time.
 
-    ``next_features(k)`` gives frame k's features, in order. Two pairs run concurrently:
-    while one waits for its correlations (OpenCV, outside the GIL) the other does its NumPy
-    bookkeeping, which alone would leave a core idle. Each pair's result depends on its two
-    frames only, so the concurrency does not change it. Returns the pairs in order and the
+    ``next_features(k)`` gives frame k's features, in order. Pairs run concurrently: while
+    one waits for its correlations (OpenCV, outside the GIL) another does its NumPy
+    bookkeeping, which alone would leave a core idle (three in flight kept two cores busier
+    than two: 1.77 against 1.68 busy, about 4 % faster). Each pair's result depends on its
+    two frames only, so the concurrency does not change it. Returns the pairs in order and the
     seconds spent obtaining features and everything else (matching).
     """
     started = time.perf_counter()
