@@ -14,6 +14,7 @@ from sewer_jax.geometry import Pose, wall_point
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 from sewer_jax.tracking import features as F
 from sewer_jax.tracking.residuals import wall_hits
+from sewer_jax.unroll import unroll
 
 CONFIG = F.FeatureConfig()
 
@@ -46,6 +47,22 @@ def test_keypoints_map_back_to_their_fisheye_pixels(inspection, detected):
     # The ray points where the pixel says: projecting it gives the pixel back.
     np.testing.assert_allclose(np.asarray(ins.camera.project(feats.rays)), feats.uv, atol=1e-2)
     assert (feats.rc[:, 1] >= 0).all() and (feats.rc[:, 1] < CONFIG.cols).all()
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+def test_axis_unroll_samples_where_the_jax_unroll_does(inspection, scale):
+    ins, _ = inspection
+    frame = ins.frames[1]
+    image, mask = F.axis_unroll(frame, ins.camera, ins.diameter_mm, CONFIG, scale)
+    grid = CONFIG.grid(ins.diameter_mm, scale)
+    values, seen = unroll(jnp.asarray(F.grey_frame(frame, CONFIG.blur_px)), ins.camera,
+                          Pose.identity(), grid, ins.radius_m)
+    assert image.shape == mask.shape == (grid.rows, grid.cols) and image.dtype == np.uint8
+    np.testing.assert_array_equal(mask, np.asarray(seen))
+    rounded = np.clip(np.asarray(values) + 0.5, 0, 255).astype(np.uint8)  # as the unroll did
+    difference = np.abs(image.astype(int) - rounded)
+    assert difference.max() <= 1 and (difference[mask] > 0).mean() < 0.05
+    assert (image[~mask] == 0).all() and mask.mean() > 0.5
 
 
 def test_matches_are_mostly_correct_and_static(inspection, detected):
@@ -375,6 +392,30 @@ def test_prior_round_starts_a_pair_whose_own_matches_are_too_few(inspection, det
     asked.clear()
     F._pair_entry(a, b, ins.camera, ins.diameter_mm, off, guide, prior)
     assert len(asked) == 1
+
+
+def test_a_handful_of_matches_is_not_trusted_to_guide_where_a_prior_can_add(
+        inspection, detected, monkeypatch):
+    """With fewer than _GUIDE_MIN_MATCHES from the rounds, the prior round runs before the
+    guide is first asked; without a prior the guide is asked with what there is."""
+    ins, truth = inspection
+    a, b = detected[0], detected[1]
+    rounds = F.match_pair(a, b, CONFIG)
+    few = F.Matches(index_a=rounds.index_a[:20], rc_b=rounds.rc_b[:20], score=rounds.score[:20],
+                    round=rounds.round[:20], per_round=(20,))
+    monkeypatch.setattr(F, "match_pair", lambda *_: few)
+    asked = []
+
+    def guide(rays_a, rays_b, mask):
+        asked.append(int(mask.sum()))
+        return _true_pair(truth, 0)
+
+    prior = (Pose(np.eye(3), np.zeros(3)), Pose(np.eye(3), np.array([0.0, 0.0, ins.spacing_mm / 1000])))
+    F._pair_entry(a, b, ins.camera, ins.diameter_mm, CONFIG, guide, prior)
+    assert len(asked) == 1 and asked[0] > 20
+    asked.clear()
+    F._pair_entry(a, b, ins.camera, ins.diameter_mm, CONFIG, guide)
+    assert asked == [20]
 
 
 @pytest.mark.parametrize("error_mm", [0.0, 30.0, 60.0])

@@ -91,7 +91,7 @@ from scipy.spatial import cKDTree
 
 from sewer_jax.geometry import FisheyeCamera, Pose, wall_coords, wall_point
 from sewer_jax.tracking.residuals import wall_hits
-from sewer_jax.unroll import UnrollGrid, unroll
+from sewer_jax.unroll import UnrollGrid, wall_to_pixels
 
 DETECTORS = ("sift", "orb")
 _PAD_COLS = 48          # circular padding of the unroll for detection across the seam
@@ -309,13 +309,42 @@ def axis_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
     """The grey unroll of the detection band under the axis assumption: ``(uint8, mask)``.
 
     ``scale`` multiplies the resolution (rows and columns): pixel ``(i, j)`` at scale 1 is
-    pixel ``(s·i, s·j)`` at scale ``s``.
+    pixel ``(s·i, s·j)`` at scale ``s``. It samples where :func:`sewer_jax.unroll.unroll`
+    does for the axis pose, but through ``cv2.remap`` on maps made once per camera and grid:
+    the axis pose is the same for every frame, and the remap costs a fraction of the
+    unroll's time (bilinear weights in 1/32 pixel steps: grey levels within one of it).
     """
-    radius = diameter_mm / 2000.0
-    grey = grey_frame(frame, config.blur_px)
-    values, mask = unroll(jnp.asarray(grey), camera, Pose.identity(),
-                          config.grid(diameter_mm, scale), radius)
-    return np.clip(np.asarray(values) + 0.5, 0, 255).astype(np.uint8), np.asarray(mask)
+    return _remap_axis(grey_frame(frame, config.blur_px), camera, diameter_mm, config, scale)
+
+
+def _remap_axis(grey: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
+                config: FeatureConfig, scale: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`axis_unroll` of a frame already made grey."""
+    map_x, map_y, mask = _axis_maps(camera, diameter_mm, config.grid(diameter_mm, scale))
+    values = cv2.remap(grey, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.where(mask, values, 0).astype(np.uint8), mask
+
+
+_AXIS_MAPS: dict = {}   # (camera, diameter, grid) → the axis unroll's remap maps and mask
+_AXIS_MAPS_KEPT = 8
+
+
+def _axis_maps(camera: FisheyeCamera, diameter_mm: float, grid: UnrollGrid
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fixed-point ``cv2.remap`` maps of the axis unroll on ``grid`` and its mask (cached)."""
+    leaves = tuple(tuple(np.ravel(np.asarray(leaf, np.float64)).tolist())
+                   for leaf in jax.tree_util.tree_leaves(camera))
+    key = (camera.model, camera.width, camera.height, leaves, float(diameter_mm), grid)
+    maps = _AXIS_MAPS.get(key)
+    if maps is None:
+        uv, valid = wall_to_pixels(camera, Pose.identity(), grid.at(0.0), diameter_mm / 2000.0)
+        uv = np.asarray(uv, np.float32)
+        map_x, map_y = cv2.convertMaps(uv[..., 0], uv[..., 1], cv2.CV_16SC2)
+        maps = (map_x, map_y, np.asarray(valid))
+        if len(_AXIS_MAPS) >= _AXIS_MAPS_KEPT:
+            _AXIS_MAPS.pop(next(iter(_AXIS_MAPS)))
+        _AXIS_MAPS[key] = maps
+    return maps
 
 
 def _enhance(image: np.ndarray, config: FeatureConfig, scale: int = 1) -> np.ndarray:
@@ -393,7 +422,8 @@ def unroll_to_camera(rc: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
 def detect(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
            config: FeatureConfig = FeatureConfig()) -> Features:
     """Keypoints of one fisheye frame, detected on its axis-assumption unroll."""
-    image, mask = axis_unroll(frame, camera, diameter_mm, config)
+    grey = grey_frame(frame, config.blur_px)
+    image, mask = _remap_axis(grey, camera, diameter_mm, config, 1)
     padded = _enhance(_pad_circular(image), config)
     padded_mask = _pad_circular(mask)
     rc, descriptors = _detect_on_unroll(padded, padded_mask, config.cols, config)
@@ -402,7 +432,7 @@ def detect(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
     uv, rays = unroll_to_camera(rc, camera, diameter_mm, config)
     scale = config.refine_scale
     if scale > 1:
-        fine, fine_mask = axis_unroll(frame, camera, diameter_mm, config, scale)
+        fine, fine_mask = _remap_axis(grey, camera, diameter_mm, config, scale)
         padded = _enhance(_pad_circular(fine, _PAD_COLS * scale), config, scale)
         padded_mask = _pad_circular(fine_mask, _PAD_COLS * scale)
     return Features(uv=uv, rays=rays, rc=rc, descriptors=descriptors, cols=config.cols,
@@ -647,6 +677,7 @@ _CHUNK = 64  # correlations per task: enough to amortise the hand-over
 _IN_FLIGHT = 3  # pairs matched concurrently (see _match_pairs)
 _PRIOR_TRIES = 4  # re-centrings of the prior round (see prior_round)
 _PRIOR_MIN_MATCHES = 12  # fewer found by the prior round: look-alikes (see prior_round)
+_GUIDE_MIN_MATCHES = 48  # fewer from the rounds: the prior round first (see _pair_entry)
 
 
 def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
@@ -993,8 +1024,14 @@ def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: fl
     padded = pad_matches(a, matches, camera, diameter_mm, config)
     if guide is not None and config.guided_px > 0 and not still:
         free = sparse_sector_features(a, matches, config)
-        poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"]) if free.size else None
-        if poses is None and free.size and prior is not None and config.prior_px > 0:
+        use_prior = prior is not None and config.prior_px > 0
+        # A pose from a handful of matches is not asked for where a prior can add more: a
+        # few look-alikes among them (a sector's vote locked onto a wrong mode) bend it far
+        # enough to guide the search to look-alikes all around the pipe.
+        trusted = len(matches) >= _GUIDE_MIN_MATCHES or not use_prior
+        poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"]) \
+            if free.size and trusted else None
+        if poses is None and free.size and use_prior:
             # Too few matches for the pair's own pose: look where the prior puts them first.
             matches = prior_round(a, b, matches, *prior, diameter_mm, config, free)
             padded = pad_matches(a, matches, camera, diameter_mm, config)
