@@ -42,7 +42,7 @@ tracking:
   still_grey: 3.0
   # matching: search radius of the pose-guided round, which looks for the features of sparsely matched clock sectors where the pair's pose puts them (detection-unroll pixels; 0 = off)
   guided_px: 4.0
-  # matching: search radius around where the axis and the odometer's spacing put a pair's features, for pairs whose own matches are too few for its pose (detection-unroll pixels; 0 = off)
+  # matching: search radius around where the axis and the odometer's spacing put a pair's features, for pairs whose own matches are too few for its pose or fewer than 48 (detection-unroll pixels; 0 = off)
   prior_px: 8.0
   # flag a frame whose estimated step differs from the odometer's spacing by more than this fraction of it (slip, skipped frame)
   odometry_tolerance: 0.5

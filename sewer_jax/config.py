@@ -218,8 +218,8 @@ class TrackingConfig(Section):
                                    "0 = off)", ge=0)
     prior_px: float = option(8.0, "matching: search radius around where the axis and the "
                                   "odometer's spacing put a pair's features, for pairs whose "
-                                  "own matches are too few for its pose (detection-unroll "
-                                  "pixels; 0 = off)", ge=0)
+                                  "own matches are too few for its pose or fewer than 48 "
+                                  "(detection-unroll pixels; 0 = off)", ge=0)
     odometry_tolerance: float = option(0.5, "flag a frame whose estimated step differs from "
                                             "the odometer's spacing by more than this fraction "
                                             "of it (slip, skipped frame)", gt=0)

@@ -50,7 +50,8 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    tolerance ``max(window, seed_tolerance_px / 2)``), so a wrong early match is dropped once
    its neighbourhood is known. The window narrows round by round as the growing set of
    matches predicts the local motion ever better, which keeps the correlation search from
-   locking onto look-alike texture nearby.
+   locking onto look-alike texture nearby. A search whose outcome is known from the last
+   round (its window inside the last one's, see :class:`_Searched`) is not repeated.
 
 4. *Pose-guided round* (when a ``guide`` is given, e.g. the pair solver). Where the rounds
    left a clock sector nearly empty — a seamless stretch of wall, a sector whose motion vote
@@ -60,10 +61,12 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    of those sectors is predicted into b through the wall (ray → wall under pose a → camera
    b → b's unroll), and searched within ``guided_px`` of the prediction, accepted as in 2.;
    then all matches are re-checked against their neighbours once more. Where the rounds
-   found too few matches for the pair's pose at all (a poorly textured pair whose seeds
-   failed), the features of every sparse sector are first searched within ``prior_px``
-   of where a ``prior`` pose puts them (the axis and the odometer's spacing: consecutive
-   frames move 5 cm along the pipe and little else), and the pose is solved from those.
+   found too few matches for the pair's pose (a poorly textured pair whose seeds failed),
+   or fewer than ``_GUIDE_MIN_MATCHES`` (a pose from a handful of matches, a few of them
+   look-alikes, guides the search astray), the features of every sparse sector are first
+   searched within ``prior_px`` of where a ``prior`` pose puts them (the axis and the
+   odometer's spacing: consecutive frames move 5 cm along the pipe and little else), and
+   the pose is solved from all matches so far.
 
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
 neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
@@ -167,7 +170,7 @@ class FeatureConfig:
         guided_sector_matches: see ``guided_px`` (of :data:`_SECTORS` sectors).
         prior_px: search radius (unroll pixels) around where a ``prior`` pose puts the
             sparse sectors' features, for a pair whose own matches are too few for its pose
-            (module doc, 4.); wider than ``guided_px``: a camera off the axis or tilted, or
+            or fewer than ``_GUIDE_MIN_MATCHES`` (module doc, 4.); wider than ``guided_px``: a camera off the axis or tilted, or
             a wheel slip, moves the wall a few millimetres from the prior. 0 disables it.
     """
 
