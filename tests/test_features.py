@@ -306,6 +306,12 @@ def _true_pair(truth, k):
     return Pose(truth.R[k], truth.t[k]), Pose(truth.R[k + 1], truth.t[k + 1])
 
 
+def _axis_prior(ins):
+    """Both cameras on the axis, the odometer's spacing apart."""
+    return (Pose(np.eye(3), np.zeros(3)),
+            Pose(np.eye(3), np.array([0.0, 0.0, ins.spacing_mm / 1000])))
+
+
 def test_pose_prediction_lands_on_the_pixel_that_sees_the_wall_point(inspection, detected):
     ins, truth = inspection
     a = detected[0]
@@ -381,7 +387,7 @@ def test_prior_round_starts_a_pair_whose_own_matches_are_too_few(inspection, det
     without = F._pair_entry(a, b, ins.camera, ins.diameter_mm, eager, guide)
     assert len(asked) == 1 and without["mask"].sum() == asked[0]
     asked.clear()
-    prior = (Pose(np.eye(3), np.zeros(3)), Pose(np.eye(3), np.array([0.0, 0.0, ins.spacing_mm / 1000])))
+    prior = _axis_prior(ins)
     entry = F._pair_entry(a, b, ins.camera, ins.diameter_mm, eager, guide, prior)
     assert len(asked) == 2 and asked[1] > asked[0]
     mask = entry["mask"]
@@ -410,7 +416,7 @@ def test_a_handful_of_matches_is_not_trusted_to_guide_where_a_prior_can_add(
         asked.append(int(mask.sum()))
         return _true_pair(truth, 0)
 
-    prior = (Pose(np.eye(3), np.zeros(3)), Pose(np.eye(3), np.array([0.0, 0.0, ins.spacing_mm / 1000])))
+    prior = _axis_prior(ins)
     F._pair_entry(a, b, ins.camera, ins.diameter_mm, CONFIG, guide, prior)
     assert len(asked) == 1 and asked[0] > 20
     asked.clear()

@@ -81,6 +81,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -170,8 +171,9 @@ class FeatureConfig:
         guided_sector_matches: see ``guided_px`` (of :data:`_SECTORS` sectors).
         prior_px: search radius (unroll pixels) around where a ``prior`` pose puts the
             sparse sectors' features, for a pair whose own matches are too few for its pose
-            or fewer than ``_GUIDE_MIN_MATCHES`` (module doc, 4.); wider than ``guided_px``: a camera off the axis or tilted, or
-            a wheel slip, moves the wall a few millimetres from the prior. 0 disables it.
+            or fewer than ``_GUIDE_MIN_MATCHES`` (module doc, 4.); wider than ``guided_px``:
+            a camera off the axis or tilted, or a wheel slip, moves the wall a few
+            millimetres from the prior. 0 disables it.
     """
 
     detector: str = "orb"
@@ -330,6 +332,7 @@ def _remap_axis(grey: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
 
 _AXIS_MAPS: dict = {}   # (camera, diameter, grid) → the axis unroll's remap maps and mask
 _AXIS_MAPS_KEPT = 8
+_AXIS_MAPS_LOCK = threading.Lock()  # detection may run in several threads
 
 
 def _axis_maps(camera: FisheyeCamera, diameter_mm: float, grid: UnrollGrid
@@ -338,15 +341,17 @@ def _axis_maps(camera: FisheyeCamera, diameter_mm: float, grid: UnrollGrid
     leaves = tuple(tuple(np.ravel(np.asarray(leaf, np.float64)).tolist())
                    for leaf in jax.tree_util.tree_leaves(camera))
     key = (camera.model, camera.width, camera.height, leaves, float(diameter_mm), grid)
-    maps = _AXIS_MAPS.get(key)
-    if maps is None:
-        uv, valid = wall_to_pixels(camera, Pose.identity(), grid.at(0.0), diameter_mm / 2000.0)
-        uv = np.asarray(uv, np.float32)
-        map_x, map_y = cv2.convertMaps(uv[..., 0], uv[..., 1], cv2.CV_16SC2)
-        maps = (map_x, map_y, np.asarray(valid))
-        if len(_AXIS_MAPS) >= _AXIS_MAPS_KEPT:
-            _AXIS_MAPS.pop(next(iter(_AXIS_MAPS)))
-        _AXIS_MAPS[key] = maps
+    with _AXIS_MAPS_LOCK:
+        maps = _AXIS_MAPS.get(key)
+        if maps is None:
+            uv, valid = wall_to_pixels(camera, Pose.identity(), grid.at(0.0),
+                                       diameter_mm / 2000.0)
+            uv = np.asarray(uv, np.float32)
+            map_x, map_y = cv2.convertMaps(uv[..., 0], uv[..., 1], cv2.CV_16SC2)
+            maps = (map_x, map_y, np.asarray(valid))
+            if len(_AXIS_MAPS) >= _AXIS_MAPS_KEPT:
+                _AXIS_MAPS.pop(next(iter(_AXIS_MAPS)))
+            _AXIS_MAPS[key] = maps
     return maps
 
 
@@ -743,7 +748,7 @@ def _plausible(a: Features, index_a: np.ndarray, rc_b: np.ndarray,
 
 
 def _search(a: Features, b: Features, index_a: np.ndarray, guess_b: np.ndarray, radius: float,
-            config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Refine guesses by correlation (:func:`refine`'s ``rc_b``, ``ncc``) and tell which
     pass: those that correlate well, move plausibly and correlate back — b's patch at the
     peak, searched in a, must lead back to a's feature within ``back_check_px`` (a
