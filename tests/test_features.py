@@ -249,6 +249,23 @@ def test_padding_selection_is_static_and_spread():
     assert (col[pick] > 60).sum() >= 60  # the few matches elsewhere are not crowded out
 
 
+def test_glint_zone_matches_stay_out_of_the_pose_slots(inspection, detected):
+    ins, _ = inspection
+    matches = F.match_pair(detected[0], detected[1], CONFIG)
+    assert len(matches) < CONFIG.max_matches  # every match has a slot: the counts compare
+    every = F.pad_matches(detected[0], matches, ins.camera, ins.diameter_mm, CONFIG)
+    glint = dataclasses.replace(CONFIG, glint_incidence_deg=20.0)
+    kept = F.pad_matches(detected[0], matches, ins.camera, ins.diameter_mm, glint)
+    # The flash meets the wall within 20° of its normal where b's rays are > 70° off its axis.
+    edge = np.cos(np.radians(70.0))
+    rays = every["rays_b"][every["mask"]]
+    in_zone = rays[:, 2] < edge
+    assert 0 < in_zone.sum() < rays.shape[0]
+    assert kept["mask"].sum() == (~in_zone).sum()
+    assert np.all(kept["rays_b"][kept["mask"], 2] >= edge - 1e-3)
+    assert F.glint_rows(ins.diameter_mm, CONFIG) == 0.0
+
+
 def test_dark_frame_yields_no_matches(inspection):
     ins, _ = inspection
     dark = np.zeros((ins.camera.height, ins.camera.width, 3), np.uint8)

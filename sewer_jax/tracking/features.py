@@ -73,7 +73,10 @@ neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
 
 The per-pair output is padded to a static ``max_matches`` (``M``) so the pose solvers have
 static shapes; when more matches are found, the best-scoring ones are kept evenly around the
-circumference. Numerics here are numpy/OpenCV; only the unroll runs in JAX.
+circumference. With ``glint_incidence_deg`` set, matches whose wall point frame b sees (and
+its flash lights) within that angle of the wall normal are left out of the slots, though
+they still seed and guide the matching: on a glossy wall (glazed, wet) the flash's
+highlights sit there, and they move with the camera, not with the wall (see the option). Numerics here are numpy/OpenCV; only the unroll runs in JAX.
 """
 
 from __future__ import annotations
@@ -169,6 +172,17 @@ class FeatureConfig:
             puts them. 0 disables the round. It runs only where a ``guide`` is given
             (:func:`sewer_jax.tracking.estimate.estimate_poses` gives the pair solver).
         guided_sector_matches: see ``guided_px`` (of :data:`_SECTORS` sectors).
+        glint_incidence_deg: matches whose partner in frame b lies where the flash (at the
+            lens) meets the wall within this angle of its normal — the wall closer than
+            ``radius · tan(angle)`` ahead of b, under the axis assumption — are kept out of the
+            pair's slots (the pose solvers), though they seed and guide the matching. There a
+            glossy wall (glazed stoneware, wet) shows the flash's highlights; they depend on
+            the relief's slopes and the camera's position, so they move with the camera
+            rather than the wall, and correlation follows them part of the way: on the
+            synthetic 'paper' walls the estimated camera sat ~1 mm too close to the axis
+            (towards the crown) and the steps came out ~0.6 % long. 20° (55 mm for DN300)
+            removes most of that (benchmarks/RESULTS.md, session 9) but, with the sharpest
+            matches gone, the rotations get worse; 0 (the default) keeps every match.
         prior_px: search radius (unroll pixels) around where a ``prior`` pose puts the
             sparse sectors' features, for a pair whose own matches are too few for its pose
             or fewer than ``_GUIDE_MIN_MATCHES`` (module doc, 4.); wider than ``guided_px``:
@@ -208,6 +222,7 @@ class FeatureConfig:
     guided_px: float = 4.0
     guided_sector_matches: int = 12
     prior_px: float = 8.0
+    glint_incidence_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -217,6 +232,9 @@ class FeatureConfig:
                              f"({len(self.windows_px)})")
         if self.max_matches < 1 or self.max_features < 1 or self.neighbours < 1:
             raise ValueError("max_matches, max_features and neighbours must be positive")
+        if not 0.0 <= self.glint_incidence_deg < 90.0:
+            raise ValueError(f"glint_incidence_deg must lie in [0, 90), got "
+                             f"{self.glint_incidence_deg}")
 
     def grid(self, diameter_mm: float, scale: int = 1) -> UnrollGrid:
         """The provisional unroll grid of the detection band (``scale`` × its resolution)."""
@@ -997,10 +1015,26 @@ def select_spread(score: np.ndarray, col: np.ndarray, cols: int, limit: int) -> 
     return np.lexsort((-score, rank))[:limit]
 
 
+def glint_rows(diameter_mm: float, config: FeatureConfig) -> float:
+    """Detection-unroll rows before this one lie in the glint zone (``glint_incidence_deg``;
+    0 rows where it is off): the flash meets the wall there within that angle of its normal."""
+    if config.glint_incidence_deg <= 0:
+        return 0.0
+    grid = config.grid(diameter_mm)
+    zone_m = diameter_mm / 2000.0 * math.tan(math.radians(config.glint_incidence_deg))
+    return max(0.0, (zone_m - grid.z_near_m) * 1000.0 / grid.mm_per_px)
+
+
 def pad_matches(a: Features, matches: Matches, camera: FisheyeCamera, diameter_mm: float,
                 config: FeatureConfig) -> dict[str, np.ndarray]:
-    """One pair's static slots ``[M, ...]`` (see :class:`MatchSet`)."""
+    """One pair's static slots ``[M, ...]`` (see :class:`MatchSet`), without the matches
+    whose partner lies in b's glint zone (:func:`glint_rows`)."""
     limit = config.max_matches
+    outside = np.flatnonzero(matches.rc_b[:, 0] >= glint_rows(diameter_mm, config))
+    if outside.size < len(matches):
+        matches = Matches(index_a=matches.index_a[outside], rc_b=matches.rc_b[outside],
+                          score=matches.score[outside], round=matches.round[outside],
+                          per_round=matches.per_round)
     pick = select_spread(matches.score, a.rc[matches.index_a, 1], a.cols, limit)
     n = pick.shape[0]
     uv_b, rays_b = unroll_to_camera(matches.rc_b[pick], camera, diameter_mm, config)
