@@ -309,6 +309,15 @@ def test_refinement_wraps_a_guess_that_crosses_the_seam(detected):
     np.testing.assert_allclose(across[1], plain[1])
 
 
+def test_refinement_of_textureless_patches_finds_nothing():
+    flat = np.full((40, 120), 90.0)
+    rc = np.array([[20.0, 30.0], [20.0, 60.0]])
+    a = _synthetic_features(rc, flat, np.zeros((2, 32), np.uint8))
+    rc_b, ncc = F.refine(a, a, rc, rc - [4.0, 0.0], 3.0, CONFIG.patch_px)
+    np.testing.assert_array_equal(ncc, [-1.0, -1.0])
+    np.testing.assert_allclose(rc_b, rc - [4.0, 0.0])
+
+
 def test_concurrent_pairs_equal_pairs_matched_one_by_one(inspection, detected):
     ins, _ = inspection
     together = F.match_features(detected, ins.camera, ins.diameter_mm, CONFIG)

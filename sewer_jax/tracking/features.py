@@ -682,6 +682,8 @@ def _refine_with_maximum(a: Features, b: Features, rc_a: np.ndarray, guess_b: np
                           for r, c in at_a[candidates]])
     textured = templates.std(axis=(1, 2)) >= 1.0  # a flat patch has nothing to find
     candidates, templates = candidates[textured], templates[textured]
+    if candidates.size == 0:
+        return out, ncc, best
     scores = _correlate(b.image, templates, at_b[candidates] + [0.0, pad], s)
     peak = np.argmax(scores.reshape(candidates.size, -1), axis=1)
     best[candidates] = scores.reshape(candidates.size, -1)[np.arange(candidates.size), peak]
