@@ -220,7 +220,7 @@ class TrackingConfig(Section):
                                   "odometer's spacing put a pair's features, for pairs whose "
                                   "own matches are too few for its pose or fewer than 48 "
                                   "(detection-unroll pixels; 0 = off)", ge=0)
-    glint_incidence_deg: float = option(0.0, "matching: leave out of the pose solves the "
+    glint_incidence_deg: float = option(20.0, "matching: leave out of the pose solves the "
                                              "matches whose partner lies where the flash meets "
                                              "the wall within this angle of its normal (its "
                                              "highlights on glossy walls move with the camera; "

@@ -253,7 +253,8 @@ def test_glint_zone_matches_stay_out_of_the_pose_slots(inspection, detected):
     ins, _ = inspection
     matches = F.match_pair(detected[0], detected[1], CONFIG)
     assert len(matches) < CONFIG.max_matches  # every match has a slot: the counts compare
-    every = F.pad_matches(detected[0], matches, ins.camera, ins.diameter_mm, CONFIG)
+    off = dataclasses.replace(CONFIG, glint_incidence_deg=0.0)
+    every = F.pad_matches(detected[0], matches, ins.camera, ins.diameter_mm, off)
     glint = dataclasses.replace(CONFIG, glint_incidence_deg=20.0)
     kept = F.pad_matches(detected[0], matches, ins.camera, ins.diameter_mm, glint)
     # The flash meets the wall within 20° of its normal where b's rays are > 70° off its axis.
@@ -263,7 +264,7 @@ def test_glint_zone_matches_stay_out_of_the_pose_slots(inspection, detected):
     assert 0 < in_zone.sum() < rays.shape[0]
     assert kept["mask"].sum() == (~in_zone).sum()
     assert np.all(kept["rays_b"][kept["mask"], 2] >= edge - 1e-3)
-    assert F.glint_rows(ins.diameter_mm, CONFIG) == 0.0
+    assert F.glint_rows(ins.diameter_mm, off) == 0.0
 
 
 def test_dark_frame_yields_no_matches(inspection):
@@ -393,7 +394,10 @@ def test_guide_is_asked_only_for_pairs_with_sparse_sectors(inspection, detected)
     eager = dataclasses.replace(CONFIG, guided_sector_matches=10 ** 6)
     entry = F._pair_entry(detected[0], detected[1], ins.camera, ins.diameter_mm, eager, guide)
     plain = F._pair_entry(detected[0], detected[1], ins.camera, ins.diameter_mm, eager, None)
-    assert len(asked) == 1 and asked[0] == plain["mask"].sum()
+    # The guide sees every match of the rounds, those the glint zone keeps from the slots too.
+    every = F._pair_entry(detected[0], detected[1], ins.camera, ins.diameter_mm,
+                          dataclasses.replace(eager, glint_incidence_deg=0.0), None)
+    assert len(asked) == 1 and asked[0] == every["mask"].sum() > plain["mask"].sum()
     assert entry["mask"].sum() >= plain["mask"].sum()
 
 
@@ -409,7 +413,8 @@ def test_prior_round_starts_a_pair_whose_own_matches_are_too_few(inspection, det
         asked.append(int(mask.sum()))
         return None if len(asked) == 1 else _true_pair(truth, 0)
 
-    eager = dataclasses.replace(CONFIG, guided_sector_matches=10 ** 6)
+    # Every match in the slots (no glint zone): the slots then equal what the guide saw.
+    eager = dataclasses.replace(CONFIG, guided_sector_matches=10 ** 6, glint_incidence_deg=0.0)
     without = F._pair_entry(a, b, ins.camera, ins.diameter_mm, eager, guide)
     assert len(asked) == 1 and without["mask"].sum() == asked[0]
     asked.clear()

@@ -175,14 +175,15 @@ class FeatureConfig:
         glint_incidence_deg: matches whose partner in frame b lies where the flash (at the
             lens) meets the wall within this angle of its normal — the wall closer than
             ``radius · tan(angle)`` ahead of b, under the axis assumption — are kept out of the
-            pair's slots (the pose solvers), though they seed and guide the matching. There a
-            glossy wall (glazed stoneware, wet) shows the flash's highlights; they depend on
-            the relief's slopes and the camera's position, so they move with the camera
-            rather than the wall, and correlation follows them part of the way: on the
-            synthetic 'paper' walls the estimated camera sat ~1 mm too close to the axis
-            (towards the crown) and the steps came out ~0.6 % long. 20° (55 mm for DN300)
-            removes most of that (benchmarks/RESULTS.md, session 9) but, with the sharpest
-            matches gone, the rotations get worse; 0 (the default) keeps every match.
+            pair's slots (the pose solvers), though they seed the matching and the pose
+            guide sees them. There a glossy wall (glazed stoneware, wet) shows the flash's
+            highlights; they depend on the relief's slopes and on where the camera is, so
+            they move with the camera rather than the wall, and correlation follows them
+            part of the way: on the synthetic 'paper' walls the estimated camera sat ~1 mm
+            too close to the axis (towards the crown) and the steps came out ~0.6 % long.
+            20° (55 mm for DN300) removes most of that at a small cost in rotation; 18° does
+            little, 26° costs more matches than it gains (benchmarks/RESULTS.md, session 9).
+            0 keeps every match.
         prior_px: search radius (unroll pixels) around where a ``prior`` pose puts the
             sparse sectors' features, for a pair whose own matches are too few for its pose
             or fewer than ``_GUIDE_MIN_MATCHES`` (module doc, 4.); wider than ``guided_px``:
@@ -222,7 +223,7 @@ class FeatureConfig:
     guided_px: float = 4.0
     guided_sector_matches: int = 12
     prior_px: float = 8.0
-    glint_incidence_deg: float = 0.0
+    glint_incidence_deg: float = 20.0
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -1065,7 +1066,10 @@ def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: fl
     """One pair's padded matches and its still flag (a still pair gets no matches)."""
     still = is_still(a, b, config)
     matches = _no_matches() if still else match_pair(a, b, config)
-    padded = pad_matches(a, matches, camera, diameter_mm, config)
+    # The guide solves from every match, those in the glint zone too: only the pose solves
+    # that the slots feed are kept free of them.
+    guiding = dataclasses.replace(config, glint_incidence_deg=0.0)
+    padded = pad_matches(a, matches, camera, diameter_mm, guiding)
     if guide is not None and config.guided_px > 0 and not still:
         free = sparse_sector_features(a, matches, config)
         use_prior = prior is not None and config.prior_px > 0
@@ -1078,12 +1082,14 @@ def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: fl
         if poses is None and free.size and use_prior:
             # Too few matches for the pair's own pose: look where the prior puts them first.
             matches = prior_round(a, b, matches, *prior, diameter_mm, config, free)
-            padded = pad_matches(a, matches, camera, diameter_mm, config)
+            padded = pad_matches(a, matches, camera, diameter_mm, guiding)
             poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"])
             free = sparse_sector_features(a, matches, config)
         if poses is not None and free.size:
             matches = guided_round(a, b, matches, *poses, diameter_mm, config, free)
-            padded = pad_matches(a, matches, camera, diameter_mm, config)
+            padded = pad_matches(a, matches, camera, diameter_mm, guiding)
+    if config.glint_incidence_deg > 0:
+        padded = pad_matches(a, matches, camera, diameter_mm, config)
     return {**padded, "still": np.array(still)}
 
 
