@@ -44,7 +44,7 @@ tracking:
   guided_px: 4.0
   # matching: search radius around where the axis and the odometer's spacing put a pair's features, for pairs whose own matches are too few for its pose or fewer than 48 (detection-unroll pixels; 0 = off)
   prior_px: 8.0
-  # matching: leave out of the pose solves the matches whose partner lies where the flash meets the wall within this angle of its normal (its highlights on glossy walls move with the camera; 20 = 55 mm for DN300; 0 = off)
+  # matching: where the flash meets the wall within this angle of its normal, keypoints do not vote for the motion and matches stay out of the pose solves (its highlights on glossy walls move with the camera; 20 = 55 mm for DN300; 0 = off)
   glint_incidence_deg: 20.0
   # flag a frame whose estimated step differs from the odometer's spacing by more than this fraction of it (slip, skipped frame)
   odometry_tolerance: 0.5

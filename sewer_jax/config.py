@@ -220,11 +220,12 @@ class TrackingConfig(Section):
                                   "odometer's spacing put a pair's features, for pairs whose "
                                   "own matches are too few for its pose or fewer than 48 "
                                   "(detection-unroll pixels; 0 = off)", ge=0)
-    glint_incidence_deg: float = option(20.0, "matching: leave out of the pose solves the "
-                                             "matches whose partner lies where the flash meets "
-                                             "the wall within this angle of its normal (its "
-                                             "highlights on glossy walls move with the camera; "
-                                             "20 = 55 mm for DN300; 0 = off)", ge=0, lt=90)
+    glint_incidence_deg: float = option(20.0, "matching: where the flash meets the wall "
+                                              "within this angle of its normal, keypoints do "
+                                              "not vote for the motion and matches stay out of "
+                                              "the pose solves (its highlights on glossy walls "
+                                              "move with the camera; 20 = 55 mm for DN300; "
+                                              "0 = off)", ge=0, lt=90)
     odometry_tolerance: float = option(0.5, "flag a frame whose estimated step differs from "
                                             "the odometer's spacing by more than this fraction "
                                             "of it (slip, skipped frame)", gt=0)

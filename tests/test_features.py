@@ -264,7 +264,26 @@ def test_glint_zone_matches_stay_out_of_the_pose_slots(inspection, detected):
     assert 0 < in_zone.sum() < rays.shape[0]
     assert kept["mask"].sum() == (~in_zone).sum()
     assert np.all(kept["rays_b"][kept["mask"], 2] >= edge - 1e-3)
-    assert F.glint_rows(ins.diameter_mm, off) == 0.0
+    assert not F.in_glint_zone(rays, off).any()
+
+
+def test_glint_zone_is_where_the_flash_meets_the_wall_nearly_head_on():
+    off_axis = np.radians([65.0, 69.0, 71.0, 80.0])
+    rays = np.stack([np.sin(off_axis), np.zeros(4), np.cos(off_axis)], axis=1)
+    glint = dataclasses.replace(CONFIG, glint_incidence_deg=20.0)
+    np.testing.assert_array_equal(F.in_glint_zone(rays, glint), [False, False, True, True])
+
+
+def test_keypoints_in_the_glint_zone_do_not_vote(detected):
+    a, b = detected[0], detected[1]
+    glint = dataclasses.replace(CONFIG, glint_incidence_deg=20.0)
+    assert F._vote_seeds(a, b, a.rows, glint)[0].size > 0
+    # Every keypoint of b seen 80° off the axis (as if all lay in its glint zone): no votes.
+    at_80 = np.tile([np.sin(np.radians(80.0)), 0.0, np.cos(np.radians(80.0))], (len(b), 1))
+    glinting = dataclasses.replace(b, rays=at_80)
+    assert F._vote_seeds(a, glinting, a.rows, glint)[0].size == 0
+    off = dataclasses.replace(CONFIG, glint_incidence_deg=0.0)
+    assert F._vote_seeds(a, glinting, a.rows, off)[0].size > 0
 
 
 def test_dark_frame_yields_no_matches(inspection):

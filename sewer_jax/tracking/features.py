@@ -32,7 +32,9 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    3 × 3-smoothed histogram is the sector's motion; wrong proposals scatter, right ones pile
    up there. Motions below ``min_shift_px`` or, with ``forward``, towards larger rows are not
    counted: fixed patterns (JPEG blocks, the light falloff) match themselves at zero motion,
-   and the camera travels along +z. A feature's best-ranked proposal within
+   and the camera travels along +z. Nor are candidates in b's glint zone
+   (``glint_incidence_deg``): the flash's highlights there move with the camera, and a
+   sector whose true partners lie there or beyond the band voted for their slow motion. A feature's best-ranked proposal within
    ``vote_radius_px`` of its sector's motion becomes a seed; two seeds on one feature of
    ``b`` keep the better descriptor distance.
 2. *Correlation refinement.* Every seed is refined by normalised cross-correlation of a's
@@ -176,14 +178,15 @@ class FeatureConfig:
             lens) meets the wall within this angle of its normal — the wall closer than
             ``radius · tan(angle)`` ahead of b, under the axis assumption — are kept out of the
             pair's slots (the pose solvers), though they seed the matching and the pose
-            guide sees them. There a glossy wall (glazed stoneware, wet) shows the flash's
-            highlights; they depend on the relief's slopes and on where the camera is, so
-            they move with the camera rather than the wall, and correlation follows them
-            part of the way: on the synthetic 'paper' walls the estimated camera sat ~1 mm
-            too close to the axis (towards the crown) and the steps came out ~0.6 % long.
-            20° (55 mm for DN300) removes most of that at a small cost in rotation; 18° does
-            little, 26° costs more matches than it gains (benchmarks/RESULTS.md, session 9).
-            0 keeps every match.
+            guide sees them; b's keypoints there do not vote for the seeds' motion. There a
+            glossy wall (glazed stoneware, wet) shows the flash's highlights; they depend on
+            the relief's slopes and on where the camera is, so they move with the camera
+            rather than the wall, and correlation follows them part of the way: on the
+            synthetic 'paper' walls the estimated camera sat ~1 mm too close to the axis
+            (towards the crown), the steps came out ~0.6 % long, and a clock sector's vote
+            could lock onto the highlights' slow motion. 20° (55 mm for DN300) removes most
+            of that at a small cost in rotation; 18° does little, 26° costs more matches than
+            it gains (benchmarks/RESULTS.md, session 9). 0 keeps every match.
         prior_px: search radius (unroll pixels) around where a ``prior`` pose puts the
             sparse sectors' features, for a pair whose own matches are too few for its pose
             or fewer than ``_GUIDE_MIN_MATCHES`` (module doc, 4.); wider than ``guided_px``:
@@ -616,7 +619,10 @@ def _vote_seeds(a: Features, b: Features, rows: int,
     moved = np.linalg.norm(disp, axis=-1) >= config.min_shift_px
     if config.forward:
         moved &= disp[..., 0] <= -config.min_shift_px
-    weight = moved / (1.0 + rank)
+    # b's keypoints where the flash's highlights are do not vote: the highlights move with the
+    # camera, and a sector's vote locked onto their slow motion (a quarter of the wall's).
+    voting = ~in_glint_zone(b.rays, config)
+    weight = (moved & voting[cand]) / (1.0 + rank)
     sectors = max(1, config.vote_sectors)
     width = a.cols / sectors
     ok = np.zeros(cand.shape, bool)
@@ -1018,35 +1024,32 @@ def select_spread(score: np.ndarray, col: np.ndarray, cols: int, limit: int) -> 
     return np.lexsort((-score, rank))[:limit]
 
 
-def glint_rows(diameter_mm: float, config: FeatureConfig) -> float:
-    """Detection-unroll rows before this one lie in the glint zone (``glint_incidence_deg``;
-    0 rows where it is off): the flash meets the wall there within that angle of its normal."""
+def in_glint_zone(rays: np.ndarray, config: FeatureConfig) -> np.ndarray:
+    """Which camera rays ``[N, 3]`` see the wall where the flash (at the lens) meets it within
+    ``glint_incidence_deg`` of its normal, under the axis assumption: rays more than
+    ``90° − glint_incidence_deg`` off the optical axis (none where the option is 0)."""
+    rays = np.asarray(rays, np.float64).reshape(-1, 3)
     if config.glint_incidence_deg <= 0:
-        return 0.0
-    grid = config.grid(diameter_mm)
-    zone_m = diameter_mm / 2000.0 * math.tan(math.radians(config.glint_incidence_deg))
-    return max(0.0, (zone_m - grid.z_near_m) * 1000.0 / grid.mm_per_px)
+        return np.zeros(rays.shape[0], bool)
+    return rays[:, 2] < math.sin(math.radians(config.glint_incidence_deg))
 
 
 def pad_matches(a: Features, matches: Matches, camera: FisheyeCamera, diameter_mm: float,
                 config: FeatureConfig) -> dict[str, np.ndarray]:
     """One pair's static slots ``[M, ...]`` (see :class:`MatchSet`), without the matches
-    whose partner lies in b's glint zone (:func:`glint_rows`)."""
+    whose partner lies in b's glint zone (:func:`in_glint_zone`)."""
     limit = config.max_matches
-    outside = np.flatnonzero(matches.rc_b[:, 0] >= glint_rows(diameter_mm, config))
-    if outside.size < len(matches):
-        matches = Matches(index_a=matches.index_a[outside], rc_b=matches.rc_b[outside],
-                          score=matches.score[outside], round=matches.round[outside],
-                          per_round=matches.per_round)
-    pick = select_spread(matches.score, a.rc[matches.index_a, 1], a.cols, limit)
+    uv_b, rays_b = unroll_to_camera(matches.rc_b, camera, diameter_mm, config)
+    outside = np.flatnonzero(~in_glint_zone(rays_b, config))
+    pick = outside[select_spread(matches.score[outside], a.rc[matches.index_a[outside], 1],
+                                 a.cols, limit)]
     n = pick.shape[0]
-    uv_b, rays_b = unroll_to_camera(matches.rc_b[pick], camera, diameter_mm, config)
     out = {"rays_a": np.tile([0.0, 0.0, 1.0], (limit, 1)),
            "rays_b": np.tile([0.0, 0.0, 1.0], (limit, 1)),
            "uv_a": np.zeros((limit, 2)), "uv_b": np.zeros((limit, 2)), "score": np.zeros(limit),
            "mask": np.zeros(limit, bool)}
-    out["rays_a"][:n], out["rays_b"][:n] = a.rays[matches.index_a[pick]], rays_b
-    out["uv_a"][:n], out["uv_b"][:n] = a.uv[matches.index_a[pick]], uv_b
+    out["rays_a"][:n], out["rays_b"][:n] = a.rays[matches.index_a[pick]], rays_b[pick]
+    out["uv_a"][:n], out["uv_b"][:n] = a.uv[matches.index_a[pick]], uv_b[pick]
     out["score"][:n], out["mask"][:n] = matches.score[pick], True
     return out
 
