@@ -34,9 +34,9 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    counted: fixed patterns (JPEG blocks, the light falloff) match themselves at zero motion,
    and the camera travels along +z. Nor are candidates in b's glint zone
    (``glint_incidence_deg``): the flash's highlights there move with the camera, and a
-   sector whose true partners lie there or beyond the band voted for their slow motion. A feature's best-ranked proposal within
-   ``vote_radius_px`` of its sector's motion becomes a seed; two seeds on one feature of
-   ``b`` keep the better descriptor distance.
+   sector whose true partners lie there or beyond the band voted for their slow motion. A
+   feature's best-ranked proposal within ``vote_radius_px`` of its sector's motion becomes a
+   seed; two seeds on one feature of ``b`` keep the better descriptor distance.
 2. *Correlation refinement.* Every seed is refined by normalised cross-correlation of a's
    patch (``patch_px``) around the feature, at its exact sub-pixel position, in b's unroll
    within ``refine_px`` of the proposal, on a ``refine_scale`` × finer unroll, with a
@@ -78,7 +78,8 @@ static shapes; when more matches are found, the best-scoring ones are kept evenl
 circumference. With ``glint_incidence_deg`` set, matches whose wall point frame b sees (and
 its flash lights) within that angle of the wall normal are left out of the slots, though
 they still seed and guide the matching: on a glossy wall (glazed, wet) the flash's
-highlights sit there, and they move with the camera, not with the wall (see the option). Numerics here are numpy/OpenCV; only the unroll runs in JAX.
+highlights sit there, and they move with the camera, not with the wall (see the option).
+Numerics here are numpy/OpenCV; only the unroll runs in JAX.
 """
 
 from __future__ import annotations
