@@ -1070,31 +1070,30 @@ def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: fl
     """One pair's padded matches and its still flag (a still pair gets no matches)."""
     still = is_still(a, b, config)
     matches = _no_matches() if still else match_pair(a, b, config)
-    # The guide solves from every match, those in the glint zone too: only the pose solves
-    # that the slots feed are kept free of them.
-    guiding = dataclasses.replace(config, glint_incidence_deg=0.0)
-    padded = pad_matches(a, matches, camera, diameter_mm, guiding)
     if guide is not None and config.guided_px > 0 and not still:
+        # The guide solves from every match, those in the glint zone too: only the pose
+        # solves that the slots feed are kept free of them.
+        every = dataclasses.replace(config, glint_incidence_deg=0.0)
+
+        def solved(found: Matches):
+            padded = pad_matches(a, found, camera, diameter_mm, every)
+            return guide(padded["rays_a"], padded["rays_b"], padded["mask"])
+
         free = sparse_sector_features(a, matches, config)
         use_prior = prior is not None and config.prior_px > 0
         # A pose from a handful of matches is not asked for where a prior can add more: a
         # few look-alikes among them (a sector's vote locked onto a wrong mode) bend it far
         # enough to guide the search to look-alikes all around the pipe.
         trusted = len(matches) >= _GUIDE_MIN_MATCHES or not use_prior
-        poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"]) \
-            if free.size and trusted else None
+        poses = solved(matches) if free.size and trusted else None
         if poses is None and free.size and use_prior:
             # Too few matches for the pair's own pose: look where the prior puts them first.
             matches = prior_round(a, b, matches, *prior, diameter_mm, config, free)
-            padded = pad_matches(a, matches, camera, diameter_mm, guiding)
-            poses = guide(padded["rays_a"], padded["rays_b"], padded["mask"])
+            poses = solved(matches)
             free = sparse_sector_features(a, matches, config)
         if poses is not None and free.size:
             matches = guided_round(a, b, matches, *poses, diameter_mm, config, free)
-            padded = pad_matches(a, matches, camera, diameter_mm, guiding)
-    if config.glint_incidence_deg > 0:
-        padded = pad_matches(a, matches, camera, diameter_mm, config)
-    return {**padded, "still": np.array(still)}
+    return {**pad_matches(a, matches, camera, diameter_mm, config), "still": np.array(still)}
 
 
 def _no_matches() -> Matches:
