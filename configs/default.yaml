@@ -46,6 +46,14 @@ tracking:
   prior_px: 8.0
   # matching: where the flash meets the wall within this angle of its normal, keypoints do not vote for the motion and matches stay out of the pose solves (its highlights on glossy walls move with the camera; 20 = 55 mm for DN300; 0 = off)
   glint_incidence_deg: 20.0
+  # global chain: motion prior, the sigma of the second difference of the camera's lateral position over three frames (mm at 5 cm spacing, scaled by the spacing squared; weighed against the matches' own noise; 0 = off)
+  smooth_lateral_mm: 0.1
+  # global chain: motion prior on the viewing direction, as smooth_lateral_mm (degrees)
+  smooth_tilt_deg: 0.04
+  # global chain: motion prior on the roll, as smooth_lateral_mm (degrees)
+  smooth_roll_deg: 0.02
+  # global chain: a second difference beyond about this many sigma is a jolt (a bump, a joint's step) that the motion prior lets go (Cauchy)
+  smooth_outlier_sigma: 3.0
   # flag a frame whose estimated step differs from the odometer's spacing by more than this fraction of it (slip, skipped frame)
   odometry_tolerance: 0.5
 

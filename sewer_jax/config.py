@@ -226,6 +226,19 @@ class TrackingConfig(Section):
                                               "the pose solves (its highlights on glossy walls "
                                               "move with the camera; 20 = 55 mm for DN300; "
                                               "0 = off)", ge=0, lt=90)
+    smooth_lateral_mm: float = option(0.1, "global chain: motion prior, the sigma of the "
+                                           "second difference of the camera's lateral "
+                                           "position over three frames (mm at 5 cm "
+                                           "spacing, scaled by the spacing squared; weighed "
+                                           "against the matches' own noise; 0 = off)", ge=0)
+    smooth_tilt_deg: float = option(0.04, "global chain: motion prior on the viewing "
+                                          "direction, as smooth_lateral_mm (degrees)", ge=0)
+    smooth_roll_deg: float = option(0.02, "global chain: motion prior on the roll, as "
+                                          "smooth_lateral_mm (degrees)", ge=0)
+    smooth_outlier_sigma: float = option(3.0, "global chain: a second difference beyond about "
+                                              "this many sigma is a jolt (a bump, a joint's "
+                                              "step) that the motion prior lets go (Cauchy)",
+                                         gt=0)
     odometry_tolerance: float = option(0.5, "flag a frame whose estimated step differs from "
                                             "the odometer's spacing by more than this fraction "
                                             "of it (slip, skipped frame)", gt=0)

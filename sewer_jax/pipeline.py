@@ -64,7 +64,7 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
     if inspection.frame_count < 2:
         raise InputError("estimating poses needs at least two frames", file=inspection.json_path,
                          key="frames.count")
-    features, pair, chain = stage_configs(config.tracking)
+    features, pair, chain = stage_configs(config.tracking, inspection.spacing_mm)
     estimate = estimate_poses(inspection.frames, inspection.camera, inspection.diameter_mm,
                               inspection.spacing_mm, features=features, pair=pair, chain=chain,
                               odometry_tolerance=config.tracking.odometry_tolerance,

@@ -16,9 +16,12 @@ from sewer_jax.tracking.chain import (
     ChainConfig,
     block_cholesky,
     block_solve,
+    chain_covariance,
     chain_gradient,
     chain_residuals,
+    chain_solve,
     closed_form_normal,
+    factor_chain,
     gauged_poses,
     hessian_product,
     make_problem,
@@ -32,6 +35,8 @@ from sewer_jax.tracking.residuals import match_residuals
 from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 
 K, M, RADIUS = 8, 40, 0.15
+#: the paper's objective: the matches alone (the motion prior off)
+PLAIN = ChainConfig(smooth_lateral_mm=0.0, smooth_tilt_deg=0.0, smooth_roll_deg=0.0)
 
 
 def pose_errors(result_poses, truth):
@@ -51,7 +56,7 @@ def noisy():
 @pytest.fixture(scope="module")
 def noisy_result(noisy):
     truth, rays_a, rays_b, mask, initial = noisy
-    return solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+    return solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN)
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +80,24 @@ def linearised(noisy):
                    problem=problem)
 
 
+@pytest.fixture(scope="module")
+def smoothed(linearised):
+    """The same point with the motion prior on (random robust weights per frame triple)."""
+    problem = linearised["problem"]
+    with jax.enable_x64(True):
+        problem = problem._replace(
+            smooth_scale=jnp.asarray(ChainConfig(smooth_lateral_mm=0.05, smooth_tilt_deg=0.02,
+                                                 smooth_roll_deg=0.01).smooth_scale()),
+            smooth_weight=jnp.asarray(np.random.default_rng(5).uniform(0.3, 1.0, K - 2)))
+        y = linearised["y"]
+        fn = lambda v: chain_residuals(v, problem)  # noqa: E731
+        residual = fn(y)
+        flat = lambda v: jnp.concatenate([r.ravel() for r in fn(v)])  # noqa: E731
+        dense = np.asarray(jax.jacfwd(flat)(y)).reshape(-1, K * 6)
+        r = np.concatenate([np.asarray(x).ravel() for x in residual])
+    return dict(dense=dense, residual=residual, r=r, y=y, problem=problem)
+
+
 def dense_normal(dense: np.ndarray) -> np.ndarray:
     """``JᵀJ`` with frame 0's gauge slots (αz, Δtz) as identity rows and columns."""
     h = dense.T @ dense
@@ -86,7 +109,7 @@ def dense_normal(dense: np.ndarray) -> np.ndarray:
 
 def test_noise_free_chain_converges_to_truth_in_spec_gauge():
     truth, rays_a, rays_b, mask = synthetic_chain(K, M, seed=5, pixel_noise_px=0.0)
-    result = solve_chain(perturb(truth, seed=6), rays_a, rays_b, mask, RADIUS)
+    result = solve_chain(perturb(truth, seed=6), rays_a, rays_b, mask, RADIUS, config=PLAIN)
     dt, dr = pose_errors(result.poses, truth)
     assert np.abs(dt).max() < 1e-3 and np.abs(dr).max() < 1e-5
     assert result.poses.t[0, 2] == pytest.approx(0.0, abs=1e-12)
@@ -108,7 +131,7 @@ def test_noisy_chain_reaches_its_information_limit(noisy, noisy_result):
     assert np.all(noisy_result.rms_mm < 0.5)
     # From the truth itself it finds the same optimum: the start does not matter.
     _, rays_a, rays_b, mask, _ = noisy
-    again = solve_chain(truth, rays_a, rays_b, mask, RADIUS)
+    again = solve_chain(truth, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     np.testing.assert_allclose(again.poses.t, noisy_result.poses.t, atol=1e-8)
 
 
@@ -163,44 +186,82 @@ def test_chain_residuals_are_the_pair_residuals_of_every_pair(noisy, linearised)
                                    * np.asarray(problem.sqrt_weight)[:, None], atol=1e-12)
 
 
-def test_closed_form_normal_equations_equal_dense(linearised):
-    """The hand-written match Jacobians give the same JᵀJ and Jᵀr as autodiff."""
-    dense, r = linearised["dense"], linearised["r"]
+@pytest.mark.parametrize("point", ["linearised", "smoothed"])
+def test_closed_form_normal_equations_equal_dense(point, request):
+    """The hand-written match and motion-prior Jacobians give the same JᵀJ (its three block
+    diagonals) and Jᵀr as autodiff, and the chain factor solves with it and inverts it."""
+    at = request.getfixturevalue(point)
+    dense, r = at["dense"], at["r"]
     h = dense_normal(dense)
     g = dense.T @ r
     g[[2, 5]] = 0.0
     with jax.enable_x64(True):
-        diag, upper, rhs = closed_form_normal(linearised["y"], linearised["problem"],
-                                              linearised["residual"])
-        solution = block_solve(block_cholesky(diag, upper), rhs)
+        diag, upper, upper2, rhs = closed_form_normal(at["y"], at["problem"], at["residual"])
+        factor = factor_chain(diag, upper, upper2)
+        solution = chain_solve(factor, rhs)
+        covariance = np.asarray(chain_covariance(factor))
+    assert (upper2 is None) == (point == "linearised")
+    block = lambda i, j: h[6 * i:6 * i + 6, 6 * j:6 * j + 6]  # noqa: E731
+    tol = dict(rtol=1e-10, atol=1e-8 * np.abs(h).max())
     for k in range(K):
-        np.testing.assert_allclose(np.asarray(diag[k]), h[6 * k:6 * k + 6, 6 * k:6 * k + 6],
-                                   rtol=1e-10, atol=1e-8 * np.abs(h).max())
+        np.testing.assert_allclose(np.asarray(diag[k]), block(k, k), **tol)
     for k in range(K - 1):
-        np.testing.assert_allclose(np.asarray(upper[k]), h[6 * k:6 * k + 6, 6 * k + 6:6 * k + 12],
-                                   rtol=1e-10, atol=1e-8 * np.abs(h).max())
+        np.testing.assert_allclose(np.asarray(upper[k]), block(k, k + 1), **tol)
+    for k in range(K - 2):
+        np.testing.assert_allclose(np.zeros((6, 6)) if upper2 is None else np.asarray(upper2[k]),
+                                   block(k, k + 2), **tol)
+    assert all(not block(i, j).any() for i in range(K) for j in range(i + 3, K))
     np.testing.assert_allclose(np.asarray(rhs).ravel(), g, rtol=1e-10,
                                atol=1e-9 * np.abs(g).max())
     expected = np.linalg.solve(h, g)
     np.testing.assert_allclose(np.asarray(solution).ravel(), expected, rtol=1e-8,
                                atol=1e-9 * np.abs(expected).max())
+    inverse = np.linalg.inv(h)
+    for k in range(K):
+        expected_k = inverse[6 * k:6 * k + 6, 6 * k:6 * k + 6]
+        np.testing.assert_allclose(covariance[k], expected_k, rtol=1e-9,
+                                   atol=1e-12 * np.abs(expected_k).max())
+
+
+@pytest.mark.parametrize("count", [2, 3, 7, 8])
+def test_paired_factor_solves_any_block_pentadiagonal_chain(count):
+    """Frames taken two at a time, an odd chain padded: the solve and the marginal
+    covariance equal the dense ones for short, odd and even chains."""
+    rng = np.random.default_rng(count)
+    n = 6 * count
+    band = np.abs(np.subtract.outer(np.arange(n) // 6, np.arange(n) // 6)) <= 2
+    a = rng.normal(size=(n, n)) * band
+    h = a @ a.T * band + n * np.eye(n)
+    def blocks(off):  # the off-th block diagonal, [count − off, 6, 6]
+        found = [h[6 * k:6 * k + 6, 6 * (k + off):6 * (k + off) + 6] for k in range(count - off)]
+        return np.stack(found) if found else np.zeros((0, 6, 6))
+    rhs = rng.normal(size=(count, 6))
+    with jax.enable_x64(True):
+        factor = factor_chain(*(jnp.asarray(blocks(off)) for off in (0, 1, 2)))
+        solution = np.asarray(chain_solve(factor, jnp.asarray(rhs)))
+        covariance = np.asarray(chain_covariance(factor))
+    np.testing.assert_allclose(solution.ravel(), np.linalg.solve(h, rhs.ravel()), rtol=1e-10)
+    inverse = np.linalg.inv(h)
+    expected = np.stack([inverse[6 * k:6 * k + 6, 6 * k:6 * k + 6] for k in range(count)])
+    np.testing.assert_allclose(covariance, expected, rtol=1e-10, atol=1e-14)
 
 
 def test_both_jacobian_routes_solve_the_same(noisy, noisy_result):
     _, rays_a, rays_b, mask, initial = noisy
+    closed = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     generic = solve_chain(initial, rays_a, rays_b, mask, RADIUS,
-                          config=ChainConfig(jacobian="coloured-jvp"))
-    np.testing.assert_allclose(np.asarray(generic.poses.t), np.asarray(noisy_result.poses.t),
+                          config=dataclasses.replace(PLAIN, jacobian="coloured-jvp"))
+    np.testing.assert_allclose(np.asarray(generic.poses.t), np.asarray(closed.poses.t),
                                atol=1e-9)
-    np.testing.assert_allclose(np.asarray(generic.poses.R), np.asarray(noisy_result.poses.R),
+    np.testing.assert_allclose(np.asarray(generic.poses.R), np.asarray(closed.poses.R),
                                atol=1e-9)
-    np.testing.assert_allclose(generic.covariance, noisy_result.covariance, rtol=1e-6,
-                               atol=1e-14)
+    np.testing.assert_allclose(generic.covariance, closed.covariance, rtol=1e-6, atol=1e-14)
 
 
 def test_rms_and_max_termination_reach_the_same_poses(noisy, noisy_result):
     _, rays_a, rays_b, mask, initial = noisy
-    strict = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=ChainConfig(norm="max"))
+    strict = solve_chain(initial, rays_a, rays_b, mask, RADIUS,
+                         config=dataclasses.replace(PLAIN, norm="max"))
     assert noisy_result.iterations <= strict.iterations
     np.testing.assert_allclose(np.asarray(strict.poses.t), np.asarray(noisy_result.poses.t),
                                atol=2e-6)
@@ -208,9 +269,12 @@ def test_rms_and_max_termination_reach_the_same_poses(noisy, noisy_result):
         ChainConfig(norm="l1").validate()
 
 
-def test_gradient_and_hessian_products_equal_autodiff(linearised):
-    """The closed-form gradient and its JVP are ∇f and ∇²f·v of f = ½‖r‖² (gauge slots 0)."""
-    y, problem = linearised["y"], linearised["problem"]
+@pytest.mark.parametrize("point", ["linearised", "smoothed"])
+def test_gradient_and_hessian_products_equal_autodiff(point, request):
+    """The closed-form gradient and its JVP are ∇f and ∇²f·v of f = ½‖r‖² (gauge slots 0),
+    with and without the motion prior."""
+    at = request.getfixturevalue(point)
+    y, problem = at["y"], at["problem"]
     free = np.ones((K, 6))
     free[0, [2, 5]] = 0.0
     v = np.random.default_rng(2).normal(size=(K, 6)) * free
@@ -238,9 +302,9 @@ def test_newton_cg_approaches_the_exact_newton_step(linearised):
 
         @jax.jit
         def refined(iterations):
-            diag, upper, rhs = closed_form_normal(y, problem, chain_residuals(y, problem))
-            factor = block_cholesky(diag, upper)
-            gauss_newton = block_solve(factor, rhs) * jnp.asarray(free.reshape(K, 6), rhs.dtype)
+            diag, upper, upper2, rhs = closed_form_normal(y, problem, chain_residuals(y, problem))
+            factor = factor_chain(diag, upper, upper2)
+            gauss_newton = chain_solve(factor, rhs) * jnp.asarray(free.reshape(K, 6), rhs.dtype)
             return newton_cg(y, problem, factor, rhs, gauss_newton, iterations), rhs
 
         exact = np.linalg.solve(hessian, np.asarray(refined(0)[1]).ravel()[free])
@@ -256,7 +320,7 @@ def test_newton_cg_converges_a_chain_where_gauss_newton_crawls():
     step it converges, in a few more, to a lower cost."""
     truth, rays_a, rays_b, mask = synthetic_chain(600, 20, seed=0, pixel_noise_px=2.0)
     initial = perturb(truth, seed=1)
-    plain = ChainConfig(rounds=1, loss="none", min_inliers=0)
+    plain = dataclasses.replace(PLAIN, rounds=1, loss="none", min_inliers=0)
     crawl = solve_chain(initial, rays_a, rays_b, mask, RADIUS,
                         config=dataclasses.replace(plain, newton_iterations=0))
     newton = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=plain)
@@ -278,14 +342,15 @@ def test_marginal_covariance_equals_dense_inverse(linearised):
 def test_outliers_are_handled_by_the_robust_loss(noisy, noisy_result):
     truth, _, _, _, initial = noisy
     _, rays_a, rays_b, mask = synthetic_chain(K, M, seed=3, pixel_noise_px=0.3, outlier_fraction=0.2)
-    robust = solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+    robust = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     dt, dr = pose_errors(robust.poses, truth)
     clean_dt, clean_dr = pose_errors(noisy_result.poses, truth)
     # Outliers cost a little information (fewer inliers), never the solution.
     assert np.abs(dt - clean_dt).max() < 0.6 and np.abs(dr - clean_dr).max() < 0.25
     assert np.abs(dt).max() < 2.5
     assert 0.6 * 2 * M < robust.inliers[1:-1].min() < 0.9 * 2 * M
-    plain = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=ChainConfig(loss="none", rounds=1))
+    plain = solve_chain(initial, rays_a, rays_b, mask, RADIUS,
+                        config=dataclasses.replace(PLAIN, loss="none", rounds=1))
     plain_dt, _ = pose_errors(plain.poses, truth)
     assert np.abs(plain_dt).max() > 3 * np.abs(dt).max()
 
@@ -295,14 +360,14 @@ def test_pairs_without_matches_are_bridged_and_flagged(noisy, empty_pairs, flagg
     truth, rays_a, rays_b, mask, initial = noisy
     mask = mask.copy()
     mask[list(empty_pairs)] = False
-    result = solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+    result = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     assert np.all(np.isfinite(result.poses.t)) and np.all(np.isfinite(result.poses.R))
     assert np.all(np.isfinite(result.covariance))
     assert np.flatnonzero(result.weak).tolist() == list(flagged)
     dt, dr = pose_errors(result.poses, truth)
     assert np.abs(dt).max() < 6.0 and np.abs(dr).max() < 1.5
     # The gap shows in the uncertainty: the far side's z and roll lean on the prior only.
-    clean = solve_chain(initial, rays_a, rays_b, noisy[3], RADIUS)
+    clean = solve_chain(initial, rays_a, rays_b, noisy[3], RADIUS, config=PLAIN)
     assert np.all(result.sigma[flagged[-1]:, [2, 5]] > 1.5 * clean.sigma[flagged[-1]:, [2, 5]])
 
 
@@ -319,6 +384,37 @@ def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
         y, steps, ok = real(y, problem, config)
         return (y * jnp.nan if len(calls) == 2 else y), steps, ok
     monkeypatch.setattr(chain_module, "_gauss_newton", diverging)
-    result = solve_chain(initial, rays_a, rays_b, mask, RADIUS)
+    result = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     assert len(calls) == 2 and not result.converged
     assert np.isfinite(np.asarray(result.poses.t)).all() and np.isfinite(result.covariance).all()
+
+
+def test_motion_prior_averages_frame_noise_and_lets_jolts_go():
+    """A robot drive with jolts (sudden 2–3 mm sideways kicks), 100 matches a pair with 2 px
+    of noise: the default (robust) motion prior brings the lateral error down, the worst
+    frame's most; the same prior without its robust loss bends the path through the jolts
+    and is worse than none."""
+    truth, rays_a, rays_b, mask = synthetic_chain(40, 100, seed=1, pixel_noise_px=2.0)
+    second = np.hypot(*np.diff(truth.t[:, :2] * 1000.0, 2, axis=0).T)
+    assert second.max() > 10 * np.median(second)  # the drive has a jolt
+    initial = perturb(truth, seed=10)
+
+    def errors(config):
+        poses = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=config).poses
+        lateral = np.hypot(*((np.asarray(poses.t) - truth.t)[:, :2] * 1000.0).T)
+        return np.median(lateral), lateral.max()
+
+    plain, smooth = errors(PLAIN), errors(ChainConfig())
+    stiff = errors(ChainConfig(smooth_outlier_sigma=1e3))
+    assert smooth[0] < 0.8 * plain[0] and smooth[1] < 0.5 * plain[1]
+    assert stiff[0] > 1.5 * smooth[0] and stiff[0] > plain[0]
+
+
+def test_motion_prior_needs_the_closed_form_route():
+    with pytest.raises(ValueError, match="closed-form"):
+        ChainConfig(smooth_tilt_deg=0.02, jacobian="coloured-jvp").validate()
+    with pytest.raises(ValueError, match="negative"):
+        ChainConfig(smooth_lateral_mm=-1.0).validate()
+    assert ChainConfig().smoothed and not PLAIN.smoothed
+    np.testing.assert_allclose(dataclasses.replace(PLAIN, smooth_tilt_deg=0.5).smooth_scale(),
+                               [0, 0, 2, 2, 0])

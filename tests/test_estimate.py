@@ -134,3 +134,17 @@ def test_connections_and_roots_in_view_do_not_break_the_estimate(tmp_path, monke
     errors = pose_errors(estimate.poses, truth).summary()
     assert errors["lateral_mm_median"] < 0.5 * axis["lateral_mm_median"], (errors, axis)
     assert errors["rotation_deg_median"] < 0.5 * axis["rotation_deg_median"], (errors, axis)
+
+
+def test_motion_prior_follows_the_frame_spacing():
+    """The config's sigmas are for frames 5 cm apart; second differences along a path of the
+    same curvature grow with the spacing squared, and so do the chain's sigmas."""
+    from sewer_jax.config import Config
+    from sewer_jax.tracking.estimate import stage_configs
+
+    tracking = Config().tracking
+    at_5cm, at_10cm = stage_configs(tracking, 50.0)[2], stage_configs(tracking, 100.0)[2]
+    assert at_5cm.smooth_lateral_mm == tracking.smooth_lateral_mm
+    assert at_10cm.smooth_tilt_deg == pytest.approx(4 * tracking.smooth_tilt_deg)
+    assert at_10cm.smooth_roll_deg == pytest.approx(4 * tracking.smooth_roll_deg)
+    assert at_10cm.smooth_outlier_sigma == tracking.smooth_outlier_sigma

@@ -13,11 +13,22 @@ neighbouring frames only, so ``JᵀJ`` is block tridiagonal with 6 × 6 blocks;
 JVPs (even and odd frames never share a residual), forms the blocks of ``JᵀJ`` and solves by
 block Cholesky in ``lax.scan``: O(K) time and memory, never a dense matrix.
 
-Residual layout (what the solver relies on): the residual function returns a tuple
-``(pair [K−1, P], frame [K, Q])``; row ``k`` of ``pair`` may depend on frames ``k`` and
-``k+1`` only, row ``k`` of ``frame`` on frame ``k`` only. A later ``k ↔ k+2`` term would add
-a third leaf ``[K−2, P2]`` and three colours (``k mod 3``), giving a block-pentadiagonal
-system; only the tridiagonal case is implemented.
+Residual layout: :func:`chain_residuals` returns a tuple ``(pair [K−1, P], frame [K, Q])``,
+and ``smooth [K−2, 5]`` after them when the motion prior is on; row ``k`` of ``pair``
+depends on frames ``k`` and ``k+1`` only, row ``k`` of ``frame`` on frame ``k`` only, row
+``k`` of ``smooth`` on frames ``k`` to ``k+2``. The motion prior makes ``JᵀJ`` block
+pentadiagonal; taking the frames two at a time turns it back into a block-tridiagonal
+matrix of 12 × 12 blocks, which the same block Cholesky factors (:func:`factor_chain`). The generic route (coloured JVPs, two colours) only
+knows the tridiagonal part, so it requires the motion prior off.
+
+Motion prior: a robot drives smoothly, so over three consecutive frames the camera's
+lateral position, its viewing direction and its roll change at a steady rate. Each frame's
+own matches locate it anew (its position and tilts against the wall), with an error of its
+own; a robust (Cauchy) prior on the second differences of those quantities
+(``smooth_*`` in :class:`ChainConfig`) averages that error over neighbouring frames, and
+lets a jolt (a second difference of several ``σ``) go. It leaves the path's distance along
+the pipe alone: the odometer-triggered steps vary by a few per cent, more than the matches'
+error.
 
 Long chains: where a Gauss–Newton solve does not converge within ``max_steps``, a second
 solve finishes it with every step refined towards the exact Newton step (``JᵀJ`` plus the
@@ -107,6 +118,17 @@ class ChainConfig:
             K = 5000 Gauss–Newton alone still moved 2–4 % a step after 20 steps and stopped
             150 µm from the optimum. Short chains converge before, so the refinement (and its
             compilation) is never needed there. Closed-form Jacobians only.
+        smooth_lateral_mm, smooth_tilt_deg, smooth_roll_deg: the motion prior's ``σ`` for
+            the second difference over three frames of the camera's lateral position (x, y,
+            mm), of its viewing direction (its x and y components, degrees) and of its roll
+            (degrees); 0 switches that part off. The prior is weighed against the matches
+            by their own residual noise, so the sum is a posterior and noise-free matches
+            leave it no say. The defaults are what the synthetic robot drives show between
+            frames 5 cm apart (median second differences 0.07–0.19 mm, 0.02–0.08°,
+            0.01–0.05°; :func:`~sewer_jax.tracking.estimate.stage_configs` scales them
+            with the spacing squared).
+        smooth_outlier_sigma: the prior's Cauchy scale, in ``σ``: a second difference well
+            beyond it (a jolt, a joint's step) pulls the neighbours little.
     """
 
     max_steps: int = 20
@@ -124,6 +146,10 @@ class ChainConfig:
     tikhonov_weight: float = 1e-4
     jacobian: Literal["closed-form", "coloured-jvp"] = "closed-form"
     newton_iterations: int = 3
+    smooth_lateral_mm: float = 0.1
+    smooth_tilt_deg: float = 0.04
+    smooth_roll_deg: float = 0.02
+    smooth_outlier_sigma: float = 3.0
 
     def validate(self) -> None:
         if self.jacobian not in ("closed-form", "coloured-jvp"):
@@ -140,6 +166,24 @@ class ChainConfig:
             raise ValueError(f"newton_iterations must be at least 0, got {self.newton_iterations}")
         if min(self.step_prior_weight, self.weak_prior_weight, self.tikhonov_weight) < 0:
             raise ValueError("prior weights must not be negative")
+        if min(self.smooth_lateral_mm, self.smooth_tilt_deg, self.smooth_roll_deg) < 0:
+            raise ValueError("the motion prior's sigmas must not be negative (0: off)")
+        if not self.smooth_outlier_sigma > 0:
+            raise ValueError("smooth_outlier_sigma must be positive, "
+                             f"got {self.smooth_outlier_sigma}")
+        if self.smoothed and self.jacobian != "closed-form":
+            raise ValueError("the motion prior (smooth_*) needs jacobian='closed-form': the "
+                             "coloured-JVP route solves tridiagonal chains only")
+
+    @property
+    def smoothed(self) -> bool:
+        """Whether any part of the motion prior is on."""
+        return max(self.smooth_lateral_mm, self.smooth_tilt_deg, self.smooth_roll_deg) > 0
+
+    def smooth_scale(self) -> np.ndarray:
+        """``1/σ`` of each smoothed quantity (x, y, view x, view y, roll); 0 where off."""
+        sigmas = [self.smooth_lateral_mm] * 2 + [self.smooth_tilt_deg] * 2 + [self.smooth_roll_deg]
+        return np.array([1.0 / s if s > 0 else 0.0 for s in sigmas])
 
     def scales_mm(self) -> list[float]:
         """The robust scale of each round: geometric from ``initial`` to ``robust``."""
@@ -193,6 +237,9 @@ class ChainProblem(NamedTuple):
     step_weight: jax.Array  # [K−1]: first-difference prior weight per pair
     tikhonov: jax.Array     # scalar
     radius: jax.Array       # scalar, metres
+    # The motion prior, None when it is off (then the residuals have no smooth leaf):
+    smooth_scale: jax.Array | None = None   # [5]: 1/σ per smoothed quantity (0: that one off)
+    smooth_weight: jax.Array | None = None  # [K−2]: √(robust weight) of each frame triple
 
 
 def free_mask(count: int, dtype=jnp.float64) -> jax.Array:
@@ -281,19 +328,51 @@ def match_jacobians(y: jax.Array, problem: ChainProblem
             _wall_hit_columns(poses.R[1:], poses.t[1:], dR[1:], problem.rays_b, problem.radius))
 
 
-def chain_residuals(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
+_ROLL = 4  # the smoothed quantities: x, y (mm), view x, view y, roll (degrees)
+
+
+def _smoothed_quantities(d: jax.Array, pose: Pose) -> jax.Array:
+    """What the motion prior keeps smooth, for one frame at delta ``d`` from ``pose``:
+    lateral position x, y (mm), the viewing direction's x, y components and the roll
+    (degrees) ``[5]``."""
+    moved = apply_delta(pose, d)
+    view = moved.R[:, 2]
+    roll = jnp.arctan2(moved.R[1, 0], moved.R[0, 0])
+    return jnp.stack([1000.0 * moved.t[0], 1000.0 * moved.t[1], jnp.degrees(view[0]),
+                      jnp.degrees(view[1]), jnp.degrees(roll)])
+
+
+def _second_differences(quantities: jax.Array) -> jax.Array:
+    """``q[k] − 2 q[k+1] + q[k+2]`` ``[K−2, 5]``, the roll's steps wrapped to ±180°."""
+    steps = quantities[1:] - quantities[:-1]
+    steps = steps.at[:, _ROLL].set((steps[:, _ROLL] + 180.0) % 360.0 - 180.0)
+    return steps[1:] - steps[:-1]
+
+
+def smooth_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
+    """The motion prior's weighted residuals ``[K−2, 5]`` (in σ, i.e. mm-equivalents)."""
+    d = y * free_mask(y.shape[0], y.dtype)
+    quantities = jax.vmap(_smoothed_quantities)(d, problem.initial)
+    return problem.smooth_weight[:, None] * problem.smooth_scale * _second_differences(quantities)
+
+
+def chain_residuals(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, ...]:
     """The weighted residual vector optimistix minimises, in the layout the solver expects.
 
     Returns ``(pair [K−1, 3M + 6], frame [K, 6])``: per pair its weighted match residuals
     (coordinate-major: the M x, then the M y, then the M z components) and its
-    first-difference prior, per frame its Tikhonov term (all in mm).
+    first-difference prior, per frame its Tikhonov term (all in mm); with the motion prior
+    on, a third leaf ``smooth [K−2, 5]`` (:func:`smooth_residuals`).
     """
     d = y * free_mask(y.shape[0], y.dtype)
     scale = _prior_scale(problem.radius)
     matches = pair_residuals(y, problem) * problem.sqrt_weight
     step = problem.step_weight[:, None] * scale * (d[1:] - d[:-1])
     pair = jnp.concatenate([*matches, step], axis=1)
-    return pair, problem.tikhonov * scale * d
+    frame = problem.tikhonov * scale * d
+    if problem.smooth_scale is None:
+        return pair, frame
+    return pair, frame, smooth_residuals(y, problem)
 
 
 # ---------------------------------------------------------------------- the linear solver
@@ -371,10 +450,12 @@ def _match_sums(columns: list[list[jax.Array]], residual: list[jax.Array], *, gr
 
 
 def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
-                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """``JᵀJ`` (diagonal and super-diagonal blocks, gauge-fixed as by
-    :func:`normal_equations`) and ``Jᵀr`` ``[K, 6]`` of :func:`chain_residuals` at ``y``
-    with residuals ``r`` — from the closed-form match Jacobians (:func:`match_jacobians`),
+                       ) -> tuple[jax.Array, jax.Array, jax.Array | None, jax.Array]:
+    """``JᵀJ`` — its diagonal ``[K, 6, 6]``, first ``[K−1, 6, 6]`` and second
+    ``[K−2, 6, 6]`` super-diagonal blocks (the last from the motion prior; None without it),
+    gauge-fixed as by
+    :func:`normal_equations` — and ``Jᵀr`` ``[K, 6]`` of :func:`chain_residuals` at ``y``
+    with residuals ``r``, from the closed-form match Jacobians (:func:`match_jacobians`),
     never from JVPs (each of the 12 would be a multiply-add pass over every match for one
     column per pair)."""
     return _assemble(y, problem, residuals, gram=True)
@@ -384,7 +465,7 @@ def chain_gradient(y: jax.Array, problem: ChainProblem) -> jax.Array:
     """``∇(½‖r‖²) = Jᵀr`` ``[K, 6]`` of :func:`chain_residuals` at ``y`` (gauge slots 0), in
     closed form. Its forward-mode derivative is the exact Hessian-vector product
     (:func:`hessian_product`)."""
-    return _assemble(y, problem, chain_residuals(y, problem), gram=False)[2]
+    return _assemble(y, problem, chain_residuals(y, problem), gram=False)[3]
 
 
 def hessian_product(y: jax.Array, problem: ChainProblem, v: jax.Array) -> jax.Array:
@@ -392,6 +473,18 @@ def hessian_product(y: jax.Array, problem: ChainProblem, v: jax.Array) -> jax.Ar
     Gauss–Newton drops; one JVP of :func:`chain_gradient` (a few passes over the matches,
     where reverse-over-forward through the residuals cost ~15× more at K = 5000)."""
     return jax.jvp(lambda z: chain_gradient(z, problem), (y,), (v,))[1]
+
+
+_SECOND_DIFFERENCE = (1.0, -2.0, 1.0)  # frames k, k+1, k+2 in q[k] − 2q[k+1] + q[k+2]
+
+
+def _smooth_jacobians(y: jax.Array, problem: ChainProblem) -> list[jax.Array]:
+    """``∂smooth_k/∂y_{k+i}`` ``[K−2, 5, 6]`` for ``i = 0, 1, 2`` (gauge slots zeroed)."""
+    free = free_mask(y.shape[0], y.dtype)
+    own = jax.vmap(jax.jacfwd(_smoothed_quantities))(y * free, problem.initial) * free[:, None, :]
+    rows = problem.smooth_weight[:, None, None] * problem.smooth_scale[None, :, None]
+    count = y.shape[0]
+    return [c * rows * own[i:count - 2 + i] for i, c in enumerate(_SECOND_DIFFERENCE)]
 
 
 def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
@@ -402,7 +495,7 @@ def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
     weight = 1000.0 * problem.sqrt_weight  # [K−1, M]: m → mm, robust weights
     columns = [[c * (weight * free[:-1, j, None]) for c in column] for j, column in enumerate(columns_a)] \
         + [[-c * (weight * free[1:, j, None]) for c in column] for j, column in enumerate(columns_b)]
-    pair, frame = residuals
+    pair, frame, *smooth = residuals
     matches = jnp.split(pair[:, :-FREE], 3, axis=1)                                # 3 × [K−1, M]
     products, projected = _match_sums(columns, matches, gram=gram)  # [K−1, 12, 12], [K−1, 12]
     step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
@@ -410,16 +503,27 @@ def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
     rhs = problem.tikhonov * scale * free * frame
     rhs = rhs.at[:-1].add(projected[:, :FREE] - step_r * free[:-1])
     rhs = rhs.at[1:].add(projected[:, FREE:] + step_r * free[1:])
+    smooth_j = _smooth_jacobians(y, problem) if smooth else []
+    for i, jac in enumerate(smooth_j):
+        rhs = rhs.at[i:count - 2 + i].add(jnp.einsum("kqj,kq->kj", jac, smooth[0]))
     if not gram:
-        return None, None, rhs
+        return None, None, None, rhs
     tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
     diagonal = jax.vmap(jnp.diag)
+    gram_of = lambda a, b: jnp.einsum("kqi,kqj->kij", a, b)  # noqa: E731
     diag = diagonal(tikhonov_sq)
     diag = diag.at[:-1].add(products[:, :FREE, :FREE] + diagonal(step_sq * free[:-1]))
     diag = diag.at[1:].add(products[:, FREE:, FREE:] + diagonal(step_sq * free[1:]))
-    diag = diag.at[0].add(jnp.diag(1.0 - free[0]))
     upper = products[:, :FREE, FREE:] - diagonal(step_sq * free[:-1] * free[1:])
-    return diag, upper, rhs
+    upper2 = None
+    if smooth_j:
+        for i, jac in enumerate(smooth_j):
+            diag = diag.at[i:count - 2 + i].add(gram_of(jac, jac))
+        upper = upper.at[:count - 2].add(gram_of(smooth_j[0], smooth_j[1]))
+        upper = upper.at[1:].add(gram_of(smooth_j[1], smooth_j[2]))
+        upper2 = gram_of(smooth_j[0], smooth_j[2])
+    diag = diag.at[0].add(jnp.diag(1.0 - free[0]))
+    return diag, upper, upper2, rhs
 
 
 def normal_equations(blocks: NormalBlocks) -> tuple[jax.Array, jax.Array]:
@@ -486,7 +590,7 @@ def block_solve(factor: BlockCholesky, rhs: jax.Array) -> jax.Array:
 def marginal_covariance(factor: BlockCholesky) -> jax.Array:
     """Diagonal blocks ``[K, 6, 6]`` of ``H⁻¹`` in O(K): ``Σ_{K−1} = S_{K−1}⁻¹``,
     ``Σ_k = S_k⁻¹ + G_k Σ_{k+1} G_kᵀ`` with ``G_k = S_k⁻¹ B_k`` (the RTS-smoother recursion)."""
-    eye = jnp.eye(FREE, dtype=factor.chol.dtype)
+    eye = jnp.eye(factor.chol.shape[-1], dtype=factor.chol.dtype)
 
     def schur_inverse(l_kk):
         inv_l = _tri_solve(l_kk, eye)
@@ -501,6 +605,54 @@ def marginal_covariance(factor: BlockCholesky) -> jax.Array:
     last = schur_inverse(factor.chol[-1])
     _, rest = jax.lax.scan(backward, last, (factor.chol[:-1], factor.below), reverse=True)
     return jnp.concatenate([rest, last[None]], axis=0)
+
+
+class ChainFactor(eqx.Module):
+    """Block Cholesky of the chain's ``JᵀJ``: over its frames when it is block tridiagonal;
+    block pentadiagonal (the motion prior), over the frames taken two at a time (12 × 12
+    blocks, block tridiagonal again), an odd chain padded with one decoupled frame."""
+
+    blocks: BlockCholesky
+    count: int = eqx.field(static=True)
+    paired: bool = eqx.field(static=True)
+
+
+def factor_chain(diag: jax.Array, upper: jax.Array, upper2: jax.Array | None = None
+                 ) -> ChainFactor:
+    """Factor ``JᵀJ`` given its diagonal ``[K, 6, 6]``, first ``[K−1]`` and second ``[K−2]``
+    super-diagonal blocks (:func:`closed_form_normal`; None: tridiagonal)."""
+    count = diag.shape[0]
+    if upper2 is None:
+        return ChainFactor(block_cholesky(diag, upper), count, False)
+    if count % 2:
+        diag = jnp.concatenate([diag, jnp.eye(FREE, dtype=diag.dtype)[None]])
+        upper = jnp.concatenate([upper, jnp.zeros_like(diag[:1])])
+        upper2 = jnp.concatenate([upper2, jnp.zeros_like(diag[:1])])
+    even, odd = diag[0::2], diag[1::2]
+    inner = upper[0::2]  # frame 2j ↔ 2j+1
+    pair_diag = jnp.block([[even, inner], [jnp.swapaxes(inner, 1, 2), odd]])
+    # Pair j ↔ j+1: frames (2j, 2j+1) × (2j+2, 2j+3); frames three apart never meet.
+    zero = jnp.zeros_like(upper2[0::2])
+    pair_upper = jnp.block([[upper2[0::2], zero], [upper[1::2], upper2[1::2]]])
+    return ChainFactor(block_cholesky(pair_diag, pair_upper), count, True)
+
+
+def chain_solve(factor: ChainFactor, rhs: jax.Array) -> jax.Array:
+    """``(JᵀJ)⁻¹ rhs`` for ``rhs[K, 6]``."""
+    if not factor.paired:
+        return block_solve(factor.blocks, rhs)
+    padded = jnp.concatenate([rhs, jnp.zeros((factor.count % 2, FREE), rhs.dtype)])
+    solution = block_solve(factor.blocks, padded.reshape(-1, 2 * FREE))
+    return solution.reshape(-1, FREE)[:factor.count]
+
+
+def chain_covariance(factor: ChainFactor) -> jax.Array:
+    """Diagonal blocks ``[K, 6, 6]`` of ``(JᵀJ)⁻¹`` (:func:`marginal_covariance`, O(K))."""
+    if not factor.paired:
+        return marginal_covariance(factor.blocks)
+    pairs = marginal_covariance(factor.blocks)
+    frames = jnp.stack([pairs[:, :FREE, :FREE], pairs[:, FREE:, FREE:]], axis=1)
+    return frames.reshape(-1, FREE, FREE)[:factor.count]
 
 
 def solve_normal(blocks: NormalBlocks, factor: BlockCholesky, residuals) -> jax.Array:
@@ -557,7 +709,7 @@ class BlockTridiagonalNormalCholesky(lx.AbstractLinearSolver):
         return False  # the gauge columns are zero: the safe answer for lineax's autodiff
 
 
-def newton_cg(y: jax.Array, problem: ChainProblem, factor: BlockCholesky, gradient: jax.Array,
+def newton_cg(y: jax.Array, problem: ChainProblem, factor: ChainFactor, gradient: jax.Array,
               start: jax.Array, iterations: int) -> jax.Array:
     """Refine ``start`` towards the Newton step ``∇²f⁻¹ ∇f`` (``f = ½‖r‖²``) by at most
     ``iterations`` steps of conjugate gradients, preconditioned by the Gauss–Newton factor.
@@ -571,7 +723,7 @@ def newton_cg(y: jax.Array, problem: ChainProblem, factor: BlockCholesky, gradie
     """
     free = free_mask(y.shape[0], y.dtype)
     product = lambda v: hessian_product(y, problem, v) * free  # noqa: E731
-    precondition = lambda v: block_solve(factor, v) * free      # noqa: E731
+    precondition = lambda v: chain_solve(factor, v) * free      # noqa: E731
     residual = gradient - product(start)
     direction = precondition(residual)
     initial = (0, start, residual, direction, jnp.vdot(residual, direction), jnp.asarray(False))
@@ -621,9 +773,9 @@ class ChainNewtonDescent(optx.AbstractDescent):
 
     def query(self, y, f_info, state: _ChainDescentState) -> _ChainDescentState:
         del state
-        diag, upper, rhs = closed_form_normal(y, self.problem, f_info.residual)
-        factor = block_cholesky(diag, upper)
-        step = block_solve(factor, rhs) * free_mask(y.shape[0], y.dtype)
+        diag, upper, upper2, rhs = closed_form_normal(y, self.problem, f_info.residual)
+        factor = factor_chain(diag, upper, upper2)
+        step = chain_solve(factor, rhs) * free_mask(y.shape[0], y.dtype)
         if self.newton_iterations:
             step = newton_cg(y, self.problem, factor, rhs, step, self.newton_iterations)
         return _ChainDescentState(step, optx.RESULTS.successful)
@@ -668,7 +820,16 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
     inlier = mask if config.loss == "none" else mask * (norm < config.inlier_factor * scale_mm)
     inliers = jnp.sum(inlier, axis=-1)
     step = config.step_prior_weight + config.weak_prior_weight * (inliers < config.min_inliers)
-    return problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
+    problem = problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
+    if problem.smooth_scale is None:
+        return problem
+    unit = problem._replace(smooth_weight=jnp.ones_like(problem.smooth_weight))
+    jolt = jnp.linalg.norm(smooth_residuals(y, unit), axis=1)
+    smooth = _robust_weight(jolt, jnp.asarray(config.smooth_outlier_sigma, y.dtype), config.loss)
+    # Matches weigh 1/mm², the prior 1/σ²: scaling it by the matches' own noise makes the
+    # sum a proper posterior (noise-free matches leave the prior no say).
+    noise_mm = jnp.sqrt(jnp.sum(weight * norm ** 2) / jnp.maximum(3.0 * jnp.sum(weight), 1.0))
+    return problem._replace(smooth_weight=noise_mm * jnp.sqrt(smooth))
 
 
 _NORMS = {"rms": optx.rms_norm, "max": optx.max_norm}
@@ -678,18 +839,37 @@ def _refines(config: ChainConfig) -> bool:
     return config.newton_iterations > 0 and config.jacobian == "closed-form"
 
 
-@functools.partial(jax.jit, static_argnames=("config", "newton"))
+class _Solver(NamedTuple):
+    """The settings a Gauss–Newton solve compiles with: only these, so that a change of the
+    robust scales or the priors' sizes (arrays in the problem) compiles nothing new."""
+
+    rtol: float
+    atol: float
+    norm: str
+    max_steps: int
+    newton_iterations: int
+    jacobian: str
+
+
 def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig, newton: bool = False):
     """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed; with
     ``newton``, every step refined by ``config.newton_iterations`` CG iterations."""
-    if config.jacobian == "closed-form":
-        solver = ChainGaussNewton(config.rtol, config.atol, problem, _NORMS[config.norm],
-                                  config.newton_iterations if newton else 0)
+    solver = _Solver(config.rtol, config.atol, config.norm, config.max_steps,
+                     config.newton_iterations if newton else 0, config.jacobian)
+    return _solve_round(y0, problem, solver)
+
+
+@functools.partial(jax.jit, static_argnames="settings")
+def _solve_round(y0, problem: ChainProblem, settings: _Solver):
+    if settings.jacobian == "closed-form":
+        solver = ChainGaussNewton(settings.rtol, settings.atol, problem, _NORMS[settings.norm],
+                                  settings.newton_iterations)
     else:
-        solver = optx.GaussNewton(rtol=config.rtol, atol=config.atol, norm=_NORMS[config.norm],
+        solver = optx.GaussNewton(rtol=settings.rtol, atol=settings.atol,
+                                  norm=_NORMS[settings.norm],
                                   linear_solver=BlockTridiagonalNormalCholesky())
     sol = optx.least_squares(chain_residuals, solver, y0, args=problem,
-                             max_steps=config.max_steps, throw=False)
+                             max_steps=settings.max_steps, throw=False)
     return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
@@ -708,12 +888,12 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     weak = touching(weak_pair) > 0
 
     residuals = chain_residuals(y, problem)
-    factor = block_cholesky(*closed_form_normal(y, problem, residuals)[:2])
+    factor = factor_chain(*closed_form_normal(y, problem, residuals)[:3])
     weight = problem.sqrt_weight ** 2
     dof = jnp.maximum(3.0 * jnp.sum(weight) - (FREE * count - 2), 1.0)
     sigma0_sq = jnp.sum(weight * norm ** 2) / dof  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
     free = free_mask(count, y.dtype)
-    covariance = sigma0_sq * marginal_covariance(factor) * free[:, :, None] * free[:, None, :]
+    covariance = sigma0_sq * chain_covariance(factor) * free[:, :, None] * free[:, None, :]
     cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
     return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
                 weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost)
@@ -793,6 +973,10 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
     with jax.enable_x64(True):
         problem, mask = make_problem(initial, rays_a, rays_b, mask, radius)
         problem = problem._replace(tikhonov=jnp.asarray(config.tikhonov_weight, jnp.float64))
+        if config.smoothed:
+            problem = problem._replace(
+                smooth_scale=jnp.asarray(config.smooth_scale(), jnp.float64),
+                smooth_weight=jnp.ones(problem.initial.t.shape[0] - 2, jnp.float64))
         y = jnp.zeros((problem.initial.t.shape[0], FREE), jnp.float64)
         steps, converged = 0, True
         for scale in config.scales_mm():

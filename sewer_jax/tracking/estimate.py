@@ -111,8 +111,16 @@ def initial_path(pairs: Sequence[PairResult], spacing_m: float,
     return Pose(R, np.stack([known[:, 0], known[:, 1], z], axis=-1)), alone
 
 
-def stage_configs(tracking) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
-    """The stages' settings from the ``tracking`` config section (:class:`TrackingConfig`)."""
+#: the frame spacing the motion prior's sigmas (``tracking.smooth_*``) are given for
+SMOOTH_SPACING_MM = 50.0
+
+
+def stage_configs(tracking, spacing_mm: float = SMOOTH_SPACING_MM
+                  ) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
+    """The stages' settings from the ``tracking`` config section (:class:`TrackingConfig`)
+    for frames ``spacing_mm`` apart. The motion prior bounds second differences, which grow
+    with the square of the spacing along a path of given curvature."""
+    curvature = (spacing_mm / SMOOTH_SPACING_MM) ** 2
     return (FeatureConfig(detector=tracking.detector, max_features=tracking.max_features,
                           max_matches=tracking.max_matches, min_shift_px=tracking.min_shift_px,
                           still_grey=tracking.still_grey, guided_px=tracking.guided_px,
@@ -121,7 +129,11 @@ def stage_configs(tracking) -> tuple[FeatureConfig, PairConfig, ChainConfig]:
             PairConfig(inlier_mm=tracking.pair_inlier_mm, hypotheses=tracking.ransac_hypotheses,
                        min_inliers=tracking.min_inliers),
             ChainConfig(robust_scale_mm=tracking.robust_scale_mm, rounds=tracking.chain_rounds,
-                        min_inliers=tracking.min_inliers))
+                        min_inliers=tracking.min_inliers,
+                        smooth_lateral_mm=tracking.smooth_lateral_mm * curvature,
+                        smooth_tilt_deg=tracking.smooth_tilt_deg * curvature,
+                        smooth_roll_deg=tracking.smooth_roll_deg * curvature,
+                        smooth_outlier_sigma=tracking.smooth_outlier_sigma))
 
 
 def pair_guide(radius: float, spacing_m: float, config: PairConfig = PairConfig()) -> PairGuide:
