@@ -15,7 +15,6 @@ from sewer_jax.tracking.chain import (
     BlockTridiagonalNormalCholesky,
     ChainConfig,
     block_cholesky,
-    block_solve,
     chain_covariance,
     chain_gradient,
     chain_residuals,
