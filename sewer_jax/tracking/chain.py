@@ -18,17 +18,19 @@ and ``smooth [K−2, 5]`` after them when the motion prior is on; row ``k`` of `
 depends on frames ``k`` and ``k+1`` only, row ``k`` of ``frame`` on frame ``k`` only, row
 ``k`` of ``smooth`` on frames ``k`` to ``k+2``. The motion prior makes ``JᵀJ`` block
 pentadiagonal; taking the frames two at a time turns it back into a block-tridiagonal
-matrix of 12 × 12 blocks, which the same block Cholesky factors (:func:`factor_chain`). The generic route (coloured JVPs, two colours) only
-knows the tridiagonal part, so it requires the motion prior off.
+matrix of 12 × 12 blocks, which the same block Cholesky factors (:func:`factor_chain`).
+The generic route (coloured JVPs, two colours) only knows the tridiagonal part, so it
+requires the motion prior off.
 
 Motion prior: a robot drives smoothly, so over three consecutive frames the camera's
 lateral position, its viewing direction and its roll change at a steady rate. Each frame's
 own matches locate it anew (its position and tilts against the wall), with an error of its
 own; a robust (Cauchy) prior on the second differences of those quantities
 (``smooth_*`` in :class:`ChainConfig`) averages that error over neighbouring frames, and
-lets a jolt (a second difference of several ``σ``) go. It leaves the path's distance along
-the pipe alone: the odometer-triggered steps vary by a few per cent, more than the matches'
-error.
+lets a jolt (a second difference of several ``σ``) go. Its residuals are multiplied by the
+matches' residual noise (re-estimated every round), so that matches in mm and the prior in
+``σ`` add up to a posterior. It leaves the path's distance along the pipe alone: the
+odometer-triggered steps vary by a few per cent, more than the matches' error.
 
 Long chains: where a Gauss–Newton solve does not converge within ``max_steps``, a second
 solve finishes it with every step refined towards the exact Newton step (``JᵀJ`` plus the
@@ -239,7 +241,7 @@ class ChainProblem(NamedTuple):
     radius: jax.Array       # scalar, metres
     # The motion prior, None when it is off (then the residuals have no smooth leaf):
     smooth_scale: jax.Array | None = None   # [5]: 1/σ per smoothed quantity (0: that one off)
-    smooth_weight: jax.Array | None = None  # [K−2]: √(robust weight) of each frame triple
+    smooth_weight: jax.Array | None = None  # [K−2]: matches' noise (mm) × √(robust weight)
 
 
 def free_mask(count: int, dtype=jnp.float64) -> jax.Array:
@@ -350,7 +352,8 @@ def _second_differences(quantities: jax.Array) -> jax.Array:
 
 
 def smooth_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
-    """The motion prior's weighted residuals ``[K−2, 5]`` (in σ, i.e. mm-equivalents)."""
+    """The motion prior's weighted residuals ``[K−2, 5]``: each frame triple's second
+    differences in ``σ``, times its ``smooth_weight`` (so in mm, like the matches')."""
     d = y * free_mask(y.shape[0], y.dtype)
     quantities = jax.vmap(_smoothed_quantities)(d, problem.initial)
     return problem.smooth_weight[:, None] * problem.smooth_scale * _second_differences(quantities)
@@ -453,8 +456,8 @@ def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
                        ) -> tuple[jax.Array, jax.Array, jax.Array | None, jax.Array]:
     """``JᵀJ`` — its diagonal ``[K, 6, 6]``, first ``[K−1, 6, 6]`` and second
     ``[K−2, 6, 6]`` super-diagonal blocks (the last from the motion prior; None without it),
-    gauge-fixed as by
-    :func:`normal_equations` — and ``Jᵀr`` ``[K, 6]`` of :func:`chain_residuals` at ``y``
+    gauge-fixed as by :func:`normal_equations` — and ``Jᵀr`` ``[K, 6]`` of
+    :func:`chain_residuals` at ``y``
     with residuals ``r``, from the closed-form match Jacobians (:func:`match_jacobians`),
     never from JVPs (each of the 12 would be a multiply-add pass over every match for one
     column per pair)."""
