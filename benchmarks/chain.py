@@ -50,13 +50,11 @@ RADIUS = 0.15
 SCIPY_MAX_FRAMES = 1000
 DENSE_MAX_FRAMES = 100
 # SciPy's objective: the matches alone, one plain round (no robust loss, no motion prior)
-NEWTON = ChainConfig(rounds=1, loss="none", min_inliers=0, smooth_lateral_mm=0.0,
-                     smooth_tilt_deg=0.0, smooth_roll_deg=0.0)
+NEWTON = ChainConfig(rounds=1, loss="none", min_inliers=0).without_motion_prior()
 PLAIN = dataclasses.replace(NEWTON, newton_iterations=0)
 GENERIC = dataclasses.replace(PLAIN, jacobian="coloured-jvp")
 # the robust default without its motion prior: what the prior costs
-ROBUST_NO_PRIOR = dataclasses.replace(ChainConfig(), smooth_lateral_mm=0.0, smooth_tilt_deg=0.0,
-                                      smooth_roll_deg=0.0)
+ROBUST_NO_PRIOR = ChainConfig().without_motion_prior()
 
 
 def peak_rss_mb() -> float:

@@ -35,7 +35,7 @@ from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 
 K, M, RADIUS = 8, 40, 0.15
 #: the paper's objective: the matches alone (the motion prior off)
-PLAIN = ChainConfig(smooth_lateral_mm=0.0, smooth_tilt_deg=0.0, smooth_roll_deg=0.0)
+PLAIN = ChainConfig().without_motion_prior()
 
 
 def pose_errors(result_poses, truth):

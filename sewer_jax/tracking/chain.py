@@ -182,6 +182,11 @@ class ChainConfig:
         """Whether any part of the motion prior is on."""
         return max(self.smooth_lateral_mm, self.smooth_tilt_deg, self.smooth_roll_deg) > 0
 
+    def without_motion_prior(self) -> "ChainConfig":
+        """The same settings for the paper's objective: the matches alone."""
+        return dataclasses.replace(self, smooth_lateral_mm=0.0, smooth_tilt_deg=0.0,
+                                   smooth_roll_deg=0.0)
+
     def smooth_scale(self) -> np.ndarray:
         """``1/σ`` of each smoothed quantity (x, y, view x, view y, roll); 0 where off."""
         sigmas = [self.smooth_lateral_mm] * 2 + [self.smooth_tilt_deg] * 2 + [self.smooth_roll_deg]
