@@ -54,6 +54,8 @@ tracking:
   smooth_roll_deg: 0.02
   # global chain: a second difference beyond about this many sigma is a jolt (a bump, a joint's step) that the motion prior lets go (Cauchy)
   smooth_outlier_sigma: 3.0
+  # global chain: weigh the matches by their effective noise, from how each frame's two pairs disagree on its tilts and lateral position (errors a pair's matches share do not average out); scales the motion prior's say and the reported uncertainties
+  calibrate_noise: true
   # flag a frame whose estimated step differs from the odometer's spacing by more than this fraction of it (slip, skipped frame)
   odometry_tolerance: 0.5
 

@@ -239,6 +239,11 @@ class TrackingConfig(Section):
                                               "this many sigma is a jolt (a bump, a joint's "
                                               "step) that the motion prior lets go (Cauchy)",
                                          gt=0)
+    calibrate_noise: bool = option(True, "global chain: weigh the matches by their effective "
+                                         "noise, from how each frame's two pairs disagree on "
+                                         "its tilts and lateral position (errors a pair's "
+                                         "matches share do not average out); scales the "
+                                         "motion prior's say and the reported uncertainties")
     odometry_tolerance: float = option(0.5, "flag a frame whose estimated step differs from "
                                             "the odometer's spacing by more than this fraction "
                                             "of it (slip, skipped frame)", gt=0)

@@ -87,6 +87,7 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
             "frame_rms_mm": _finite_or_none(estimate.chain.rms_mm),
             "frame_sigma_lateral_mm": _finite_or_none(
                 np.hypot(estimate.chain.sigma[:, 3], estimate.chain.sigma[:, 4]) * 1000),
+            "chain_noise_inflation": estimate.chain.noise_inflation,
             "chain_iterations": estimate.chain.iterations,
             "chain_converged": bool(estimate.chain.converged)})
     return estimate.poses

@@ -26,6 +26,7 @@ from sewer_jax.tracking.chain import (
     make_problem,
     marginal_covariance,
     newton_cg,
+    noise_inflation,
     normal_equations,
     pair_residuals,
     solve_chain,
@@ -365,9 +366,12 @@ def test_pairs_without_matches_are_bridged_and_flagged(noisy, empty_pairs, flagg
     assert np.flatnonzero(result.weak).tolist() == list(flagged)
     dt, dr = pose_errors(result.poses, truth)
     assert np.abs(dt).max() < 6.0 and np.abs(dr).max() < 1.5
-    # The gap shows in the uncertainty: the far side's z and roll lean on the prior only.
+    # The gap shows in the uncertainty: the far side's z and roll lean on the prior only
+    # (compared at equal match noise: the two runs' noise calibrations differ a little).
     clean = solve_chain(initial, rays_a, rays_b, noisy[3], RADIUS, config=PLAIN)
-    assert np.all(result.sigma[flagged[-1]:, [2, 5]] > 1.5 * clean.sigma[flagged[-1]:, [2, 5]])
+    gapped, whole = (r.sigma[flagged[-1]:, [2, 5]] / np.sqrt(r.noise_inflation)
+                     for r in (result, clean))
+    assert np.all(gapped > 1.5 * whole)
 
 
 def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
@@ -407,6 +411,47 @@ def test_motion_prior_averages_frame_noise_and_lets_jolts_go():
     stiff = errors(ChainConfig(smooth_outlier_sigma=1e3))
     assert smooth[0] < 0.8 * plain[0] and smooth[1] < 0.5 * plain[1]
     assert stiff[0] > 1.5 * smooth[0] and stiff[0] > plain[0]
+
+
+def test_noise_calibration_sees_matches_that_overstate_their_information():
+    """Every match reported four times over (perfectly correlated errors in groups of four):
+    the residual noise is the same, but the matches claim four times the information. The
+    two pairs of each frame then disagree four times more than their covariances allow, so
+    λ ≈ 4 against ≈ 1 for the matches once each; the calibrated posterior is (nearly) the
+    one of the matches once each, the uncalibrated one is not; the covariance grows by λ and,
+    with the prior off, the poses do not move."""
+    truth, rays_a, rays_b, mask = synthetic_chain(40, 25, seed=1, pixel_noise_px=0.5)
+    initial = perturb(truth, seed=10)
+    uncalibrated = dataclasses.replace(ChainConfig(), calibrate_noise=False)
+
+    def solve(arrays, config, times=4):  # [39, 100] as the jolty drive's: nothing recompiles
+        pad = [(0, 0), (0, 100 - times * 25), (0, 0)]
+        rays = [np.pad(np.concatenate([a] * times, axis=1), pad[:a.ndim]) for a in arrays]
+        return solve_chain(initial, *rays, RADIUS, config=config)
+
+    data = (rays_a, rays_b, mask)
+    once, once_calibrated = solve(data, uncalibrated, 1), solve(data, ChainConfig(), 1)
+    assert 1.0 <= once_calibrated.noise_inflation < 1.5
+    calibrated, plain = solve(data, ChainConfig()), solve(data, uncalibrated)
+    assert 2.5 < calibrated.noise_inflation < 6.0 and plain.noise_inflation == 1.0
+    off_calibrated = np.abs(calibrated.poses.t - once.poses.t).max()
+    assert off_calibrated < 0.5 * np.abs(plain.poses.t - once.poses.t).max()
+    np.testing.assert_allclose(calibrated.covariance[1:, 3, 3], once.covariance[1:, 3, 3],
+                               rtol=0.5)
+    prior_off = [solve(data, c.without_motion_prior()) for c in (ChainConfig(), uncalibrated)]
+    np.testing.assert_allclose(prior_off[0].poses.t, prior_off[1].poses.t, atol=1e-12)
+    np.testing.assert_allclose(prior_off[0].covariance,
+                               prior_off[0].noise_inflation * prior_off[1].covariance,
+                               rtol=1e-9, atol=1e-30)
+
+
+def test_noise_inflation_is_at_least_one_and_needs_enough_frames():
+    chi2 = jnp.asarray([8.0, 9.0, 10.0, 0.5, 7.0, 6.0, 50.0])
+    valid = jnp.asarray([True] * 5 + [False] * 2)
+    assert float(noise_inflation(chi2, valid)) == pytest.approx(8.0 / 3.356694)
+    assert float(noise_inflation(chi2, jnp.asarray([True] * 4 + [False] * 3))) == 1.0
+    assert float(noise_inflation(chi2 / 10.0, jnp.ones(7, bool))) == 1.0
+    assert float(noise_inflation(jnp.full(7, jnp.nan), jnp.ones(7, bool))) == 1.0
 
 
 def test_motion_prior_needs_the_closed_form_route():

@@ -148,3 +148,6 @@ def test_motion_prior_follows_the_frame_spacing():
     assert at_10cm.smooth_tilt_deg == pytest.approx(4 * tracking.smooth_tilt_deg)
     assert at_10cm.smooth_roll_deg == pytest.approx(4 * tracking.smooth_roll_deg)
     assert at_10cm.smooth_outlier_sigma == tracking.smooth_outlier_sigma
+    assert at_5cm.calibrate_noise
+    off = stage_configs(dataclasses.replace(tracking, calibrate_noise=False), 50.0)[2]
+    assert not off.calibrate_noise

@@ -131,6 +131,16 @@ class ChainConfig:
             with the spacing squared).
         smooth_outlier_sigma: the prior's Cauchy scale, in ``σ``: a second difference well
             beyond it (a jolt, a joint's step) pulls the neighbours little.
+        calibrate_noise: weigh the matches by their effective noise, not their residual
+            noise alone. Errors shared by the matches of a pair (the images' biases: flash
+            highlights, bump shading, JPEG) do not average out over its matches, so the
+            residual noise overstates what a pair knows. Each inner frame's tilts and
+            lateral position are determined twice, by its pair before and its pair after
+            (independent matches): the median of their disagreement's χ² (4 degrees of
+            freedom, predicted from the residual noise) over its expected median gives a
+            variance inflation ``λ ≥ 1`` (:func:`noise_inflation`). The motion prior is then
+            weighed against matches of noise ``σ̂·√λ`` and the covariances scaled by ``λ``;
+            with the prior off the poses are unchanged. White match noise gives ``λ ≈ 1``.
     """
 
     max_steps: int = 20
@@ -152,6 +162,7 @@ class ChainConfig:
     smooth_tilt_deg: float = 0.04
     smooth_roll_deg: float = 0.02
     smooth_outlier_sigma: float = 3.0
+    calibrate_noise: bool = True
 
     def validate(self) -> None:
         if self.jacobian not in ("closed-form", "coloured-jvp"):
@@ -214,6 +225,9 @@ class ChainResult:
             ``σ̂² (JᵀJ)⁻¹``; frame 0's ``αz``, ``Δtz`` rows are 0 (fixed by the gauge).
         sigma: ``sqrt`` of the covariance diagonal ``[K, 6]`` (rad, m).
         sigma0_mm: the estimated residual standard deviation σ̂ of an inlier component, mm.
+        noise_inflation: the variance inflation ``λ`` of the matches (1 when
+            ``calibrate_noise`` is off or too few frames have two good pairs); the
+            covariance is ``λ σ̂²`` times the normal equations' inverse.
         weak: frames touching a weak pair ``[K]`` (their pose leans on the prior).
         iterations: Gauss-Newton steps over all rounds.
         cost: the final objective ``½‖r‖²`` (weighted residuals and priors, mm²).
@@ -227,6 +241,7 @@ class ChainResult:
     covariance: np.ndarray
     sigma: np.ndarray
     sigma0_mm: float
+    noise_inflation: float
     weak: np.ndarray
     iterations: int
     cost: float
@@ -247,6 +262,7 @@ class ChainProblem(NamedTuple):
     # The motion prior, None when it is off (then the residuals have no smooth leaf):
     smooth_scale: jax.Array | None = None   # [5]: 1/σ per smoothed quantity (0: that one off)
     smooth_weight: jax.Array | None = None  # [K−2]: matches' noise (mm) × √(robust weight)
+    noise_inflation: jax.Array | None = None  # scalar λ (see ChainConfig.calibrate_noise)
 
 
 def free_mask(count: int, dtype=jnp.float64) -> jax.Array:
@@ -811,6 +827,52 @@ class ChainGaussNewton(optx.AbstractGaussNewton):
 
 
 # ---------------------------------------------------------------------- one round, summaries
+_PAIR_FIRST = (0, 1, 3, 4)    # the first camera's parameters a pair solves: αx, αy, Δtx, Δty
+_CHI2_4_MEDIAN = 3.356694     # the median of a χ² with 4 degrees of freedom
+_MIN_CALIBRATION_FRAMES = 5   # fewer inner frames with two good pairs: no inflation
+
+
+def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array) -> jax.Array:
+    """``χ²`` ``[K−2]`` of how far apart each inner frame's two pairs put it.
+
+    Pair ``(k, k+1)`` alone determines the tilts and lateral position ``(αx, αy, Δtx, Δty)``
+    of frame ``k`` and all six parameters of frame ``k+1`` (the paper's 10 unknowns), with
+    the covariance ``σ² N⁻¹`` of its matches' normal matrix ``N``. One Gauss–Newton step of
+    each pair alone from ``y`` (the problem's weights) gives both pairs' estimates of frame
+    ``k``'s four; their difference ``d`` has the covariance ``C`` of the two added, and
+    ``χ² = dᵀ C⁻¹ d`` follows a χ² with 4 degrees of freedom when the match noise is
+    white with standard deviation ``noise_mm``.
+    """
+    columns_a, columns_b = match_jacobians(y, problem)
+    weight = 1000.0 * problem.sqrt_weight  # m → mm, robust weights
+    columns = [[c * weight for c in columns_a[j]] for j in _PAIR_FIRST] \
+        + [[-c * weight for c in column] for column in columns_b]
+    residual = [r * problem.sqrt_weight for r in pair_residuals(y, problem)]
+    normal, projected = _match_sums(columns, residual)             # [K−1, 10, 10], [K−1, 10]
+    size = normal.shape[-1]
+    # A pair without matches has no information: a tiny ridge keeps its inverse finite.
+    ridge = 1e-9 * (jnp.trace(normal, axis1=-2, axis2=-1)[:, None, None] / size + 1.0)
+    inverse = jnp.linalg.inv(normal + ridge * jnp.eye(size, dtype=y.dtype))
+    step = -jnp.einsum("kij,kj->ki", inverse, projected)
+    first = np.arange(len(_PAIR_FIRST))
+    later = len(_PAIR_FIRST) + np.array(_PAIR_FIRST)  # the same four of the second camera
+    difference = step[:-1, later] - step[1:, first]
+    covariance = noise_mm ** 2 * (inverse[:-1][:, later][:, :, later]
+                                  + inverse[1:][:, first][:, :, first])
+    solved = jnp.linalg.solve(covariance, difference[..., None])[..., 0]
+    return jnp.einsum("ki,ki->k", difference, solved)
+
+
+def noise_inflation(chi2: jax.Array, valid: jax.Array) -> jax.Array:
+    """The matches' variance inflation ``λ = max(1, median χ² / median χ²₄)`` over the
+    ``valid`` frames (both pairs good); 1 when fewer than a handful are valid (a median of
+    one or two χ² says little) or the noise is zero."""
+    count = jnp.sum(valid)
+    median = jnp.nanmedian(jnp.where(valid, chi2, jnp.nan))
+    ok = (count >= _MIN_CALIBRATION_FRAMES) & jnp.isfinite(median)
+    return jnp.where(ok, jnp.maximum(jnp.where(ok, median, 0.0) / _CHI2_4_MEDIAN, 1.0), 1.0)
+
+
 def _robust_weight(norm_mm: jax.Array, scale_mm: jax.Array, loss: str) -> jax.Array:
     """IRLS weight ``ρ'(s)/s`` of a match whose residual norm is ``norm_mm``."""
     if loss == "cauchy":
@@ -829,15 +891,20 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
     inliers = jnp.sum(inlier, axis=-1)
     step = config.step_prior_weight + config.weak_prior_weight * (inliers < config.min_inliers)
     problem = problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
+    noise_mm = jnp.sqrt(jnp.sum(weight * norm ** 2) / jnp.maximum(3.0 * jnp.sum(weight), 1.0))
+    inflation = jnp.ones((), y.dtype)
+    if config.calibrate_noise and y.shape[0] >= 3:
+        good = inliers >= config.min_inliers
+        inflation = noise_inflation(frame_disagreement(y, problem, noise_mm), good[:-1] & good[1:])
+    problem = problem._replace(noise_inflation=inflation)
     if problem.smooth_scale is None:
         return problem
     unit = problem._replace(smooth_weight=jnp.ones_like(problem.smooth_weight))
     jolt = jnp.linalg.norm(smooth_residuals(y, unit), axis=1)
     smooth = _robust_weight(jolt, jnp.asarray(config.smooth_outlier_sigma, y.dtype), config.loss)
-    # Matches weigh 1/mm², the prior 1/σ²: scaling it by the matches' own noise makes the
-    # sum a proper posterior (noise-free matches leave the prior no say).
-    noise_mm = jnp.sqrt(jnp.sum(weight * norm ** 2) / jnp.maximum(3.0 * jnp.sum(weight), 1.0))
-    return problem._replace(smooth_weight=noise_mm * jnp.sqrt(smooth))
+    # Matches weigh 1/mm², the prior 1/σ²: scaling it by the matches' effective noise makes
+    # the sum a proper posterior (noise-free matches leave the prior no say).
+    return problem._replace(smooth_weight=noise_mm * jnp.sqrt(inflation * smooth))
 
 
 _NORMS = {"rms": optx.rms_norm, "max": optx.max_norm}
@@ -900,11 +967,13 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     weight = problem.sqrt_weight ** 2
     dof = jnp.maximum(3.0 * jnp.sum(weight) - (FREE * count - 2), 1.0)
     sigma0_sq = jnp.sum(weight * norm ** 2) / dof  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
+    effective_sq = sigma0_sq * problem.noise_inflation
     free = free_mask(count, y.dtype)
-    covariance = sigma0_sq * chain_covariance(factor) * free[:, :, None] * free[:, None, :]
+    covariance = effective_sq * chain_covariance(factor) * free[:, :, None] * free[:, None, :]
     cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
     return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
-                weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost)
+                weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost,
+                noise_inflation=problem.noise_inflation)
 
 
 def _rotate_covariance(covariance: jax.Array, turn: jax.Array) -> jax.Array:
@@ -944,7 +1013,8 @@ def _make_problem(initial: Pose, rays_a, rays_b, mask, radius) -> tuple[ChainPro
     rays = [jnp.moveaxis(jnp.where(mask[..., None] > 0, r, safe), -1, 0) for r in (rays_a, rays_b)]
     count = initial.t.shape[0]
     problem = ChainProblem(initial, rays[0], rays[1], mask, jnp.zeros(count - 1, radius.dtype),
-                           jnp.zeros((), radius.dtype), radius)
+                           jnp.zeros((), radius.dtype), radius,
+                           noise_inflation=jnp.ones((), radius.dtype))
     return problem, mask
 
 
@@ -1013,6 +1083,7 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
             covariance=np.asarray(summary["covariance"]),
             sigma=np.asarray(summary["sigma"]),
             sigma0_mm=float(summary["sigma0_mm"]),
+            noise_inflation=float(summary["noise_inflation"]),
             weak=np.asarray(summary["weak"]),
             iterations=steps,
             cost=float(summary["cost"]),

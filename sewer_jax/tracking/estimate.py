@@ -133,7 +133,8 @@ def stage_configs(tracking, spacing_mm: float = SMOOTH_SPACING_MM
                         smooth_lateral_mm=tracking.smooth_lateral_mm * curvature,
                         smooth_tilt_deg=tracking.smooth_tilt_deg * curvature,
                         smooth_roll_deg=tracking.smooth_roll_deg * curvature,
-                        smooth_outlier_sigma=tracking.smooth_outlier_sigma))
+                        smooth_outlier_sigma=tracking.smooth_outlier_sigma,
+                        calibrate_noise=tracking.calibrate_noise))
 
 
 def pair_guide(radius: float, spacing_m: float, config: PairConfig = PairConfig()) -> PairGuide:
