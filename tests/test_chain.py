@@ -11,6 +11,7 @@ import lineax as lx
 import numpy as np
 import pytest
 
+from sewer_jax.geometry import Pose
 from sewer_jax.tracking.chain import (
     BlockTridiagonalNormalCholesky,
     ChainConfig,
@@ -372,6 +373,32 @@ def test_pairs_without_matches_are_bridged_and_flagged(noisy, empty_pairs, flagg
     gapped, whole = (r.sigma[flagged[-1]:, [2, 5]] / np.sqrt(r.noise_inflation)
                      for r in (result, clean))
     assert np.all(gapped > 1.5 * whole)
+
+
+def test_a_still_pair_holds_its_frames_together(noisy):
+    """Frame 3 stored twice (the robot stood): the pair between the copies has no matches
+    and says nothing of where they are, but with ``still`` the two copies keep one pose,
+    located by the pairs before and after, as exact as the chain's other frames."""
+    truth, rays_a, rays_b, mask, initial = noisy
+    frames = [0, 1, 2, 3, 3] + list(range(4, K - 1))  # K frames again: nothing recompiles
+    pairs = [0, 1, 2, 0] + list(range(3, K - 2))      # pair 3 is the still one, emptied
+
+    def take(pose):
+        return Pose(np.asarray(pose.R)[frames], np.asarray(pose.t)[frames])
+    still = np.arange(K - 1) == 3
+    empty = mask[pairs] & ~still[:, None]
+    result = solve_chain(take(initial), rays_a[pairs], rays_b[pairs], empty, RADIUS,
+                         config=PLAIN, still=still)
+    dt, dr = pose_errors(result.poses, take(truth))
+    clean_dt, clean_dr = pose_errors(solve_chain(initial, rays_a, rays_b, mask, RADIUS,
+                                                 config=PLAIN).poses, truth)
+    t, R = np.asarray(result.poses.t), np.asarray(result.poses.R)
+    assert np.abs(t[4] - t[3]).max() * 1000 < 0.01
+    assert np.degrees(np.abs(R[4] - R[3]).max()) < 0.005
+    assert np.abs(dt).max() < 2 * np.abs(clean_dt).max() + 0.1
+    assert np.abs(dr).max() < 2 * np.abs(clean_dr).max() + 0.01
+    with pytest.raises(ValueError, match="still of shape"):
+        solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN, still=still[:-1])
 
 
 def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):

@@ -83,8 +83,8 @@ def test_duplicated_frame_is_still_flagged_and_does_not_move(drive):
     assert estimate.matches.still.tolist() == [False, False, True, False, False]
     assert estimate.flags["still"].tolist() == [False, False, False, True, False, False]
     assert estimate.flagged[3] and not estimate.flagged[0]
-    z = np.asarray(estimate.poses.t)[:, 2]
-    assert abs(z[3] - z[2]) < 1e-3
+    t, R = np.asarray(estimate.poses.t), np.asarray(estimate.poses.R)
+    assert np.abs(t[3] - t[2]).max() < 1e-5 and np.abs(R[3] - R[2]).max() < 1e-4  # one pose
     _assert_sane(estimate, _subset(truth, [0, 1, 2, 3, 4]), [0, 1, 2, 4, 5],
                  axial_mm=5.0)
 

@@ -105,6 +105,10 @@ class ChainConfig:
             initial relative pose; tiny, so good data is not biased).
         weak_prior_weight: the same prior's weight on weak pairs (one millimetre of wall
             motion costs as much as a residual of this many millimetres).
+        still_prior_weight: the same prior's weight on still pairs (``solve_chain``'s
+            ``still``: the robot stood, both frames show the wall from one place, and their
+            matches say nothing of where that is): it holds their poses together, so the
+            pairs before and after both locate them.
         tikhonov_weight: weight of a pull of every delta towards 0 (keeps ``JᵀJ`` positive
             definite whatever the data; tiny).
         jacobian: how each Gauss–Newton step gets ``JᵀJ``: ``"closed-form"``
@@ -155,6 +159,7 @@ class ChainConfig:
     min_inliers: int = 12
     step_prior_weight: float = 1e-3
     weak_prior_weight: float = 1.0
+    still_prior_weight: float = 100.0
     tikhonov_weight: float = 1e-4
     jacobian: Literal["closed-form", "coloured-jvp"] = "closed-form"
     newton_iterations: int = 3
@@ -177,7 +182,8 @@ class ChainConfig:
             raise ValueError("robust_scale_mm and initial_scale_mm must be positive")
         if self.newton_iterations < 0:
             raise ValueError(f"newton_iterations must be at least 0, got {self.newton_iterations}")
-        if min(self.step_prior_weight, self.weak_prior_weight, self.tikhonov_weight) < 0:
+        if min(self.step_prior_weight, self.weak_prior_weight, self.still_prior_weight,
+               self.tikhonov_weight) < 0:
             raise ValueError("prior weights must not be negative")
         if min(self.smooth_lateral_mm, self.smooth_tilt_deg, self.smooth_roll_deg) < 0:
             raise ValueError("the motion prior's sigmas must not be negative (0: off)")
@@ -263,6 +269,7 @@ class ChainProblem(NamedTuple):
     smooth_scale: jax.Array | None = None   # [5]: 1/σ per smoothed quantity (0: that one off)
     smooth_weight: jax.Array | None = None  # [K−2]: matches' noise (mm) × √(robust weight)
     noise_inflation: jax.Array | None = None  # scalar λ (see ChainConfig.calibrate_noise)
+    still: jax.Array | None = None  # [K−1]: 1 for a still pair (see solve_chain)
 
 
 def free_mask(count: int, dtype=jnp.float64) -> jax.Array:
@@ -890,6 +897,7 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
     inlier = mask if config.loss == "none" else mask * (norm < config.inlier_factor * scale_mm)
     inliers = jnp.sum(inlier, axis=-1)
     step = config.step_prior_weight + config.weak_prior_weight * (inliers < config.min_inliers)
+    step = jnp.where(problem.still > 0, config.still_prior_weight, step)
     problem = problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
     noise_mm = jnp.sqrt(jnp.sum(weight * norm ** 2) / jnp.maximum(3.0 * jnp.sum(weight), 1.0))
     inflation = jnp.ones((), y.dtype)
@@ -1014,7 +1022,8 @@ def _make_problem(initial: Pose, rays_a, rays_b, mask, radius) -> tuple[ChainPro
     count = initial.t.shape[0]
     problem = ChainProblem(initial, rays[0], rays[1], mask, jnp.zeros(count - 1, radius.dtype),
                            jnp.zeros((), radius.dtype), radius,
-                           noise_inflation=jnp.ones((), radius.dtype))
+                           noise_inflation=jnp.ones((), radius.dtype),
+                           still=jnp.zeros(count - 1, radius.dtype))
     return problem, mask
 
 
@@ -1032,7 +1041,7 @@ def _finish(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str, An
 
 
 def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
-                config: ChainConfig = ChainConfig()) -> ChainResult:
+                config: ChainConfig = ChainConfig(), still=None) -> ChainResult:
     """Refine all poses of a chain from the matches of its consecutive pairs.
 
     Args:
@@ -1042,15 +1051,22 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
         mask: ``[K−1, M]``, true for real matches (padding and known outliers: false).
         radius: pipe radius, metres.
         config: see :class:`ChainConfig`.
+        still: ``[K−1]``, true for pairs whose frames show the wall from the same place
+            (the robot stood; their poses are held together, ``still_prior_weight``).
 
     Runs in float64 whatever the global setting. The work is O(K); the compiled functions
     are cached per shape and config.
     """
     config.validate()
-    _validate(initial, rays_a, rays_b, mask)
+    count = _validate(initial, rays_a, rays_b, mask)
+    if still is not None and np.shape(still) != (count - 1,):
+        raise ValueError(f"for {count} frames expected still of shape [{count - 1}], got "
+                         f"{np.shape(still)}")
     with jax.enable_x64(True):
         problem, mask = make_problem(initial, rays_a, rays_b, mask, radius)
         problem = problem._replace(tikhonov=jnp.asarray(config.tikhonov_weight, jnp.float64))
+        if still is not None:
+            problem = problem._replace(still=jnp.asarray(still, jnp.float64))
         if config.smoothed:
             problem = problem._replace(
                 smooth_scale=jnp.asarray(config.smooth_scale(), jnp.float64),

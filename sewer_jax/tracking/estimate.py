@@ -80,7 +80,8 @@ def initial_path(pairs: Sequence[PairResult], spacing_m: float,
     Pair ``k`` fixes frame k's z and roll to its start; each solved pair is turned and shifted
     so its first frame continues the path, its second frame's z and roll carry on. Lateral
     position and tilts of a frame in two pairs are the mean of both. An unsolved pair moves
-    on by the odometer's ``spacing_m``, a ``still`` one (the robot stood) not at all.
+    on by the odometer's ``spacing_m``, a ``still`` one (the robot stood) not at all: its
+    frames share one pose, from every pair that saw any of them.
     """
     count = len(pairs) + 1
     still = np.zeros(count - 1, bool) if still is None else np.asarray(still, bool)
@@ -99,6 +100,9 @@ def initial_path(pairs: Sequence[PairResult], spacing_m: float,
             z[k + 1] = float(b.t[2])
         else:
             roll[k + 1], z[k + 1] = roll[k], z[k] + (0.0 if still[k] else spacing_m)
+    for k in np.flatnonzero(still):  # in order: a run of still pairs pools into one list
+        estimates[k].extend(estimates[k + 1])
+        estimates[k + 1] = estimates[k]
     alone = np.array([not e for e in estimates])
     known = np.array([np.mean(e, axis=0) if e else np.full(4, np.nan) for e in estimates])
     for column in range(4):  # frames no pair saw: interpolate from their neighbours
@@ -178,7 +182,8 @@ def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm
     initial, alone = initial_path(pairs, spacing_m, matches.still)
     started = time.perf_counter()
     inliers = np.stack([np.asarray(p.inliers) for p in pairs])
-    result = solve_chain(initial, matches.rays_a, matches.rays_b, inliers, radius, config=chain)
+    result = solve_chain(initial, matches.rays_a, matches.rays_b, inliers, radius, config=chain,
+                         still=matches.still)
     seconds["chain"] = time.perf_counter() - started
     flags = frame_flags(np.asarray(result.poses.t)[:, 2], np.asarray(result.weak) | alone,
                         matches.still, spacing_m, odometry_tolerance)
