@@ -7,11 +7,11 @@ comparison is per iteration and per solve. Side by side: plain Gauss–Newton
 (``ChainGaussNewton`` with closed-form Jacobians, no Newton–CG refinement: the per-iteration
 number), the default (the same, but a solve that does not converge within ``max_steps`` is
 finished by steps refined towards the exact Newton step: long chains), the robust default
-(4 reweighting rounds, with the motion prior) and the same without the prior, the generic
-route (``optx.GaussNewton`` + the lineax block solver, Jacobian blocks from 12 coloured
-JVPs), optimistix's default Gauss-Newton (lineax's
-AutoLinearSolver: a dense QR, K ≤ 100 only: ~29 GB at K = 1000) and scipy (K ≤ 1000: it
-takes minutes beyond). Peak RSS is the process's high-water mark after each case.
+(4 reweighting rounds, with the motion prior and the noise calibration), the same without
+the calibration and without the prior, the generic route (``optx.GaussNewton`` + the lineax
+block solver, Jacobian blocks from 12 coloured JVPs), optimistix's default Gauss-Newton
+(lineax's AutoLinearSolver: a dense QR, K ≤ 100 only: ~29 GB at K = 1000) and scipy
+(K ≤ 1000: it takes minutes beyond). Peak RSS is the process's high-water mark after each case.
 
     python benchmarks/chain.py [--frames K ...] [--out FILE] [--json] [--no-scipy]
                                [--scipy-max-nfev N] [--repeat R]
@@ -55,6 +55,8 @@ PLAIN = dataclasses.replace(NEWTON, newton_iterations=0)
 GENERIC = dataclasses.replace(PLAIN, jacobian="coloured-jvp")
 # the robust default without its motion prior: what the prior costs
 ROBUST_NO_PRIOR = ChainConfig().without_motion_prior()
+# ... and without the noise calibration (its χ² of each frame's two pairs): what that costs
+ROBUST_UNCALIBRATED = ChainConfig(calibrate_noise=False)
 
 
 def peak_rss_mb() -> float:
@@ -162,6 +164,8 @@ def main(argv: list[str] | None = None) -> None:
                "jax_generic": time_jax(initial, rays_a, rays_b, mask, GENERIC, 1),
                "jax_robust_default": time_jax(initial, rays_a, rays_b, mask, ChainConfig(),
                                               args.repeat),
+               "jax_robust_uncalibrated": time_jax(initial, rays_a, rays_b, mask,
+                                                   ROBUST_UNCALIBRATED, args.repeat),
                "jax_robust_no_prior": time_jax(initial, rays_a, rays_b, mask, ROBUST_NO_PRIOR,
                                                args.repeat)}
         row["rss_after_jax_mb"] = peak_rss_mb()
@@ -201,7 +205,8 @@ def print_row(row: dict) -> None:
     print(f"K={row['frames']:5d}  jax GN plain: {cell('jax_plain')} | with Newton-CG: "
           f"{cell('jax_newton')} | generic (JVP blocks): "
           f"{cell('jax_generic')} | jax robust (4 rounds): {cell('jax_robust_default')} | "
-          f"the same without the motion prior: {cell('jax_robust_no_prior')} | "
+          f"without the noise calibration: {cell('jax_robust_uncalibrated')} | "
+          f"without the motion prior: {cell('jax_robust_no_prior')} | "
           f"optx dense QR: {cell('optx_dense_qr')} | scipy trf: {cell('scipy_trf')} | peak RSS "
           f"{max(row['rss_after_jax_mb'], row.get('rss_after_scipy_mb', 0)):.0f} MB", flush=True)
 
