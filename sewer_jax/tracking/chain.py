@@ -50,8 +50,17 @@ the relative pose of their two frames (at least its z shift and roll) undetermin
 first-difference prior ``w_k · s ⊙ (y[k+1] − y[k])`` on every pair keeps the correction of
 both frames alike, i.e. it keeps the initial relative pose (from the pair solver or the
 odometry's constant-velocity guess); its weight is tiny for good pairs and
-``weak_prior_weight`` for weak ones. A tiny Tikhonov term on every delta keeps the normal
-equations positive definite whatever the data, so a pair with 0 matches never gives NaN.
+``weak_prior_weight`` for weak ones. A still pair (the robot stood: ``solve_chain``'s
+``still``) has no matches either, but its two frames are known to share one pose: there the
+weight is ``still_prior_weight``, which holds their initial relative pose (the identity,
+as :func:`~sewer_jax.tracking.estimate.initial_path` starts them). A tiny Tikhonov term on every
+delta keeps the normal equations positive definite whatever the data, so a pair with 0
+matches never gives NaN.
+
+The matches' noise is calibrated (``calibrate_noise``): a pair's matches share errors that
+their residuals cannot show, so each round compares how far each frame's two pairs put it
+apart with what their residual noise predicts (:func:`frame_disagreement`), and weighs the
+motion prior and scales the covariances by the ratio (:func:`noise_inflation`).
 """
 
 from __future__ import annotations
@@ -107,8 +116,8 @@ class ChainConfig:
             motion costs as much as a residual of this many millimetres).
         still_prior_weight: the same prior's weight on still pairs (``solve_chain``'s
             ``still``: the robot stood, both frames show the wall from one place, and their
-            matches say nothing of where that is): it holds their poses together, so the
-            pairs before and after both locate them.
+            matches say nothing of where that is): it holds their initial relative pose
+            (start them at one pose), so the pairs before and after both locate them.
         tikhonov_weight: weight of a pull of every delta towards 0 (keeps ``JᵀJ`` positive
             definite whatever the data; tiny).
         jacobian: how each Gauss–Newton step gets ``JᵀJ``: ``"closed-form"``
@@ -1052,7 +1061,8 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
         radius: pipe radius, metres.
         config: see :class:`ChainConfig`.
         still: ``[K−1]``, true for pairs whose frames show the wall from the same place
-            (the robot stood; their poses are held together, ``still_prior_weight``).
+            (the robot stood; their initial relative pose is held, ``still_prior_weight``:
+            give both frames the same initial pose).
 
     Runs in float64 whatever the global setting. The work is O(K); the compiled functions
     are cached per shape and config.
