@@ -31,6 +31,7 @@ from common import write_results
 
 from sewer_jax import io
 from sewer_jax.config import load_config
+from sewer_jax.errors import ConfigError
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 from sewer_jax.tracking.estimate import estimate_poses, stage_configs
 from sewer_jax.tracking.evaluate import local_axis_truth, pose_errors
@@ -125,8 +126,11 @@ def main(argv: list[str] | None = None) -> None:
         except argparse.ArgumentTypeError as err:
             parser.error(str(err))
     variants = {"default": []} | {name: overrides.split(",") for name, overrides in args.variant}
-    for overrides in variants.values():
-        load_config(None, overrides)  # a bad key fails now, not after the first rendering
+    for name, overrides in variants.items():  # a bad key fails now, not after a rendering
+        try:
+            load_config(None, overrides)
+        except ConfigError as err:
+            parser.error(f"variant {name!r}: {err}")
     results: dict[str, dict[str, dict]] = {name: {} for name in variants}
     for name in args.only:
         folder = inspection(args.data, name, args.size)
