@@ -37,7 +37,9 @@ from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 
 K, M, RADIUS = 8, 40, 0.15
 #: the paper's objective: the matches alone (the motion prior off)
-PLAIN = ChainConfig().without_motion_prior()
+# The paper's objective: no motion prior, and no noise calibration (without the prior it only
+# scales the covariance; its own tests below): every test of the solver proper shares it.
+PLAIN = dataclasses.replace(ChainConfig().without_motion_prior(), calibrate_noise=False)
 
 
 def pose_errors(result_poses, truth):
@@ -367,12 +369,9 @@ def test_pairs_without_matches_are_bridged_and_flagged(noisy, empty_pairs, flagg
     assert np.flatnonzero(result.weak).tolist() == list(flagged)
     dt, dr = pose_errors(result.poses, truth)
     assert np.abs(dt).max() < 6.0 and np.abs(dr).max() < 1.5
-    # The gap shows in the uncertainty: the far side's z and roll lean on the prior only
-    # (compared at equal match noise: the two runs' noise calibrations differ a little).
+    # The gap shows in the uncertainty: the far side's z and roll lean on the prior only.
     clean = solve_chain(initial, rays_a, rays_b, noisy[3], RADIUS, config=PLAIN)
-    gapped, whole = (r.sigma[flagged[-1]:, [2, 5]] / np.sqrt(r.noise_inflation)
-                     for r in (result, clean))
-    assert np.all(gapped > 1.5 * whole)
+    assert np.all(result.sigma[flagged[-1]:, [2, 5]] > 1.5 * clean.sigma[flagged[-1]:, [2, 5]])
 
 
 def test_a_still_pair_holds_its_frames_together(noisy):
