@@ -886,7 +886,7 @@ def noise_inflation(chi2: jax.Array, valid: jax.Array) -> jax.Array:
     count = jnp.sum(valid)
     median = jnp.nanmedian(jnp.where(valid, chi2, jnp.nan))
     ok = (count >= _MIN_CALIBRATION_FRAMES) & jnp.isfinite(median)
-    return jnp.where(ok, jnp.maximum(jnp.where(ok, median, 0.0) / _CHI2_4_MEDIAN, 1.0), 1.0)
+    return jnp.where(ok, jnp.maximum(median / _CHI2_4_MEDIAN, 1.0), 1.0)
 
 
 def _robust_weight(norm_mm: jax.Array, scale_mm: jax.Array, loss: str) -> jax.Array:
