@@ -156,6 +156,9 @@ train:
   frrus_per_level: 3
   # seed of the initial weights and of the data order and flips
   seed: 0
+  # start from this model.frrn's weights instead of random ones (fine-tuning; 'shipped' = the
+  # bundled model); its architecture must match; a run with checkpoints resumes from them instead
+  init_from: ''
   # steps per metrics.jsonl record and progress line
   log_every: 10
   # steps between checkpoints (and one at the end)

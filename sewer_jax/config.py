@@ -303,6 +303,9 @@ class TrainConfig(Section):
     frrus_per_level: int = option(3, "FRRUs per resolution level", gt=0)
     seed: int = option(0, "seed of the initial weights and of the data order and flips",
                        ge=0)
+    init_from: str = option("", "start from this model.frrn's weights instead of random ones "
+                                "(fine-tuning; 'shipped' = the bundled model); its architecture "
+                                "must match; a run with checkpoints resumes from them instead")
     log_every: int = option(10, "steps per metrics.jsonl record and progress line", gt=0)
     checkpoint_every: int = option(200, "steps between checkpoints (and one at the end)",
                                    gt=0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -18,7 +19,8 @@ from sewer_jax.segment.checkpoint import load_model, save_model, shipped_checkpo
 from sewer_jax.segment.frrn import FRRN
 from sewer_jax.segment.loss import cross_entropy
 from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, compiled_train_step,
-                                     init_state, make_predict, optimizer, train)
+                                     init_state, make_predict, model_kwargs, optimizer,
+                                     start_from, train)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 TINY = dict(base_filters=4, residual_filters=2, frrus_per_level=1)
@@ -97,12 +99,39 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4]
     assert records[-1]["split"] == "val" and 0.0 <= records[-1]["miou"] <= 1.0
     assert meta_a["training"]["steps"] == 4 and meta_a["input_size"] == [32, 64]
+    # A long run ended early: lowering `steps` below the newest checkpoint exports it as is.
+    ended = train(tiny_config(dataset, steps=3), tmp_path / "resumed", progress=False)
+    assert ended.step == 4 and ended.val is not None
+    np.testing.assert_array_equal(jax_leaves(load_model(ended.model_file)[0])[0],
+                                  jax_leaves(b)[0])
     assert meta_a["model"] == {"num_classes": 9, "in_channels": 3, "wrap": True, **TINY}
 
 
-def jax_leaves(model):
-    import jax
+def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
+    first = train(tiny_config(dataset), tmp_path / "first", progress=False)
+    start, _ = load_model(first.model_file)
+    # One step at a negligible rate: the weights are the start's, not a fresh draw.
+    cfg = tiny_config(dataset, steps=1, learning_rate=1e-12, seed=5,
+                      init_from=str(first.model_file))
+    tuned = train(cfg, tmp_path / "tuned", progress=False)
+    model, meta = load_model(tuned.model_file)
+    params = [np.asarray(p) for p in jax.tree.leaves(nnx.state(model, nnx.Param))]
+    expected = [np.asarray(p) for p in jax.tree.leaves(nnx.state(start, nnx.Param))]
+    for x, y in zip(params, expected):
+        np.testing.assert_allclose(x, y, atol=1e-8)
+    fresh = train(tiny_config(dataset, steps=1, learning_rate=1e-12, seed=5),
+                  tmp_path / "fresh", progress=False)
+    drawn, _ = load_model(fresh.model_file)
+    assert not np.allclose(jax_leaves(drawn)[0], jax_leaves(start)[0])
+    origin = meta["training"]["init_from"]
+    assert origin["path"] == str(first.model_file) and origin["training"]["steps"] == 4
+    with pytest.raises(InputError, match="train.init_from") as err:
+        train(tiny_config(dataset, init_from=str(first.model_file), base_filters=6),
+              tmp_path / "mismatch", progress=False)
+    assert "base_filters" in str(err.value)
 
+
+def jax_leaves(model):
     return [np.asarray(leaf) for leaf in jax.tree.leaves(nnx.state(model))]
 
 
@@ -137,6 +166,11 @@ def test_shipped_checkpoint_loads_and_names_its_budget():
     assert meta["classes"] == list(CLASS_NAMES)
     assert meta["training"]["steps"] > 0 and "val" in meta
     assert isinstance(model, FRRN)
+    cfg = TrainConfig(init_from="shipped")  # the defaults' architecture is the shipped one
+    fresh = FRRN(**model_kwargs(cfg), rngs=nnx.Rngs(1))
+    origin = start_from(fresh, cfg)
+    assert origin["path"] == str(shipped_checkpoint()) and origin["training"]["steps"] > 0
+    np.testing.assert_array_equal(jax_leaves(fresh)[0], jax_leaves(model)[0])
 
 
 def test_cli_model_info_prints_the_layer_table(capsys):

@@ -19,6 +19,12 @@ taken for a finished one); ``train`` restores the newest one when it starts. At 
 trained model is exported with :func:`sewer_jax.segment.checkpoint.save_model` to
 ``OUT/model.frrn`` (parameters and batch statistics only, with the metadata inference needs).
 
+**Fine-tuning.** ``train.init_from`` starts from an exported model's weights and batch
+statistics (``shipped`` = the bundled one) instead of random ones, with fresh Adam moments and
+the step count at 0: a longer run on more walls, or on a user's own labelled pipes. The
+architecture must match the config's. The exported model records where it started (its
+``training.init_from``, with that model's own budget).
+
 **Logs.** ``OUT/metrics.jsonl`` has one record per ``log_every`` steps (loss, mIoU of the
 training batches since the last record, seconds per step) and one per evaluation on the val
 split (mIoU, per-class IoU); it is rewritten atomically, and records past the restored step
@@ -274,6 +280,9 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
           progress: bool = True, config_text: str | None = None) -> TrainResult:
     """Train (or continue training) into ``run_dir`` until ``cfg.steps``.
 
+    A run folder whose newest checkpoint is already at or past ``cfg.steps`` is evaluated
+    and exported as it stands: lowering ``steps`` ends a long run early.
+
     ``stop_after`` ends this call after that many steps (with a checkpoint) — a run split
     into chunks, or the interruption of the resume test. ``config_text`` is written to
     ``run_dir/config.yaml`` for the record.
@@ -294,6 +303,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         atomic_write_text(run_dir / "config.yaml", config_text)
 
     model = FRRN(**model_kwargs(cfg), rngs=nnx.Rngs(cfg.seed))
+    start_meta = start_from(model, cfg)
     tx = optimizer(cfg)
     graphdef, state = init_state(model, tx)
     manager = checkpoint_manager(run_dir, cfg)
@@ -331,6 +341,11 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
                                            copy=True), val_set, cfg)
             log.add({"step": step, "split": "val", **val})
             log.flush()
+    if first >= cfg.steps:  # already there (or past it: `steps` lowered to end a long run)
+        val = evaluate_split(nnx.merge(graphdef, state.params, state.batch_stats, copy=True),
+                             val_set, cfg)
+        log.add({"step": first, "split": "val", **val})
+        log.flush()
     bar.close()
     manager.wait_until_finished()
     manager.close()
@@ -338,12 +353,38 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     model = nnx.merge(graphdef, state.params, state.batch_stats, copy=True)
     step = int(state.step)
     model_file = run_dir / MODEL_FILE
-    save_model(model_file, model, training_meta(cfg, step, val))
+    save_model(model_file, model, training_meta(cfg, step, val, start_meta))
     return TrainResult(run_dir, model_file, step, first, time.perf_counter() - started, val)
 
 
-def training_meta(cfg: TrainConfig, step: int, val: dict | None) -> dict:
-    """What a checkpoint records beside the weights (SPEC §5 classes, input, budget)."""
+def start_from(model: FRRN, cfg: TrainConfig) -> dict | None:
+    """Load ``cfg.init_from``'s weights into ``model``; returns that model's metadata.
+
+    The weights are only the start: a run folder with checkpoints restores them over it.
+    """
+    if not cfg.init_from:
+        return None
+    from sewer_jax.segment.checkpoint import load_model, shipped_checkpoint
+
+    path = shipped_checkpoint() if cfg.init_from == "shipped" else Path(cfg.init_from)
+    start, meta = load_model(path)
+    if meta["model"] != model_kwargs(cfg):
+        differ = sorted(k for k in set(meta["model"]) | set(model_kwargs(cfg))
+                        if meta["model"].get(k) != model_kwargs(cfg).get(k))
+        raise InputError(f"{path} is an FRRN with {meta['model']}, the config asks for "
+                         f"{model_kwargs(cfg)} (differing: {', '.join(differ)})",
+                         key="train.init_from")
+    nnx.update(model, nnx.state(start))
+    return {"path": str(path), "training": meta.get("training"), "val": meta.get("val")}
+
+
+def training_meta(cfg: TrainConfig, step: int, val: dict | None,
+                  start: dict | None = None) -> dict:
+    """What a checkpoint records beside the weights (SPEC §5 classes, input, budget).
+
+    ``start`` is the model a fine-tuning run began from (its own budget, nested), so the
+    whole training history stays with the weights.
+    """
     return {"model": model_kwargs(cfg), "classes": list(seg_metrics.CLASS_NAMES),
             "input_size": list(cfg.size),
             "preprocessing": {"colour": "ycbcr", "window": seg_data.DEFAULT_WINDOW,
@@ -352,5 +393,6 @@ def training_meta(cfg: TrainConfig, step: int, val: dict | None) -> dict:
             "training": {"steps": step, "batch_size": cfg.batch_size,
                          "learning_rate": cfg.learning_rate, "loss": cfg.loss,
                          "bootstrap_fraction": cfg.bootstrap_fraction, "seed": cfg.seed,
-                         "dataset": str(cfg.dataset), "backend": jax.default_backend()},
+                         "dataset": str(cfg.dataset), "backend": jax.default_backend(),
+                         "init_from": start},
             "val": val}
