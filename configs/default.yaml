@@ -30,6 +30,14 @@ tracking:
   pair_inlier_mm: 1.5
   # RANSAC: minimal subsets fitted per pair
   ransac_hypotheses: 128
+  # RANSAC: a winner that puts min_inliers matches behind the wall has taken a body in front
+  # of it (a root) for the wall; those matches are refitted alone and the refit kept if it
+  # needs no hole and fits the odometer's step better
+  pair_second_opinion: true
+  # pair fits: weak pull of both cameras' tilts towards the axis (deg; 0 = none)
+  pair_start_tilt_deg: 3.0
+  # pair fits: weak pull of the lateral position towards the axis (fraction of the radius, 0 = none)
+  pair_start_lateral: 0.1
   # global chain: scale of the Cauchy loss in its last round (mm; 2-3x an inlier's residual noise)
   robust_scale_mm: 1.0
   # pairs with fewer inlier matches are weak: their frames are bridged from the neighbours and flagged

@@ -201,6 +201,15 @@ class TrackingConfig(Section):
     pair_inlier_mm: float = option(1.5, "RANSAC: a match fits a pair's poses when its two wall "
                                         "points are this close (mm on the wall)", gt=0)
     ransac_hypotheses: int = option(128, "RANSAC: minimal subsets fitted per pair", gt=0)
+    pair_second_opinion: bool = option(
+        True, "RANSAC: a winner that puts min_inliers matches behind the wall has taken a "
+              "body in front of it (a root) for the wall; those matches are refitted alone and "
+              "the refit kept if it needs no hole and fits the odometer's step better")
+    pair_start_tilt_deg: float = option(3.0, "pair fits: weak pull of both cameras' tilts "
+                                             "towards the axis (deg; 0 = none)", ge=0)
+    pair_start_lateral: float = option(0.1, "pair fits: weak pull of the lateral position "
+                                            "towards the axis (fraction of the radius; 0 = "
+                                            "none)", ge=0)
     robust_scale_mm: float = option(1.0, "global chain: scale of the Cauchy loss in its last "
                                          "round (mm; 2-3x an inlier's residual noise)", gt=0)
     min_inliers: int = option(12, "pairs with fewer inlier matches are weak: their frames are "

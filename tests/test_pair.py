@@ -11,7 +11,7 @@ from sewer_jax.geometry import Pose, rot_z
 from sewer_jax.synth import default_camera
 from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory
 from sewer_jax.tracking import to_spec_gauge
-from sewer_jax.tracking.pair import PairConfig, solve_pair
+from sewer_jax.tracking.pair import PairConfig, seen_behind_wall, solve_pair
 
 RADIUS = 0.15
 CAMERA = default_camera(1024)
@@ -62,18 +62,25 @@ def test_clean_pair_recovers_the_true_poses():
     result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS)
     lateral, rotation, axial = errors(result, truth)
     assert bool(result.ok) and int(result.inlier_count) >= 140
-    # One pair sees a narrow ring of wall, so lateral offset and tilt are correlated; the chain
-    # (each frame in two pairs) tightens this. Noise-free data is fitted exactly (next test).
-    assert lateral < 0.5 and rotation < 0.2 and axial < 0.2
+    # One pair sees a narrow ring of wall, so lateral offset and tilt are correlated (and the
+    # start's pull moves them, see the next test); the chain (each frame in two pairs)
+    # tightens this.
+    assert lateral < 0.7 and rotation < 0.2 and axial < 0.2
     assert float(result.rms_mm) < 0.5
 
 
 def test_noise_free_pair_is_solved_exactly():
     truth, a, b, rays_a, rays_b, _ = make_pair(0, noise_px=0.0)
-    result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS,
-                        config=PairConfig(gauss_newton_steps=20))
+    exact = PairConfig(gauss_newton_steps=20, start_tilt_deg=0.0)  # without the start's pull
+    result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS, config=exact)
     lateral, rotation, axial = errors(result, truth)
     assert lateral < 1e-6 and rotation < 1e-6 and axial < 1e-6
+    # The pull towards the axis moves the pair's weak tilt–lateral mode a little (the chain,
+    # which has no such pull, takes it out) and leaves the step alone.
+    pulled = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS,
+                        config=PairConfig(gauss_newton_steps=20))
+    lateral, rotation, axial = errors(pulled, truth)
+    assert 1e-3 < lateral < 0.4 and rotation < 0.1 and axial < 0.05
 
 
 @pytest.mark.parametrize("outliers, off_wall", [(0.3, 0.0), (0.1, 0.25)])
@@ -133,3 +140,57 @@ def test_one_sided_matches_never_put_the_camera_on_the_wall(seed):
     offsets = [np.hypot(*np.asarray(pose.t)[:2]) for pose in (result.pose_a, result.pose_b)]
     assert max(offsets) < config.max_offset * RADIUS
     assert float(result.rms_mm) > 0.05  # a real fit of noisy rays, not the degenerate one
+
+
+def layered_pair(seed, wall, body, body_offset_m, wall_arc_deg, body_arc_deg):
+    """Matches on the wall over ``wall_arc_deg`` and on a rigid body ``body_offset_m`` off it
+    (negative: in front, e.g. a root mass; positive: behind, the inside of a lateral seen
+    through its opening) over ``body_arc_deg``."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(seed)
+        truth = robot_trajectory(TrajectorySpec(count=2, seed=seed, tilt_deg=2.0))
+        poses = Pose(jnp.asarray(truth.R), jnp.asarray(truth.t))
+        theta = np.concatenate([rng.uniform(*np.radians(wall_arc_deg), wall),
+                                rng.uniform(*np.radians(body_arc_deg), body)])
+        offset = body_offset_m + rng.uniform(-0.001, 0.001, body)
+        radius = np.concatenate([np.full(wall, RADIUS), RADIUS + offset])
+        z = float(poses.t[1, 2]) + np.concatenate([rng.uniform(0.02, 0.12, wall),
+                                                   rng.uniform(0.04, 0.09, body)])
+        points = jnp.stack([radius * np.sin(theta), -radius * np.cos(theta), z], -1)
+        rays_a = observe(poses[0], points, rng, 0.3)
+        rays_b = observe(poses[1], points, rng, 0.3)
+        start_a = Pose(np.eye(3), np.array([0.0, 0.0, truth.t[0, 2]]))
+        start_b = Pose(np.eye(3), np.array([0.0, 0.0, truth.t[0, 2] + 0.05]))
+    return truth, start_a, start_b, rays_a, rays_b, np.arange(wall + body) < wall
+
+
+def test_a_root_mass_is_not_taken_for_the_wall():
+    # A root hanging 45 mm into the pipe over a quarter of it holds most matches, the plain
+    # wall elsewhere a few. A rigid body nearer than the wall moves like wall seen at another
+    # scale: its matches agree with one another on a step far too long.
+    truth, a, b, rays_a, rays_b, on_wall = layered_pair(4, 40, 160, -0.045, (150, 330), (0, 90))
+    mask = np.ones(len(rays_a), bool)
+    fooled = solve_pair(a, b, rays_a, rays_b, mask, RADIUS,
+                        config=PairConfig(second_opinion=False))
+    assert errors(fooled, truth)[2] > 5.0  # the root's motion: the step far too long
+    assert np.asarray(fooled.inliers)[~on_wall].mean() > 0.8
+    with jax.enable_x64(True):
+        hidden = seen_behind_wall(jnp.zeros(10), fooled.pose_a, fooled.pose_b,
+                                  jnp.asarray(rays_a), jnp.asarray(rays_b), RADIUS, PairConfig())
+    assert np.asarray(hidden)[on_wall].mean() > 0.8 and not np.asarray(hidden)[~on_wall].any()
+    result = solve_pair(a, b, rays_a, rays_b, mask, RADIUS)
+    lateral, rotation, axial = errors(result, truth)
+    assert axial < 1.0 and lateral < 3.0 and rotation < 1.0
+    inliers = np.asarray(result.inliers)
+    assert inliers[on_wall].mean() > 0.9 and inliers[~on_wall].mean() < 0.05
+
+
+def test_a_lateral_seen_through_its_opening_keeps_the_true_fit():
+    # The inside of a lateral, 40 mm behind the wall surface, textured and matched: those
+    # matches lie behind the wall under the true poses, but a refit of them alone moves with
+    # a step further from the odometer's, so the first fit stays.
+    truth, a, b, rays_a, rays_b, on_wall = layered_pair(5, 200, 60, 0.04, (60, 360), (0, 40))
+    result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS)
+    lateral, rotation, axial = errors(result, truth)
+    assert axial < 0.3 and lateral < 1.0 and rotation < 0.5
+    assert np.asarray(result.inliers)[on_wall].mean() > 0.9

@@ -7,6 +7,22 @@ the paper. Laterals, roots and deposits stand off the cylinder and break that mo
 fit runs inside RANSAC: many minimal subsets are fitted at once (``vmap``), the hypothesis with
 the most matches within ``inlier_mm`` on the wall wins, and it is refitted on its inliers.
 Everything is jitted, float64.
+
+Two additions to the paper's problem:
+
+- **A weak pull to the start.** Every fit carries a Gaussian prior on both cameras' tilts and
+  lateral positions, centred on the axis (``start_tilt_deg``, ``start_lateral`` × radius).
+  Matches on one side of the pipe leave those free to trade against each other and against
+  the step; matches all around outweigh the pull (it moves a clean pair's weak tilt–lateral
+  mode by a few tenths of a millimetre, which the global chain, without it, takes out).
+- **Nothing is seen behind the wall.** A rigid body in front of the wall — a root mass, a
+  deposit — moves like wall seen at another scale, and when it holds most of a pair's
+  matches RANSAC takes its motion. The matches on the real wall are then the ones the
+  winner puts behind the wall (:func:`seen_behind_wall`). Where there are ``min_inliers`` of
+  them, they are fitted alone, and that fit replaces the winner if it puts the winner's
+  matches in front of the wall and its step is nearer the odometer's (``second_opinion``).
+  A textured lateral seen through its opening also lies behind the wall, but with the true
+  step: the odometer keeps the first fit there.
 """
 
 from __future__ import annotations
@@ -39,6 +55,11 @@ class PairConfig:
     max_offset: float = 0.6         # plausible camera: within this fraction of the radius ...
     max_tilt_deg: float = 20.0      # ... tilted less than this ...
     max_step_change_m: float = 0.1  # ... and moved this close to the start (odometry)
+    behind_wall_mm: float = 20.0    # a match whose rays meet this far behind the wall ...
+    ray_gap_mm: float = 5.0         # ... and this close to each other is hidden by the wall
+    second_opinion: bool = True     # refit a winner's hidden matches (a root taken for wall)
+    start_tilt_deg: float = 3.0     # every fit's weak pull to the start: tilts (0 = none) ...
+    start_lateral: float = 0.1      # ... and lateral position, as a fraction of the radius
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,8 +90,11 @@ def _residuals(params, pose_a, pose_b, rays_a, rays_b, radius):
     return match_residuals(a, b, rays_a, rays_b, radius)  # [M, 3]
 
 
-def _gauss_newton(params, weights, pose_a, pose_b, rays_a, rays_b, radius, steps, damping):
-    """``steps`` damped Gauss–Newton steps on the weighted residuals (weights [M])."""
+def _gauss_newton(params, weights, pose_a, pose_b, rays_a, rays_b, radius, steps, damping,
+                  prior=None):
+    """``steps`` damped Gauss–Newton steps on the weighted residuals (weights [M]), with an
+    optional Gaussian prior of precision ``prior [10]`` (per mm² of residual) on the
+    parameters, centred on the start."""
     def step(_, params):
         def weighted(p):
             return (_residuals(p, pose_a, pose_b, rays_a, rays_b, radius)
@@ -78,9 +102,29 @@ def _gauss_newton(params, weights, pose_a, pose_b, rays_a, rays_b, radius, steps
         r = weighted(params)
         J = jax.jacfwd(weighted)(params)
         H = J.T @ J
+        g = J.T @ r
+        if prior is not None:
+            H, g = H + jnp.diag(prior), g + prior * params
         H = H + damping * (jnp.trace(H) + 1.0) * jnp.eye(PAIR_UNKNOWNS, dtype=H.dtype)
-        return params - jnp.linalg.solve(H, J.T @ r)
+        return params - jnp.linalg.solve(H, g)
     return jax.lax.fori_loop(0, steps, step, params)
+
+
+def _start_prior(config: PairConfig, radius) -> jax.Array | None:
+    """Precision of every fit's pull towards the start (axis + odometry), on the lateral
+    position and tilts of both cameras; the step and the roll stay free.
+
+    Matches on one side of the pipe leave the tilts and the lateral position of a pair free to
+    trade against each other and against the step (a camera 60 mm off the axis, tilted 14°,
+    fits them as well as the true one). The pull settles that mode; matches all around the
+    pipe outweigh it by far.
+    """
+    if config.start_tilt_deg <= 0 or config.start_lateral <= 0:
+        return None
+    tilt = jnp.full((), 1.0 / np.deg2rad(config.start_tilt_deg) ** 2, radius.dtype)
+    lateral = 1.0 / (config.start_lateral * radius) ** 2
+    zero = jnp.zeros((), radius.dtype)
+    return jnp.stack([tilt, tilt, lateral, lateral, tilt, tilt, zero, lateral, lateral, zero])
 
 
 def _distances(params, pose_a, pose_b, rays_a, rays_b, radius):
@@ -99,9 +143,40 @@ def _plausible(params, pose_a, pose_b, radius, config: PairConfig):
             & (step_change < config.max_step_change_m))
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig):
+def seen_behind_wall(params, pose_a, pose_b, rays_a, rays_b, radius, config: PairConfig):
+    """``bool [M]``: matches whose two rays meet (within ``ray_gap_mm``) more than
+    ``behind_wall_mm`` outside the cylinder under the pair's poses for ``params``.
+
+    A camera inside a pipe cannot see behind its wall (except through a hole: a lateral).
+    Poses that put many consistent matches there have taken a rigid body in front of the wall
+    — a root mass, a deposit — for the wall, at the scale that makes it look like one.
+    """
+    a, b = pair_poses(pose_a, pose_b, params)
+    da = rays_a @ a.R.T
+    db = rays_b @ b.R.T
+    da = da / jnp.linalg.norm(da, axis=-1, keepdims=True)
+    db = db / jnp.linalg.norm(db, axis=-1, keepdims=True)
+    # Closest points of the two rays (midpoint triangulation; the rays are unit vectors).
+    w = a.t - b.t
+    cos = jnp.sum(da * db, axis=-1)
+    wa, wb = da @ w, db @ w
+    den = jnp.maximum(1.0 - cos ** 2, 1e-12)
+    along_a = (cos * wb - wa) / den
+    along_b = (wb - cos * wa) / den
+    on_a = a.t + along_a[:, None] * da
+    on_b = b.t + along_b[:, None] * db
+    middle = 0.5 * (on_a + on_b)
+    behind_mm = 1000.0 * (jnp.hypot(middle[:, 0], middle[:, 1]) - radius)
+    gap_mm = 1000.0 * jnp.linalg.norm(on_a - on_b, axis=-1)
+    return ((behind_mm > config.behind_wall_mm) & (gap_mm < config.ray_gap_mm)
+            & (along_a > 0) & (along_b > 0))
+
+
+def _ransac(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig):
+    """The most-supported plausible hypothesis among ``mask``'s matches, refitted on its
+    inliers; and whether any hypothesis was plausible."""
     count = rays_a.shape[0]
+    prior = _start_prior(config, radius)
     start = jnp.zeros(PAIR_UNKNOWNS, rays_a.dtype)
     # Minimal subsets drawn among the valid matches only (Gumbel top-k = sampling without
     # replacement, static shapes).
@@ -115,7 +190,7 @@ def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig
         # times the work for the same result.
         params = _gauss_newton(start, jnp.ones(config.sample_size, rays_a.dtype), pose_a, pose_b,
                                rays_a[chosen], rays_b[chosen], radius, config.hypothesis_steps,
-                               config.damping)
+                               config.damping, prior)
         support = jnp.sum(mask & (_distances(params, pose_a, pose_b, rays_a, rays_b, radius)
                                   < config.inlier_mm))
         return params, jnp.where(_plausible(params, pose_a, pose_b, radius, config), support, -1)
@@ -127,11 +202,56 @@ def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig
         inliers = mask & (_distances(best, pose_a, pose_b, rays_a, rays_b, radius)
                           < config.inlier_mm)
         refit = _gauss_newton(best, inliers.astype(rays_a.dtype), pose_a, pose_b, rays_a, rays_b,
-                              radius, config.gauss_newton_steps, config.damping)
+                              radius, config.gauss_newton_steps, config.damping, prior)
         # Matches on one side of the pipe only leave the fit nearly degenerate, and the refit
         # can slide off to a camera on the wall, where every ray meets it at the camera
         # itself and all residuals vanish: keep the last plausible fit instead.
         best = jnp.where(_plausible(refit, pose_a, pose_b, radius, config), refit, best)
+    return best, found
+
+
+def _step_m(params, pose_a, pose_b):
+    a, b = pair_poses(pose_a, pose_b, params)
+    return b.t[2] - a.t[2]
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig):
+    best, found = _ransac(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config)
+    second_key = jax.random.fold_in(key, 1)
+
+    def inliers_of(params):
+        return mask & (_distances(params, pose_a, pose_b, rays_a, rays_b, radius)
+                       < config.inlier_mm)
+
+    def hidden_by(params, inliers):
+        return mask & ~inliers & seen_behind_wall(params, pose_a, pose_b, rays_a, rays_b,
+                                                  radius, config)
+
+    # A winner that needs many matches behind the wall has most likely fitted a body in front
+    # of it (see seen_behind_wall): those matches are then the wall. Fit them alone, and take
+    # that fit when it puts the winner's matches in front of the wall (no hole needed) and
+    # agrees better with the odometer's step — two independent signs, so that a textured
+    # lateral seen through its opening (also behind the wall, but with the true step) keeps
+    # the first fit.
+    first_inliers = inliers_of(best)
+    hidden = hidden_by(best, first_inliers)
+    hidden_count = jnp.sum(hidden)
+
+    def second_opinion(_):
+        other, other_found = _ransac(pose_a, pose_b, rays_a, rays_b, hidden, radius, second_key,
+                                     config)
+        other_inliers = inliers_of(other)
+        odometer = pose_b.t[2] - pose_a.t[2]
+        closer = (jnp.abs(_step_m(other, pose_a, pose_b) - odometer)
+                  < jnp.abs(_step_m(best, pose_a, pose_b) - odometer))
+        take = (other_found & (jnp.sum(other_inliers) >= config.min_inliers)
+                & (jnp.sum(hidden_by(other, other_inliers)) * 4 <= hidden_count) & closer)
+        return jnp.where(take, other, best)
+
+    if config.second_opinion:
+        best = jax.lax.cond(hidden_count >= config.min_inliers, second_opinion, lambda _: best,
+                            None)
     distances = _distances(best, pose_a, pose_b, rays_a, rays_b, radius)
     inliers = mask & (distances < config.inlier_mm) & found
     n = jnp.sum(inliers)
