@@ -11,7 +11,8 @@ Everything is jitted, float64.
 Two additions to the paper's problem:
 
 - **A weak pull to the start.** Every fit carries a Gaussian prior on both cameras' tilts and
-  lateral positions, centred on the axis (``start_tilt_deg``, ``start_lateral`` × radius).
+  lateral positions, centred on the start poses — the axis, where the tracking calls it
+  (``start_tilt_deg``, ``start_lateral`` × radius).
   Matches on one side of the pipe leave those free to trade against each other and against
   the step; matches all around outweigh the pull (it moves a clean pair's weak tilt–lateral
   mode by a few tenths of a millimetre, which the global chain, without it, takes out).
