@@ -394,6 +394,7 @@ def test_a_still_pair_holds_its_frames_together(noisy):
     t, R = np.asarray(result.poses.t), np.asarray(result.poses.R)
     assert np.abs(t[4] - t[3]).max() * 1000 < 0.01
     assert np.degrees(np.abs(R[4] - R[3]).max()) < 0.005
+    assert not result.weak.any()  # the empty still pair is held, not bridged
     assert np.abs(dt).max() < 2 * np.abs(clean_dt).max() + 0.1
     assert np.abs(dr).max() < 2 * np.abs(clean_dr).max() + 0.01
     with pytest.raises(ValueError, match="still of shape"):

@@ -82,6 +82,7 @@ def test_duplicated_frame_is_still_flagged_and_does_not_move(drive):
     estimate = _estimate(ins, frames[:3] + [frames[2]] + frames[3:5])  # frame 2 stored twice
     assert estimate.matches.still.tolist() == [False, False, True, False, False]
     assert estimate.flags["still"].tolist() == [False, False, False, True, False, False]
+    assert not estimate.flags["bridged"][2:4].any()  # held by the still prior, not bridged
     assert estimate.flagged[3] and not estimate.flagged[0]
     t, R = np.asarray(estimate.poses.t), np.asarray(estimate.poses.R)
     assert np.abs(t[3] - t[2]).max() < 1e-5 and np.abs(R[3] - R[2]).max() < 1e-4  # one pose

@@ -243,7 +243,8 @@ class ChainResult:
         noise_inflation: the variance inflation ``λ`` of the matches (1 when
             ``calibrate_noise`` is off or too few frames have two good pairs); the
             covariance is ``λ σ̂²`` times the normal equations' inverse.
-        weak: frames touching a weak pair ``[K]`` (their pose leans on the prior).
+        weak: frames touching a weak pair ``[K]`` (too few inliers, not still: their pose
+            leans on the prior).
         iterations: Gauss-Newton steps over all rounds.
         cost: the final objective ``½‖r‖²`` (weighted residuals and priors, mm²).
         converged: whether every round's solve met its tolerance within ``max_steps``.
@@ -976,7 +977,8 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     touching = lambda v: jnp.zeros(count, v.dtype).at[:-1].add(v).at[1:].add(v)  # noqa: E731
     inliers = touching(pair_inliers)
     rms = jnp.sqrt(touching(pair_sq) / (3.0 * jnp.maximum(inliers, 1.0)))
-    weak_pair = (pair_inliers < config.min_inliers).astype(y.dtype)
+    # A still pair has no matches but is held by its own prior: not weak (not bridged).
+    weak_pair = ((pair_inliers < config.min_inliers) & (problem.still <= 0)).astype(y.dtype)
     weak = touching(weak_pair) > 0
 
     residuals = chain_residuals(y, problem)
