@@ -71,7 +71,8 @@ def test_clean_pair_recovers_the_true_poses():
 
 def test_noise_free_pair_is_solved_exactly():
     truth, a, b, rays_a, rays_b, _ = make_pair(0, noise_px=0.0)
-    exact = PairConfig(gauss_newton_steps=20, start_tilt_deg=0.0)  # without the start's pull
+    exact = PairConfig(gauss_newton_steps=20, start_tilt_deg=0.0,
+                       start_lateral=0.0)  # without the start's pull
     result = solve_pair(a, b, rays_a, rays_b, np.ones(len(rays_a), bool), RADIUS, config=exact)
     lateral, rotation, axial = errors(result, truth)
     assert lateral < 1e-6 and rotation < 1e-6 and axial < 1e-6

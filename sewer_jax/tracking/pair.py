@@ -120,11 +120,12 @@ def _start_prior(config: PairConfig, radius) -> jax.Array | None:
     fits them as well as the true one). The pull settles that mode; matches all around the
     pipe outweigh it by far.
     """
-    if config.start_tilt_deg <= 0 or config.start_lateral <= 0:
+    if config.start_tilt_deg <= 0 and config.start_lateral <= 0:
         return None
-    tilt = jnp.full((), 1.0 / np.deg2rad(config.start_tilt_deg) ** 2, radius.dtype)
-    lateral = 1.0 / (config.start_lateral * radius) ** 2
     zero = jnp.zeros((), radius.dtype)
+    tilt = (jnp.full((), 1.0 / np.deg2rad(config.start_tilt_deg) ** 2, radius.dtype)
+            if config.start_tilt_deg > 0 else zero)
+    lateral = 1.0 / (config.start_lateral * radius) ** 2 if config.start_lateral > 0 else zero
     return jnp.stack([tilt, tilt, lateral, lateral, tilt, tilt, zero, lateral, lateral, zero])
 
 
