@@ -1,4 +1,5 @@
-# Reproduces the segmentation model shipped in sewer_jax/segment/models/frrn-synthetic.frrn:
+# Stage 1 of the segmentation model shipped in sewer_jax/segment/models/frrn-synthetic.frrn
+# (stage 2: configs/train_synthetic_finetune.yaml, from this run's model.frrn):
 #   sewer-jax synth-dataset data/synthetic --walls 10 --seed 0 --length-m 12
 #   sewer-jax train configs/train_synthetic.yaml          (run again to resume)
 # The shipped model is a CPU budget (1501 steps, see README "Segmentation"); on a GPU raise
