@@ -319,6 +319,14 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     losses: list[float] = []
     window_start = time.perf_counter()
     val = None
+
+    def evaluate_and_log(state: TrainState, step: int) -> dict:
+        result = evaluate_split(nnx.merge(graphdef, state.params, state.batch_stats, copy=True),
+                                val_set, cfg)
+        log.add({"step": step, "split": "val", **result})
+        log.flush()
+        return result
+
     for images, labels in batches_from(train_set, cfg, first, last):
         state, loss, pred = train_step(state, images, labels)
         losses.append(float(loss))
@@ -337,15 +345,9 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         if step % cfg.checkpoint_every == 0 or step == last:
             save_checkpoint(manager, state)
         if step == cfg.steps or (cfg.eval_every and step % cfg.eval_every == 0):
-            val = evaluate_split(nnx.merge(graphdef, state.params, state.batch_stats,
-                                           copy=True), val_set, cfg)
-            log.add({"step": step, "split": "val", **val})
-            log.flush()
+            val = evaluate_and_log(state, step)
     if first >= cfg.steps:  # already there (or past it: `steps` lowered to end a long run)
-        val = evaluate_split(nnx.merge(graphdef, state.params, state.batch_stats, copy=True),
-                             val_set, cfg)
-        log.add({"step": first, "split": "val", **val})
-        log.flush()
+        val = evaluate_and_log(state, first)
     bar.close()
     manager.wait_until_finished()
     manager.close()
@@ -368,11 +370,12 @@ def start_from(model: FRRN, cfg: TrainConfig) -> dict | None:
 
     path = shipped_checkpoint() if cfg.init_from == "shipped" else Path(cfg.init_from)
     start, meta = load_model(path)
-    if meta["model"] != model_kwargs(cfg):
-        differ = sorted(k for k in set(meta["model"]) | set(model_kwargs(cfg))
-                        if meta["model"].get(k) != model_kwargs(cfg).get(k))
+    wanted = model_kwargs(cfg)
+    if meta["model"] != wanted:
+        differ = sorted(k for k in set(meta["model"]) | set(wanted)
+                        if meta["model"].get(k) != wanted.get(k))
         raise InputError(f"{path} is an FRRN with {meta['model']}, the config asks for "
-                         f"{model_kwargs(cfg)} (differing: {', '.join(differ)})",
+                         f"{wanted} (differing: {', '.join(differ)})",
                          key="train.init_from")
     nnx.update(model, nnx.state(start))
     return {"path": str(path), "training": meta.get("training"), "val": meta.get("val")}

@@ -133,6 +133,10 @@ def _distances(params, pose_a, pose_b, rays_a, rays_b, radius):
     return jnp.linalg.norm(_residuals(params, pose_a, pose_b, rays_a, rays_b, radius), axis=-1)
 
 
+def _inliers(params, pose_a, pose_b, rays_a, rays_b, mask, radius, config: PairConfig):
+    return mask & (_distances(params, pose_a, pose_b, rays_a, rays_b, radius) < config.inlier_mm)
+
+
 def _plausible(params, pose_a, pose_b, radius, config: PairConfig):
     """Whether a hypothesis describes a robot in the pipe: a subset fit can run off to a
     degenerate solution (e.g. a camera outside the wall) that happens to fit a few matches."""
@@ -201,8 +205,7 @@ def _ransac(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfi
     best = params[jnp.argmax(support)]
     found = jnp.max(support) >= 0  # some hypothesis was plausible
     for _ in range(config.refits):
-        inliers = mask & (_distances(best, pose_a, pose_b, rays_a, rays_b, radius)
-                          < config.inlier_mm)
+        inliers = _inliers(best, pose_a, pose_b, rays_a, rays_b, mask, radius, config)
         refit = _gauss_newton(best, inliers.astype(rays_a.dtype), pose_a, pose_b, rays_a, rays_b,
                               radius, config.gauss_newton_steps, config.damping, prior)
         # Matches on one side of the pipe only leave the fit nearly degenerate, and the refit
@@ -217,43 +220,44 @@ def _step_m(params, pose_a, pose_b):
     return b.t[2] - a.t[2]
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig):
-    best, found = _ransac(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config)
-    second_key = jax.random.fold_in(key, 1)
+def _second_opinion(best, pose_a, pose_b, rays_a, rays_b, mask, radius, key,
+                    config: PairConfig):
+    """``best``, or the fit of the matches it puts behind the wall where that fit is the wall.
 
-    def inliers_of(params):
-        return mask & (_distances(params, pose_a, pose_b, rays_a, rays_b, radius)
-                       < config.inlier_mm)
+    A winner that needs many matches behind the wall has most likely fitted a body in front
+    of it (see seen_behind_wall): those matches are then the wall. Fit them alone, and take
+    that fit when it puts the winner's matches in front of the wall (no hole needed) and
+    agrees better with the odometer's step — two independent signs, so that a textured
+    lateral seen through its opening (also behind the wall, but with the true step) keeps
+    the first fit.
+    """
+    def hidden_by(params):
+        inliers = _inliers(params, pose_a, pose_b, rays_a, rays_b, mask, radius, config)
+        behind = seen_behind_wall(params, pose_a, pose_b, rays_a, rays_b, radius, config)
+        return inliers, mask & ~inliers & behind
 
-    def hidden_by(params, inliers):
-        return mask & ~inliers & seen_behind_wall(params, pose_a, pose_b, rays_a, rays_b,
-                                                  radius, config)
-
-    # A winner that needs many matches behind the wall has most likely fitted a body in front
-    # of it (see seen_behind_wall): those matches are then the wall. Fit them alone, and take
-    # that fit when it puts the winner's matches in front of the wall (no hole needed) and
-    # agrees better with the odometer's step — two independent signs, so that a textured
-    # lateral seen through its opening (also behind the wall, but with the true step) keeps
-    # the first fit.
-    first_inliers = inliers_of(best)
-    hidden = hidden_by(best, first_inliers)
+    hidden = hidden_by(best)[1]
     hidden_count = jnp.sum(hidden)
 
-    def second_opinion(_):
-        other, other_found = _ransac(pose_a, pose_b, rays_a, rays_b, hidden, radius, second_key,
-                                     config)
-        other_inliers = inliers_of(other)
+    def refit(_):
+        other, other_found = _ransac(pose_a, pose_b, rays_a, rays_b, hidden, radius, key, config)
+        other_inliers, other_hidden = hidden_by(other)
         odometer = pose_b.t[2] - pose_a.t[2]
         closer = (jnp.abs(_step_m(other, pose_a, pose_b) - odometer)
                   < jnp.abs(_step_m(best, pose_a, pose_b) - odometer))
         take = (other_found & (jnp.sum(other_inliers) >= config.min_inliers)
-                & (jnp.sum(hidden_by(other, other_inliers)) * 4 <= hidden_count) & closer)
+                & (jnp.sum(other_hidden) * 4 <= hidden_count) & closer)
         return jnp.where(take, other, best)
 
+    return jax.lax.cond(hidden_count >= config.min_inliers, refit, lambda _: best, None)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _solve(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config: PairConfig):
+    best, found = _ransac(pose_a, pose_b, rays_a, rays_b, mask, radius, key, config)
     if config.second_opinion:
-        best = jax.lax.cond(hidden_count >= config.min_inliers, second_opinion, lambda _: best,
-                            None)
+        best = _second_opinion(best, pose_a, pose_b, rays_a, rays_b, mask, radius,
+                               jax.random.fold_in(key, 1), config)
     distances = _distances(best, pose_a, pose_b, rays_a, rays_b, radius)
     inliers = mask & (distances < config.inlier_mm) & found
     n = jnp.sum(inliers)
