@@ -6,6 +6,8 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo-out
 PYTEST_ARGS ?=
+# Test processes (pytest-xdist, whole files per worker); 0 runs the suite in this process.
+TEST_WORKERS ?= 2
 
 .PHONY: demo test bench install clean
 
@@ -21,7 +23,7 @@ demo: $(STAMP)
 	$(BIN)/sewer-jax demo --out $(DEMO_OUT)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/unroll.py --json benchmarks/results/unroll.json
