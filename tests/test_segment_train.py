@@ -110,10 +110,14 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
 def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
     first = train(tiny_config(dataset), tmp_path / "first", progress=False)
     start, _ = load_model(first.model_file)
-    # One step at a negligible rate: the weights are the start's, not a fresh draw.
-    cfg = tiny_config(dataset, steps=1, learning_rate=1e-12, seed=5,
+    # Two steps at a negligible rate: the weights are the start's, not a fresh draw.
+    cfg = tiny_config(dataset, steps=2, learning_rate=1e-12, seed=5,
                       init_from=str(first.model_file))
+    train(cfg, tmp_path / "tuned", stop_after=1, progress=False)
+    # The resumed run takes its weights from its checkpoint and its origin from its record.
+    moved = first.model_file.rename(first.model_file.with_name("moved.frrn"))
     tuned = train(cfg, tmp_path / "tuned", progress=False)
+    assert tuned.resumed_from == 1
     model, meta = load_model(tuned.model_file)
     params = [np.asarray(p) for p in jax.tree.leaves(nnx.state(model, nnx.Param))]
     expected = [np.asarray(p) for p in jax.tree.leaves(nnx.state(start, nnx.Param))]
@@ -126,7 +130,7 @@ def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
     origin = meta["training"]["init_from"]
     assert origin["path"] == str(first.model_file) and origin["training"]["steps"] == 4
     with pytest.raises(InputError, match="train.init_from") as err:
-        train(tiny_config(dataset, init_from=str(first.model_file), base_filters=6),
+        train(tiny_config(dataset, init_from=str(moved), base_filters=6),
               tmp_path / "mismatch", progress=False)
     assert "base_filters" in str(err.value)
 

@@ -22,8 +22,10 @@ trained model is exported with :func:`sewer_jax.segment.checkpoint.save_model` t
 **Fine-tuning.** ``train.init_from`` starts from an exported model's weights and batch
 statistics (``shipped`` = the bundled one) instead of random ones, with fresh Adam moments and
 the step count at 0: a longer run on more walls, or on a user's own labelled pipes. The
-architecture must match the config's. The exported model records where it started (its
-``training.init_from``, with that model's own budget).
+architecture must match the config's. The run records where it started in ``OUT/start.json``
+when it begins, and the exported model carries that record (its ``training.init_from``, with
+that model's own budget). A resumed run takes its weights from its checkpoint and its origin
+from ``start.json``: ``init_from`` is not read again, so the start file may be gone or replaced.
 
 **Logs.** ``OUT/metrics.jsonl`` has one record per ``log_every`` steps (loss, mIoU of the
 training batches since the last record, seconds per step) and one per evaluation on the val
@@ -65,6 +67,7 @@ from sewer_jax.segment.loss import bootstrapped_cross_entropy, cross_entropy
 MODEL_FILE = "model.frrn"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
+START_FILE = "start.json"
 
 
 class TrainState(NamedTuple):
@@ -303,10 +306,14 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         atomic_write_text(run_dir / "config.yaml", config_text)
 
     model = FRRN(**model_kwargs(cfg), rngs=nnx.Rngs(cfg.seed))
-    start_meta = start_from(model, cfg)
+    manager = checkpoint_manager(run_dir, cfg)
+    if manager.latest_step() is None:
+        start_meta = start_from(model, cfg)
+        atomic_write_text(run_dir / START_FILE, json.dumps({"init_from": start_meta}, indent=1))
+    else:
+        start_meta = recorded_start(run_dir)
     tx = optimizer(cfg)
     graphdef, state = init_state(model, tx)
-    manager = checkpoint_manager(run_dir, cfg)
     restored = restore_latest(manager, state)
     state = restored if restored is not None else state
     first = int(state.step)
@@ -379,6 +386,20 @@ def start_from(model: FRRN, cfg: TrainConfig) -> dict | None:
                          key="train.init_from")
     nnx.update(model, nnx.state(start))
     return {"path": str(path), "training": meta.get("training"), "val": meta.get("val")}
+
+
+def recorded_start(run_dir: Path) -> dict | None:
+    """The origin a run recorded when it began (``start.json``; None for a fresh start).
+
+    A run folder from before the record existed has no origin to report."""
+    path = run_dir / START_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())["init_from"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(f"{path} is not a training run's start record ({err})",
+                         file=path) from None
 
 
 def training_meta(cfg: TrainConfig, step: int, val: dict | None,
