@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -175,6 +176,12 @@ def test_shipped_checkpoint_loads_and_names_its_budget():
     origin = start_from(fresh, cfg)
     assert origin["path"] == str(shipped_checkpoint()) and origin["training"]["steps"] > 0
     np.testing.assert_array_equal(jax_leaves(fresh)[0], jax_leaves(model)[0])
+    # Without wrap padding (the ablation's other arm): the same weights, no mismatch.
+    unwrapped = dataclasses.replace(cfg, wrap=False)
+    plain = FRRN(**model_kwargs(unwrapped), rngs=nnx.Rngs(1))
+    assert start_from(plain, unwrapped) is not None and not plain.wrap
+    for x, y in zip(jax_leaves(plain), jax_leaves(model)):
+        np.testing.assert_array_equal(x, y)
 
 
 def test_cli_model_info_prints_the_layer_table(capsys):

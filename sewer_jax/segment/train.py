@@ -369,6 +369,9 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
 def start_from(model: FRRN, cfg: TrainConfig) -> dict | None:
     """Load ``cfg.init_from``'s weights into ``model``; returns that model's metadata.
 
+    The architecture must match the config's, except for ``wrap`` (padding only: the same
+    weights), so the wrap ablation can fine-tune one start both ways.
+
     The weights are only the start: a run folder with checkpoints restores them over it.
     """
     if not cfg.init_from:
@@ -378,9 +381,10 @@ def start_from(model: FRRN, cfg: TrainConfig) -> dict | None:
     path = shipped_checkpoint() if cfg.init_from == "shipped" else Path(cfg.init_from)
     start, meta = load_model(path)
     wanted = model_kwargs(cfg)
-    if meta["model"] != wanted:
-        differ = sorted(k for k in set(meta["model"]) | set(wanted)
-                        if meta["model"].get(k) != wanted.get(k))
+    # The padding at the seam (wrap) holds no weights: a wrap model may go on without it.
+    differ = sorted(k for k in set(meta["model"]) | set(wanted)
+                    if k != "wrap" and meta["model"].get(k) != wanted.get(k))
+    if differ:
         raise InputError(f"{path} is an FRRN with {meta['model']}, the config asks for "
                          f"{wanted} (differing: {', '.join(differ)})",
                          key="train.init_from")
