@@ -235,3 +235,13 @@ def test_default_yaml_documents_every_option():
             (index,) = [i for i, line in enumerate(lines) if re.match(rf"\s+{key}:", line)]
             comment = lines[index - 1].strip()
             assert comment.startswith("#") and len(comment) > 10, f"{section}.{key} undocumented"
+
+
+def test_every_shipped_config_loads():
+    """The training configs the README and RESULTS name are valid configs (keys, types)."""
+    names = sorted(p.name for p in DEFAULT_YAML.parent.glob("*.yaml"))
+    assert "train_synthetic.yaml" in names and len(names) >= 3
+    for name in names:
+        cfg = load_config(DEFAULT_YAML.parent / name)
+        if name.startswith("train_"):
+            assert cfg.train.dataset and cfg.train.steps > 0, name
