@@ -21,7 +21,7 @@ from sewer_jax.segment.frrn import FRRN
 from sewer_jax.segment.loss import cross_entropy
 from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, compiled_train_step,
                                      init_state, make_predict, model_kwargs, optimizer,
-                                     start_from, train)
+                                     recorded_start, start_from, train)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 TINY = dict(base_filters=4, residual_filters=2, frrus_per_level=1)
@@ -134,6 +134,13 @@ def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
         train(tiny_config(dataset, init_from=str(moved), base_filters=6),
               tmp_path / "mismatch", progress=False)
     assert "base_filters" in str(err.value)
+
+
+def test_a_broken_start_record_is_named(tmp_path):
+    assert recorded_start(tmp_path) is None  # a run from before the record: no origin
+    (tmp_path / "start.json").write_text("{not json")
+    with pytest.raises(InputError, match="start.json: init_from: not a training run's start"):
+        recorded_start(tmp_path)
 
 
 def jax_leaves(model):

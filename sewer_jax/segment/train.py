@@ -402,8 +402,9 @@ def recorded_start(run_dir: Path) -> dict | None:
     try:
         return json.loads(path.read_text())["init_from"]
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise InputError(f"{path} is not a training run's start record ({err})",
-                         file=path) from None
+        raise InputError(f"not a training run's start record ({err}); a run folder "
+                         "resumes with the start.json it began with", file=path,
+                         key="init_from") from None
 
 
 def training_meta(cfg: TrainConfig, step: int, val: dict | None,
