@@ -20,15 +20,16 @@ from pathlib import Path
 from common import write_results
 
 
-def with_padding(model, meta: dict, wrap: bool):
-    """``model``'s weights in an FRRN whose convolutions pad the seam circularly or not."""
+def with_padding(model, architecture: dict, wrap: bool):
+    """``model`` (an FRRN built with ``architecture``), its weights in an FRRN whose
+    convolutions pad the seam circularly (``wrap``) or with zeros."""
     from flax import nnx
 
     from sewer_jax.segment.frrn import FRRN
 
-    if bool(meta["model"].get("wrap", True)) == wrap:
+    if model.wrap == wrap:
         return model
-    rebuilt = FRRN(**{**meta["model"], "wrap": wrap}, rngs=nnx.Rngs(0))
+    rebuilt = FRRN(**{**architecture, "wrap": wrap}, rngs=nnx.Rngs(0))
     nnx.update(rebuilt, nnx.state(model))
     rebuilt.eval()
     return rebuilt
@@ -60,9 +61,9 @@ def main(argv=None) -> dict:
     rows = []
     for path in args.model or [shipped_checkpoint()]:
         model, meta = load_model(path)
-        trained_wrap = bool(meta["model"].get("wrap", True))
+        trained_wrap = bool(model.wrap)
         for wrap in (trained_wrap, not trained_wrap):
-            scores = score(with_padding(model, meta, wrap), dataset, args.seam_px)
+            scores = score(with_padding(model, meta["model"], wrap), dataset, args.seam_px)
             rows.append({"model": str(path), "trained_wrap": trained_wrap, "wrap": wrap,
                          **scores})
     print(f"{args.dataset} split {args.split} ({len(dataset)} chunks), mean IoU; "
