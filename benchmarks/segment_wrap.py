@@ -1,15 +1,20 @@
-"""The wrap ablation: segmentation at the seam with and without wrap-around padding.
+"""Ablations of the FRRN's weightless options: wrap padding at the seam, batch-norm statistics.
 
-Each model given is scored on a dataset split (SPEC §7) twice: with the padding it was trained
-with, and with the other one — the same weights, every convolution and pooling rebuilt with
-circular (``wrap``) or zero (``no wrap``) padding across the seam. The columns within
-``--seam-px`` of the seam (column 0 meets column W−1) are scored apart from the interior.
+Each model given is scored on a dataset split (SPEC §7) twice: as it was trained, and with
+the option ``--vary`` names switched — the same weights in a rebuilt FRRN
+(:func:`sewer_jax.segment.frrn.with_options`). The columns within ``--seam-px`` of the seam
+(column 0 meets column W−1) are scored apart from the interior.
 
+``--vary wrap`` (the default): every convolution pads the seam circularly or with zeros.
 Switching the padding at inference shows what the seam's neighbours are worth to a model
 trained with them; the full ablation is a second model trained without wrap on the same budget
 (``train.wrap: false``), scored here beside the first: pass both.
 
-    python benchmarks/segment_wrap.py DATASET [--split val] [--model P ...] [--json FILE]
+``--vary per_image_statistics``: every batch norm normalises by running averages or by each
+image's own statistics (``train.per_image_statistics``).
+
+    python benchmarks/segment_wrap.py DATASET [--split val] [--model P ...]
+        [--vary wrap|per_image_statistics] [--json FILE]
 """
 
 from __future__ import annotations
@@ -19,20 +24,9 @@ from pathlib import Path
 
 from common import write_results
 
-
-def with_padding(model, architecture: dict, wrap: bool):
-    """``model`` (an FRRN built with ``architecture``), its weights in an FRRN whose
-    convolutions pad the seam circularly (``wrap``) or with zeros."""
-    from flax import nnx
-
-    from sewer_jax.segment.frrn import FRRN
-
-    if model.wrap == wrap:
-        return model
-    rebuilt = FRRN(**{**architecture, "wrap": wrap}, rngs=nnx.Rngs(0))
-    nnx.update(rebuilt, nnx.state(model))
-    rebuilt.eval()
-    return rebuilt
+# How each value of an option is printed: (trained, used at inference).
+SETTING_NAMES = {"wrap": {True: "wrap", False: "zeros"},
+                 "per_image_statistics": {True: "image", False: "running"}}
 
 
 def score(model, dataset, seam_px: int) -> dict:
@@ -48,35 +42,39 @@ def score(model, dataset, seam_px: int) -> dict:
 def main(argv=None) -> dict:
     from sewer_jax.segment.checkpoint import load_model, shipped_checkpoint
     from sewer_jax.segment.data import SegmentationDataset
+    from sewer_jax.segment.frrn import with_options
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--split", default="val")
     parser.add_argument("--model", type=Path, nargs="+", help="model files (default: shipped)")
+    parser.add_argument("--vary", choices=sorted(SETTING_NAMES), default="wrap")
     parser.add_argument("--seam-px", type=int, default=32)
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
 
     dataset = SegmentationDataset(args.dataset, args.split)
+    option, names = args.vary, SETTING_NAMES[args.vary]
     rows = []
     for path in args.model or [shipped_checkpoint()]:
         model, meta = load_model(path)
-        trained_wrap = bool(model.wrap)
-        for wrap in (trained_wrap, not trained_wrap):
-            scores = score(with_padding(model, meta["model"], wrap), dataset, args.seam_px)
-            rows.append({"model": str(path), "trained_wrap": trained_wrap, "wrap": wrap,
-                         **scores})
+        trained = bool(getattr(model, option))
+        for setting in (trained, not trained):
+            used = model if setting == trained else with_options(model, meta["model"],
+                                                                 **{option: setting})
+            rows.append({"model": str(path), "option": option, "trained": trained,
+                         "setting": setting, **score(used, dataset, args.seam_px)})
     print(f"{args.dataset} split {args.split} ({len(dataset)} chunks), mean IoU; "
-          f"seam = the {args.seam_px} columns either side of column 0")
-    print(f"{'model':40s} {'trained':>8s} {'padding':>8s} {'all':>7s} {'seam':>7s} "
+          f"seam = the {args.seam_px} columns either side of column 0; option {option}")
+    print(f"{'model':40s} {'trained':>8s} {'used':>8s} {'all':>7s} {'seam':>7s} "
           f"{'interior':>9s} {'seam/int.':>10s}")
     for r in rows:
         ratio = r["seam"]["mean_iou"] / r["interior"]["mean_iou"]
-        print(f"{Path(r['model']).name:40s} {'wrap' if r['trained_wrap'] else 'no wrap':>8s} "
-              f"{'wrap' if r['wrap'] else 'zeros':>8s} {r['all']['mean_iou']:7.3f} "
+        print(f"{Path(r['model']).name:40s} {names[r['trained']]:>8s} "
+              f"{names[r['setting']]:>8s} {r['all']['mean_iou']:7.3f} "
               f"{r['seam']['mean_iou']:7.3f} {r['interior']['mean_iou']:9.3f} {ratio:10.3f}")
     results = {"dataset": str(args.dataset), "split": args.split, "chunks": len(dataset),
-               "seam_px": args.seam_px, "rows": rows}
+               "seam_px": args.seam_px, "option": option, "rows": rows}
     write_results(args.json, results)
     return results
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from sewer_jax.segment.frrn import (DECODER_LEVELS, ENCODER_LEVELS, FRRN, FRRU, WallConv,
-                                    layer_table, max_pool, parameter_count, upsample)
+from sewer_jax.segment.frrn import (DECODER_LEVELS, ENCODER_LEVELS, FRRN, FRRU,
+                                    WallBatchNorm, WallConv, layer_table, max_pool,
+                                    parameter_count, upsample)
 from sewer_jax.segment.loss import bootstrapped_cross_entropy, cross_entropy
 
 TINY = dict(base_filters=4, residual_filters=2, frrus_per_level=1)
@@ -122,6 +123,54 @@ def test_wrap_makes_the_network_equivariant_to_circular_column_shifts(tiny_model
             assert error < 1e-4 * np.abs(out).max()
         else:  # zero padding: the seam at column 0 moves with the shift, so no equivariance
             assert error > 1e-2 * np.abs(out).max()
+
+
+# ---------------------------------------------------------------------- per-image statistics
+def batch_norms(features: int, seed: int) -> dict[bool, WallBatchNorm]:
+    """A plain and a per-image batch norm with the same non-trivial scale and shift."""
+    rng = np.random.default_rng(seed)
+    scale, bias = rng.uniform(0.5, 2.0, features), rng.normal(0.0, 1.0, features)
+    norms = {}
+    for per_image in (False, True):
+        norm = WallBatchNorm(features, per_image=per_image, rngs=nnx.Rngs(0))
+        norm.scale[...] = jnp.asarray(scale, jnp.float32)
+        norm.bias[...] = jnp.asarray(bias, jnp.float32)
+        norms[per_image] = norm
+    return norms
+
+
+def test_per_image_batch_norm_normalises_each_image_as_batch_norm_would_it_alone():
+    x = jnp.asarray(np.random.default_rng(5).normal(2.0, 3.0, (3, 4, 6, 5)), jnp.float32)
+    norms = batch_norms(5, seed=6)
+    for norm in norms.values():
+        norm.train()
+    out = np.asarray(norms[True](x))
+    alone = np.concatenate([np.asarray(batch_norms(5, seed=6)[False](x[i:i + 1]))
+                            for i in range(3)])  # training mode: the image's own statistics
+    np.testing.assert_allclose(out, alone, atol=1e-4)
+    # Whatever the mode: inference uses the image's statistics too.
+    norms[True].eval()
+    np.testing.assert_allclose(np.asarray(norms[True](x)), out, atol=1e-6)
+    # The running averages move as plain batch norm's do, from the whole batch.
+    norms[False](x)
+    for name in ("mean", "var"):
+        np.testing.assert_allclose(np.asarray(getattr(norms[True], name)[...]),
+                                   np.asarray(getattr(norms[False], name)[...]), rtol=1e-5)
+
+
+def test_with_per_image_statistics_an_image_ignores_its_batch_and_wraps_as_before():
+    model = FRRN(**TINY, per_image_statistics=True, rngs=nnx.Rngs(3))
+    forward = nnx.jit(lambda m, x: m(x))
+    x = jnp.asarray(np.random.default_rng(7).standard_normal((2, 32, 64, 3)), jnp.float32)
+    for mode in (model.train, model.eval):
+        mode()
+        together = np.asarray(forward(model, x))
+        np.testing.assert_allclose(together[1], np.asarray(forward(model, x[1:]))[0],
+                                   atol=1e-4 * np.abs(together).max())
+    shift = FRRN.total_stride
+    shifted = np.asarray(forward(model, jnp.roll(x, shift, axis=2)))
+    np.testing.assert_allclose(shifted, np.roll(together, shift, axis=2),
+                               atol=1e-4 * np.abs(together).max())
 
 
 # ---------------------------------------------------------------------- losses

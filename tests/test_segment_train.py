@@ -105,7 +105,8 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     assert ended.step == 4 and ended.val is not None
     np.testing.assert_array_equal(jax_leaves(load_model(ended.model_file)[0])[0],
                                   jax_leaves(b)[0])
-    assert meta_a["model"] == {"num_classes": 9, "in_channels": 3, "wrap": True, **TINY}
+    assert meta_a["model"] == {"num_classes": 9, "in_channels": 3, "wrap": True,
+                               "per_image_statistics": False, **TINY}
 
 
 def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
@@ -183,10 +184,13 @@ def test_shipped_checkpoint_loads_and_names_its_budget():
     origin = start_from(fresh, cfg)
     assert origin["path"] == str(shipped_checkpoint()) and origin["training"]["steps"] > 0
     np.testing.assert_array_equal(jax_leaves(fresh)[0], jax_leaves(model)[0])
-    # Without wrap padding (the ablation's other arm): the same weights, no mismatch.
-    unwrapped = dataclasses.replace(cfg, wrap=False)
-    plain = FRRN(**model_kwargs(unwrapped), rngs=nnx.Rngs(1))
-    assert start_from(plain, unwrapped) is not None and not plain.wrap
+    # Without wrap padding (the ablation's other arm), or with the other batch-norm
+    # statistics: the same weights, no mismatch.
+    other = dataclasses.replace(cfg, wrap=False,
+                                per_image_statistics=not model.per_image_statistics)
+    plain = FRRN(**model_kwargs(other), rngs=nnx.Rngs(1))
+    assert start_from(plain, other) is not None and not plain.wrap
+    assert plain.per_image_statistics == other.per_image_statistics
     for x, y in zip(jax_leaves(plain), jax_leaves(model)):
         np.testing.assert_array_equal(x, y)
 

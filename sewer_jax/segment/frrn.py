@@ -31,6 +31,14 @@ circular column shift by any multiple of the total stride (16).
 
 Batch normalisation uses running averages with rate 0.1 (flax ``momentum=0.9``, as Pohlen's
 code); ``model.train()`` / ``model.eval()`` switch between batch and running statistics.
+With ``per_image_statistics=True`` every batch norm instead normalises each image by its own
+mean and variance over rows and columns, in training and in inference alike (its learnt scale
+and shift as before; training still keeps the running averages current). Trained on one or two
+images a step, the network learns to expect its own image's statistics: the running averages
+of a few hundred such steps describe no single image, and inference with them loses much of
+what the batches reached (RESULTS, "Per-image statistics"). An image's labels then also never
+depend on the other images of its batch. The option holds no weights: one set of weights runs
+either way.
 """
 
 from __future__ import annotations
@@ -48,6 +56,8 @@ DECODER_LEVELS = ((4, 8), (4, 4), (2, 2))
 STEM_RESIDUAL_UNITS = 3
 HEAD_RESIDUAL_UNITS = 3
 BN_MOMENTUM = 0.9  # running average rate 0.1
+# Constructor arguments that change how the weights are used, not which exist.
+WEIGHTLESS_OPTIONS = ("wrap", "per_image_statistics")
 
 
 def host_normal(stddev: float | None = None) -> nnx.Initializer:
@@ -109,14 +119,37 @@ class WallConv(nnx.Module):
         return self.conv(x)
 
 
+class WallBatchNorm(nnx.BatchNorm):
+    """``nnx.BatchNorm`` (momentum 0.9) that may normalise each image by its own statistics.
+
+    With ``per_image`` the mean and variance come from the image's own rows and columns,
+    whatever the mode; in training mode the running averages are still updated from the
+    batch, as plain batch norm does, so the same weights can also run with them.
+    """
+
+    def __init__(self, features: int, *, per_image: bool = False, rngs: nnx.Rngs):
+        super().__init__(features, momentum=BN_MOMENTUM, rngs=rngs)
+        self.per_image = per_image
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if not self.per_image:
+            return super().__call__(x)
+        if not self.use_running_average:
+            super().__call__(x)  # only for its update of the running averages
+        mean = x.mean(axis=(1, 2), keepdims=True)
+        variance = jnp.square(x - mean).mean(axis=(1, 2), keepdims=True)
+        y = (x - mean) * jax.lax.rsqrt(variance + self.epsilon)
+        return y * self.scale[...] + self.bias[...]
+
+
 class ConvBNReLU(nnx.Module):
     """conv (no bias: BN follows) -> batch norm -> ReLU."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int = 3, *, wrap: bool,
-                 rngs: nnx.Rngs):
+                 per_image: bool = False, rngs: nnx.Rngs):
         self.conv = WallConv(in_channels, out_channels, kernel, wrap=wrap, use_bias=False,
                              rngs=rngs)
-        self.norm = nnx.BatchNorm(out_channels, momentum=BN_MOMENTUM, rngs=rngs)
+        self.norm = WallBatchNorm(out_channels, per_image=per_image, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         return jax.nn.relu(self.norm(self.conv(x)))
@@ -126,11 +159,13 @@ class ResidualUnit(nnx.Module):
     """``shortcut(x) + bn(conv3x3(relu(bn(conv3x3(x)))))``; shortcut is a 1x1 projection
     (no bias) when the widths differ, else the identity."""
 
-    def __init__(self, in_channels: int, out_channels: int, *, wrap: bool, rngs: nnx.Rngs):
-        self.first = ConvBNReLU(in_channels, out_channels, wrap=wrap, rngs=rngs)
+    def __init__(self, in_channels: int, out_channels: int, *, wrap: bool,
+                 per_image: bool = False, rngs: nnx.Rngs):
+        self.first = ConvBNReLU(in_channels, out_channels, wrap=wrap, per_image=per_image,
+                                rngs=rngs)
         self.second = WallConv(out_channels, out_channels, 3, wrap=wrap, use_bias=False,
                                rngs=rngs)
-        self.second_norm = nnx.BatchNorm(out_channels, momentum=BN_MOMENTUM, rngs=rngs)
+        self.second_norm = WallBatchNorm(out_channels, per_image=per_image, rngs=rngs)
         self.projection = (WallConv(in_channels, out_channels, 1, wrap=wrap, use_bias=False,
                                     rngs=rngs) if in_channels != out_channels else None)
 
@@ -143,11 +178,12 @@ class FRRU(nnx.Module):
     """One full-resolution residual unit: ``(y, z) -> (y', z')`` at downsampling ``factor``."""
 
     def __init__(self, pooling_channels: int, out_channels: int, residual_channels: int,
-                 factor: int, *, wrap: bool, rngs: nnx.Rngs):
+                 factor: int, *, wrap: bool, per_image: bool = False, rngs: nnx.Rngs):
         self.factor = factor
         self.first = ConvBNReLU(pooling_channels + residual_channels, out_channels, wrap=wrap,
-                                rngs=rngs)
-        self.second = ConvBNReLU(out_channels, out_channels, wrap=wrap, rngs=rngs)
+                                per_image=per_image, rngs=rngs)
+        self.second = ConvBNReLU(out_channels, out_channels, wrap=wrap, per_image=per_image,
+                                 rngs=rngs)
         self.to_residual = WallConv(out_channels, residual_channels, 1, wrap=wrap,
                                     use_bias=True, rngs=rngs)
 
@@ -167,11 +203,13 @@ class FRRN(nnx.Module):
 
     def __init__(self, *, num_classes: int = 9, in_channels: int = 3, wrap: bool = True,
                  base_filters: int = 24, residual_filters: int = 16, frrus_per_level: int = 3,
-                 rngs: nnx.Rngs):
+                 per_image_statistics: bool = False, rngs: nnx.Rngs):
         b, r = base_filters, residual_filters
         self.wrap = wrap
-        self.stem = ConvBNReLU(in_channels, b, 5, wrap=wrap, rngs=rngs)
-        self.stem_units = nnx.List([ResidualUnit(b, b, wrap=wrap, rngs=rngs)
+        self.per_image_statistics = per_image_statistics
+        norm = {"wrap": wrap, "per_image": per_image_statistics}
+        self.stem = ConvBNReLU(in_channels, b, 5, **norm, rngs=rngs)
+        self.stem_units = nnx.List([ResidualUnit(b, b, **norm, rngs=rngs)
                                     for _ in range(STEM_RESIDUAL_UNITS)])
         self.to_residual = WallConv(b, r, 1, wrap=wrap, use_bias=True, rngs=rngs)
 
@@ -179,14 +217,14 @@ class FRRN(nnx.Module):
         for multiple, factor in ENCODER_LEVELS + DECODER_LEVELS:
             units = []
             for _ in range(frrus_per_level):
-                units.append(FRRU(channels, multiple * b, r, factor, wrap=wrap, rngs=rngs))
+                units.append(FRRU(channels, multiple * b, r, factor, **norm, rngs=rngs))
                 channels = multiple * b
             levels.append(nnx.List(units))
         self.levels = nnx.List(levels)
         self.factors = tuple(factor for _, factor in ENCODER_LEVELS + DECODER_LEVELS)
 
-        head = [ResidualUnit(channels + r, b, wrap=wrap, rngs=rngs)]
-        head += [ResidualUnit(b, b, wrap=wrap, rngs=rngs) for _ in range(HEAD_RESIDUAL_UNITS - 1)]
+        head = [ResidualUnit(channels + r, b, **norm, rngs=rngs)]
+        head += [ResidualUnit(b, b, **norm, rngs=rngs) for _ in range(HEAD_RESIDUAL_UNITS - 1)]
         self.head_units = nnx.List(head)
         # Small initial logits: the first losses are near log(classes), not ~20 (the
         # residual stream's sum of projections reaches the head through a 1x1 shortcut).
@@ -213,6 +251,19 @@ class FRRN(nnx.Module):
         for unit in self.head_units:
             y = unit(y)
         return self.classifier(y)
+
+
+def with_options(model: FRRN, architecture: dict, **options) -> FRRN:
+    """``model`` (an FRRN built with ``architecture``) with other :data:`WEIGHTLESS_OPTIONS`:
+    the same weights and statistics in an FRRN rebuilt with ``options``, in eval mode."""
+    unknown = set(options) - set(WEIGHTLESS_OPTIONS)
+    if unknown:
+        raise ValueError(f"{sorted(unknown)} change the weights; only {WEIGHTLESS_OPTIONS} "
+                         "can be changed on a trained model")
+    rebuilt = FRRN(**{**architecture, **options}, rngs=nnx.Rngs(0))
+    nnx.update(rebuilt, nnx.state(model))
+    rebuilt.eval()
+    return rebuilt
 
 
 def parameter_count(model: nnx.Module) -> int:

@@ -23,7 +23,9 @@ wrapped interpolation make column 0 and column ``cols − 1`` neighbours everywh
 shape); one jitted function runs normalisation, network, interpolation, softmax and argmax; a
 background thread cuts and resizes the next batch meanwhile. A Flax NNX model is split into
 its graph and weights, so the weights are arguments of the compiled function (not constants
-folded into it), and evaluated with running batch-norm statistics.
+folded into it), and evaluated in eval mode: with running batch-norm statistics, or with each
+tile's own for a model trained with ``per_image_statistics`` (a tile is then segmented alike
+whatever else is in its batch).
 
 **Files** (:func:`segment_run`, SPEC §4–5): ``labels.png`` (class index per mosaic pixel) and
 ``overlay.png`` (the mosaic with the classes in their SPEC §5 colours, ``overlay_alpha`` over
@@ -77,7 +79,7 @@ def _apply(static, weights, x: jax.Array) -> jax.Array:
     from flax import nnx
 
     module = nnx.merge(static, weights)
-    module.eval()  # running batch-norm statistics, whatever mode the caller left it in
+    module.eval()  # inference statistics, whatever mode the caller left it in
     return module(x)
 
 

@@ -61,7 +61,7 @@ from sewer_jax.errors import InputError
 from sewer_jax.io import atomic_write_text
 from sewer_jax.segment import data as seg_data
 from sewer_jax.segment import metrics as seg_metrics
-from sewer_jax.segment.frrn import FRRN
+from sewer_jax.segment.frrn import FRRN, WEIGHTLESS_OPTIONS
 from sewer_jax.segment.loss import bootstrapped_cross_entropy, cross_entropy
 
 MODEL_FILE = "model.frrn"
@@ -83,7 +83,8 @@ def model_kwargs(cfg: TrainConfig) -> dict:
     """The FRRN constructor arguments a config asks for (recorded in every checkpoint)."""
     return {"num_classes": seg_metrics.NUM_CLASSES, "in_channels": 3, "wrap": cfg.wrap,
             "base_filters": cfg.base_filters, "residual_filters": cfg.residual_filters,
-            "frrus_per_level": cfg.frrus_per_level}
+            "frrus_per_level": cfg.frrus_per_level,
+            "per_image_statistics": cfg.per_image_statistics}
 
 
 def loss_function(cfg: TrainConfig) -> Callable[[jax.Array, jax.Array], jax.Array]:
@@ -369,8 +370,10 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
 def start_from(model: FRRN, cfg: TrainConfig) -> dict | None:
     """Load ``cfg.init_from``'s weights into ``model``; returns that model's metadata.
 
-    The architecture must match the config's, except for ``wrap`` (padding only: the same
-    weights), so the wrap ablation can fine-tune one start both ways.
+    The architecture must match the config's, except for the options that hold no weights
+    (``wrap``, the padding; ``per_image_statistics``, the batch norms' statistics), so the
+    wrap ablation can fine-tune one start both ways and a model trained with the batches'
+    statistics can go on with each image's.
 
     The weights are only the start: a run folder with checkpoints restores them over it.
     """
@@ -381,9 +384,8 @@ def start_from(model: FRRN, cfg: TrainConfig) -> dict | None:
     path = shipped_checkpoint() if cfg.init_from == "shipped" else Path(cfg.init_from)
     start, meta = load_model(path)
     wanted = model_kwargs(cfg)
-    # The padding at the seam (wrap) holds no weights: a wrap model may go on without it.
     differ = sorted(k for k in set(meta["model"]) | set(wanted)
-                    if k != "wrap" and meta["model"].get(k) != wanted.get(k))
+                    if k not in WEIGHTLESS_OPTIONS and meta["model"].get(k) != wanted.get(k))
     if differ:
         raise InputError(f"{path} is an FRRN with {meta['model']}, the config asks for "
                          f"{wanted} (differing: {', '.join(differ)})",
