@@ -39,7 +39,7 @@ def jax_train_step_ms(batch: int, repeat: int) -> dict:
     from sewer_jax.segment.train import (init_state, loss_function, make_train_step,
                                          model_kwargs, optimizer)
 
-    cfg = TrainConfig(batch_size=batch)
+    cfg = TrainConfig(batch_size=batch, per_image_statistics=False)  # the PyTorch twin's BN
     model = FRRN(**model_kwargs(cfg), rngs=nnx.Rngs(0))
     tx = optimizer(cfg)
     graphdef, state = init_state(model, tx)

@@ -158,7 +158,7 @@ train:
   wrap: true
   # batch norm normalises each image by its own statistics, in training and inference (false:
   # by the batch's, and by running averages in inference)
-  per_image_statistics: false
+  per_image_statistics: true
   # FRRN filters at the first level of the pooling stream
   base_filters: 24
   # FRRN channels of the full-resolution residual stream

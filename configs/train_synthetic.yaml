@@ -14,6 +14,7 @@ train:
   bootstrap_fraction: 0.1
   size: [256, 512]
   wrap: true
+  per_image_statistics: false  # stages 1-3 used the batch's statistics (stage 4: true)
   base_filters: 24
   residual_filters: 16
   frrus_per_level: 3

@@ -306,7 +306,7 @@ class TrainConfig(Section):
                                                "chunks are resized to this)", gt=0)
     wrap: bool = option(True, "circular padding around the pipe in every convolution")
     per_image_statistics: bool = option(
-        False, "batch norm normalises each image by its own statistics, in training and "
+        True, "batch norm normalises each image by its own statistics, in training and "
               "inference (false: by the batch's, and by running averages in inference)")
     base_filters: int = option(24, "FRRN filters at the first level of the pooling stream",
                                gt=0)

@@ -106,7 +106,7 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     np.testing.assert_array_equal(jax_leaves(load_model(ended.model_file)[0])[0],
                                   jax_leaves(b)[0])
     assert meta_a["model"] == {"num_classes": 9, "in_channels": 3, "wrap": True,
-                               "per_image_statistics": False, **TINY}
+                               "per_image_statistics": True, **TINY}
 
 
 def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
