@@ -207,9 +207,9 @@ class FRRN(nnx.Module):
         b, r = base_filters, residual_filters
         self.wrap = wrap
         self.per_image_statistics = per_image_statistics
-        norm = {"wrap": wrap, "per_image": per_image_statistics}
-        self.stem = ConvBNReLU(in_channels, b, 5, **norm, rngs=rngs)
-        self.stem_units = nnx.List([ResidualUnit(b, b, **norm, rngs=rngs)
+        layer_options = {"wrap": wrap, "per_image": per_image_statistics}
+        self.stem = ConvBNReLU(in_channels, b, 5, **layer_options, rngs=rngs)
+        self.stem_units = nnx.List([ResidualUnit(b, b, **layer_options, rngs=rngs)
                                     for _ in range(STEM_RESIDUAL_UNITS)])
         self.to_residual = WallConv(b, r, 1, wrap=wrap, use_bias=True, rngs=rngs)
 
@@ -217,14 +217,15 @@ class FRRN(nnx.Module):
         for multiple, factor in ENCODER_LEVELS + DECODER_LEVELS:
             units = []
             for _ in range(frrus_per_level):
-                units.append(FRRU(channels, multiple * b, r, factor, **norm, rngs=rngs))
+                units.append(FRRU(channels, multiple * b, r, factor, **layer_options, rngs=rngs))
                 channels = multiple * b
             levels.append(nnx.List(units))
         self.levels = nnx.List(levels)
         self.factors = tuple(factor for _, factor in ENCODER_LEVELS + DECODER_LEVELS)
 
-        head = [ResidualUnit(channels + r, b, **norm, rngs=rngs)]
-        head += [ResidualUnit(b, b, **norm, rngs=rngs) for _ in range(HEAD_RESIDUAL_UNITS - 1)]
+        head = [ResidualUnit(channels + r, b, **layer_options, rngs=rngs)]
+        head += [ResidualUnit(b, b, **layer_options, rngs=rngs)
+                 for _ in range(HEAD_RESIDUAL_UNITS - 1)]
         self.head_units = nnx.List(head)
         # Small initial logits: the first losses are near log(classes), not ~20 (the
         # residual stream's sum of projections reaches the head through a 1x1 shortcut).
