@@ -165,6 +165,9 @@ train:
   residual_filters: 16
   # FRRUs per resolution level
   frrus_per_level: 3
+  # repeat-factor sampling: chunks holding a class found in fewer than this fraction of the
+  # train chunks are drawn sqrt(threshold / fraction) times as often (0 = every chunk alike)
+  repeat_threshold: 0.0
   # seed of the initial weights and of the data order and flips
   seed: 0
   # start from this model.frrn's weights instead of random ones (fine-tuning; 'shipped' = the

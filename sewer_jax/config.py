@@ -313,6 +313,10 @@ class TrainConfig(Section):
     residual_filters: int = option(16, "FRRN channels of the full-resolution residual "
                                        "stream", gt=0)
     frrus_per_level: int = option(3, "FRRUs per resolution level", gt=0)
+    repeat_threshold: float = option(
+        0.0, "repeat-factor sampling: chunks holding a class found in fewer than this fraction "
+             "of the train chunks are drawn sqrt(threshold / fraction) times as often "
+             "(0 = every chunk alike)", ge=0, le=1)
     seed: int = option(0, "seed of the initial weights and of the data order and flips",
                        ge=0)
     init_from: str = option("", "start from this model.frrn's weights instead of random ones "

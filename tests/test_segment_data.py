@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from sewer_jax import io
+from sewer_jax.config import TrainConfig
 from sewer_jax.errors import InputError
 from sewer_jax.segment import data
+from sewer_jax.segment.train import sampling_weights
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 
@@ -174,6 +176,64 @@ def test_epoch_plans_depend_only_on_seed_and_epoch():
                             drop_last=False)
     assert [i.tolist() for i, _ in plain] == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
     assert all((f == data.NO_FLIP).all() for _, f in plain)
+
+
+def test_weighted_epoch_plans_draw_chunks_in_proportion():
+    weights = np.array([1.0, 1.0, 1.0, 3.0])
+    plans = [data.epoch_plan(4, 2, augment=True, seed=1, epoch=e, shuffle=True, drop_last=True,
+                             weights=weights) for e in range(600)]
+    indices = np.concatenate([i for plan in plans for i, _ in plan])
+    flips = np.concatenate([f for plan in plans for _, f in plan])
+    assert all(len(plan) == 2 for plan in plans)
+    np.testing.assert_allclose(np.bincount(indices, minlength=4) / len(indices),
+                               weights / weights.sum(), atol=0.03)
+    # Each draw has its own flip, so a chunk drawn twice in an epoch is seen two ways too.
+    np.testing.assert_allclose(np.bincount(flips[indices == 3], minlength=3)
+                               / (indices == 3).sum(), 1 / 3, atol=0.04)
+    again = data.epoch_plan(4, 2, augment=True, seed=1, epoch=7, shuffle=True, drop_last=True,
+                            weights=weights)
+    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+               for a, b in zip(plans[7], again))
+    with pytest.raises(ValueError, match="4 positive numbers"):
+        data.epoch_plan(4, 2, augment=True, seed=1, epoch=0, shuffle=True, drop_last=True,
+                        weights=np.array([1.0, 0.0, 1.0, 1.0]))
+
+
+def test_repeat_factors_favour_chunks_of_rare_classes():
+    presence = np.zeros((10, 9), bool)
+    presence[:, 0] = True   # background everywhere: factor 1
+    presence[:5, 1] = True  # joint in half the chunks: sqrt(0.4 / 0.5) < 1, so 1
+    presence[9, 5] = True   # root in one chunk in ten: sqrt(0.4 / 0.1) = 2
+    per_chunk, per_class = data.repeat_factors(presence, 0.4)
+    np.testing.assert_allclose(per_class, [1, 1, 1, 1, 1, 2, 1, 1, 1])
+    np.testing.assert_allclose(per_chunk, [1] * 9 + [2])
+    presence[9, 8] = True   # a second rare class in the same chunk: the larger factor wins
+    presence[:2, 8] = True
+    per_chunk, per_class = data.repeat_factors(presence, 0.4)
+    assert per_class[8] == pytest.approx(np.sqrt(0.4 / 0.3))
+    np.testing.assert_allclose(per_chunk, [per_class[8]] * 2 + [1] * 7 + [2])
+    np.testing.assert_allclose(data.repeat_factors(presence, 0.0)[0], 1.0)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        data.repeat_factors(presence, 1.5)
+
+
+def test_class_presence_and_sampling_weights_read_the_label_maps(tmp_path):
+    root = write_dataset(tmp_path / "ds", counts={"train": 3, "val": 1})
+    for k, classes in enumerate(([0], [0, 1], [0, 1, 6])):
+        label = np.zeros((12, 24), np.uint8)
+        label[0, :len(classes)] = classes
+        label[5, 5] = data.IGNORE_INDEX  # not annotated: no class
+        io.write_image(root / "train" / "labels" / f"{k:06d}.png", label)
+    train = data.SegmentationDataset(root, "train")
+    expected = np.zeros((3, 9), bool)
+    expected[:, 0] = True
+    expected[1:, 1] = True
+    expected[2, 6] = True
+    np.testing.assert_array_equal(data.class_presence(train), expected)
+    weights, factors = sampling_weights(train, TrainConfig(repeat_threshold=0.5))
+    np.testing.assert_allclose(weights, [1, 1, np.sqrt(1.5)])  # obstacle: 1 of 3 chunks
+    assert factors["obstacle"] == 1.225 and factors["joint"] == 1.0 and len(factors) == 9
+    assert sampling_weights(train, TrainConfig()) == (None, None)
 
 
 def test_batches_are_resized_flipped_and_preprocessed_chunks(dataset_root):

@@ -85,7 +85,8 @@ def test_tiny_model_overfits_a_planted_batch():
 
 
 def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
-    cfg = tiny_config(dataset)
+    # Repeat-factor draws (with replacement, from (seed, epoch)) must resume alike too.
+    cfg = tiny_config(dataset, repeat_threshold=0.5)
     straight = train(cfg, tmp_path / "straight", progress=False)
     first = train(cfg, tmp_path / "resumed", stop_after=2, progress=False)
     assert first.step == 2
@@ -100,6 +101,8 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4]
     assert records[-1]["split"] == "val" and 0.0 <= records[-1]["miou"] <= 1.0
     assert meta_a["training"]["steps"] == 4 and meta_a["input_size"] == [32, 64]
+    # Every chunk holds background, joint and residue, and no other class: nothing to repeat.
+    assert meta_a["training"]["repeat_factors"] == dict.fromkeys(CLASS_NAMES, 1.0)
     # A long run ended early: lowering `steps` below the newest checkpoint exports it as is.
     ended = train(tiny_config(dataset, steps=3), tmp_path / "resumed", progress=False)
     assert ended.step == 4 and ended.val is not None

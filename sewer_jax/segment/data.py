@@ -221,31 +221,79 @@ class SegmentationDataset:
     def __getitem__(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         image_path, label_path = self.items[index]
         image = io.read_image(image_path)
+        label = self.label(index)
+        if label.shape != image.shape[:2]:
+            raise InputError(f"label map is {label.shape[0]}x{label.shape[1]} but its image "
+                             f"is {image.shape[0]}x{image.shape[1]}", file=label_path)
+        return image, label
+
+    def label(self, index: int) -> np.ndarray:
+        """The label map alone (``uint8 [H, W]``), checked as ``dataset[index]`` checks it."""
+        label_path = self.items[index][1]
         label = io.read_image(label_path, unchanged=True)
         if label.ndim != 2 or label.dtype != np.uint8:
             raise InputError(f"expected a single-channel 8-bit label map, got shape "
                              f"{label.shape} {label.dtype}", file=label_path)
-        if label.shape != image.shape[:2]:
-            raise InputError(f"label map is {label.shape[0]}x{label.shape[1]} but its image "
-                             f"is {image.shape[0]}x{image.shape[1]}", file=label_path)
         unknown = np.setdiff1d(np.unique(label), [*range(len(CLASS_NAMES)), IGNORE_INDEX])
         if unknown.size:
             raise InputError(f"label values must be class indices 0..{len(CLASS_NAMES) - 1} or "
                              f"{IGNORE_INDEX} (not annotated), found {unknown.tolist()}",
                              file=label_path)
-        return image, label
+        return label
+
+
+# ---------------------------------------------------------------------- rare classes
+def class_presence(dataset) -> np.ndarray:
+    """``bool [N, classes]``: which classes each chunk's label map contains."""
+    presence = np.zeros((len(dataset), len(CLASS_NAMES)), bool)
+    for index in range(len(dataset)):
+        counts = np.bincount(dataset.label(index).ravel(), minlength=256)
+        presence[index] = counts[:len(CLASS_NAMES)] > 0
+    return presence
+
+
+def repeat_factors(presence: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Repeat-factor sampling (Gupta et al., LVIS 2019): ``(per chunk, per class)`` factors.
+
+    A class in a fraction ``f`` of the chunks gets ``max(1, sqrt(threshold / f))``; a chunk,
+    the largest factor of the classes it contains. So a chunk with a class rarer than
+    ``threshold`` is drawn more often, and ``threshold = 0`` draws every chunk alike. Absent
+    classes get factor 1 (nothing to repeat).
+    """
+    presence = np.asarray(presence, bool)
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"threshold must lie in [0, 1], got {threshold}")
+    fraction = presence.mean(axis=0)
+    per_class = np.ones(presence.shape[1])
+    seen = fraction > 0
+    per_class[seen] = np.maximum(1.0, np.sqrt(threshold / fraction[seen]))
+    per_chunk = np.where(presence, per_class, 1.0).max(axis=1, initial=1.0)
+    return per_chunk, per_class
 
 
 # ---------------------------------------------------------------------- batches
 def epoch_plan(count: int, batch_size: int, *, augment: bool, seed: int, epoch: int,
-               shuffle: bool, drop_last: bool) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``(indices, flips)`` per batch for one epoch, drawn from ``(seed, epoch)`` alone."""
+               shuffle: bool, drop_last: bool, weights: np.ndarray | None = None
+               ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(indices, flips)`` per batch for one epoch, drawn from ``(seed, epoch)`` alone.
+
+    An epoch is ``count`` draws: a permutation, or with ``weights`` (:func:`repeat_factors`)
+    ``count`` draws with replacement, chunk ``i`` with probability ``weights[i] / sum``, each
+    draw with its own flip.
+    """
     rng = np.random.default_rng([seed, epoch])
-    order = rng.permutation(count) if shuffle else np.arange(count)
-    # Unflipped, along or around: the paper's 1/3 each.
-    flips = rng.integers(0, 3, count) if augment else np.full(count, NO_FLIP)
+    if weights is None:
+        order = rng.permutation(count) if shuffle else np.arange(count)
+        # Unflipped, along or around: the paper's 1/3 each.
+        flips = (rng.integers(0, 3, count) if augment else np.full(count, NO_FLIP))[order]
+    else:
+        weights = np.asarray(weights, float)
+        if weights.shape != (count,) or not np.all(weights > 0):
+            raise ValueError(f"weights must be {count} positive numbers, got {weights.shape}")
+        order = rng.choice(count, size=count, p=weights / weights.sum())
+        flips = rng.integers(0, 3, count) if augment else np.full(count, NO_FLIP)
     stop = count - count % batch_size if drop_last else count
-    return [(order[i:i + batch_size], flips[order[i:i + batch_size]])
+    return [(order[i:i + batch_size], flips[i:i + batch_size])
             for i in range(0, stop, batch_size)]
 
 

@@ -11,7 +11,10 @@ and the step count — is in :class:`TrainState`, a plain pytree.
 epoch, the last partial batch dropped), and each epoch's order and flips come from
 ``(seed, epoch)`` alone (:func:`sewer_jax.segment.data.epoch_plan`). A run resumed from the
 checkpoint at step ``s`` therefore sees exactly the batches the uninterrupted run would have
-seen, and ends with the same parameters.
+seen, and ends with the same parameters. With ``train.repeat_threshold`` the epoch draws its
+chunks with repeat-factor weights instead (:func:`sewer_jax.segment.data.repeat_factors`:
+chunks holding a class rarer than the threshold come more often), computed from the train
+split's label maps when the run starts, so a resumed run draws the same batches too.
 
 **Checkpoints.** Orbax writes ``OUT/checkpoints/<step>/`` every ``checkpoint_every`` steps and
 at the end (orbax finalises a step by renaming its folder, so an interrupted save is never
@@ -180,9 +183,20 @@ def evaluate_split(model: FRRN, dataset, cfg: TrainConfig) -> dict:
 
 
 # ---------------------------------------------------------------------- the data order
-def batches_from(dataset, cfg: TrainConfig, first_step: int, steps: int
-                 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """The training batches of steps ``first_step .. steps-1`` (see the module docstring)."""
+def sampling_weights(dataset, cfg: TrainConfig) -> tuple[np.ndarray | None, dict | None]:
+    """Per-chunk draw weights and per-class repeat factors (None, None: a plain shuffle)."""
+    if cfg.repeat_threshold == 0:
+        return None, None
+    per_chunk, per_class = seg_data.repeat_factors(seg_data.class_presence(dataset),
+                                                   cfg.repeat_threshold)
+    return per_chunk, {name: round(float(f), 3)
+                       for name, f in zip(seg_metrics.CLASS_NAMES, per_class)}
+
+
+def batches_from(dataset, cfg: TrainConfig, first_step: int, steps: int,
+                 weights: np.ndarray | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The training batches of steps ``first_step .. steps-1`` (see the module docstring);
+    ``weights``: the chunks' draw weights (:func:`sampling_weights`), None for a shuffle."""
     per_epoch = len(dataset) // cfg.batch_size
     if per_epoch == 0:
         raise InputError(f"the train split has {len(dataset)} images, fewer than one batch "
@@ -194,7 +208,7 @@ def batches_from(dataset, cfg: TrainConfig, first_step: int, steps: int
             epoch, offset = divmod(step, per_epoch)
             plan = seg_data.epoch_plan(len(dataset), cfg.batch_size, augment=True,
                                        seed=cfg.seed, epoch=epoch, shuffle=True,
-                                       drop_last=True)
+                                       drop_last=True, weights=weights)
             for indices, flips in plan[offset:per_epoch][:steps - step]:
                 images, labels = seg_data.load_batch(dataset, indices, flips, cfg.size)
                 yield np.asarray(seg_data.preprocess(images)), labels
@@ -322,6 +336,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
 
     log = MetricsLog(run_dir / METRICS_FILE, first)
     bar = Progress(cfg.steps, progress)
+    weights, factors = sampling_weights(train_set, cfg)
     train_step = compiled_train_step(graphdef, cfg)
     confusion = np.zeros((seg_metrics.NUM_CLASSES,) * 2, np.int64)
     losses: list[float] = []
@@ -335,7 +350,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         log.flush()
         return result
 
-    for images, labels in batches_from(train_set, cfg, first, last):
+    for images, labels in batches_from(train_set, cfg, first, last, weights):
         state, loss, pred = train_step(state, images, labels)
         losses.append(float(loss))
         confusion += seg_metrics.confusion_matrix(np.asarray(pred), labels)
@@ -363,7 +378,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     model = nnx.merge(graphdef, state.params, state.batch_stats, copy=True)
     step = int(state.step)
     model_file = run_dir / MODEL_FILE
-    save_model(model_file, model, training_meta(cfg, step, val, start_meta))
+    save_model(model_file, model, training_meta(cfg, step, val, start_meta, factors))
     return TrainResult(run_dir, model_file, step, first, time.perf_counter() - started, val)
 
 
@@ -410,11 +425,12 @@ def recorded_start(run_dir: Path) -> dict | None:
 
 
 def training_meta(cfg: TrainConfig, step: int, val: dict | None,
-                  start: dict | None = None) -> dict:
+                  start: dict | None = None, repeat_factors: dict | None = None) -> dict:
     """What a checkpoint records beside the weights (SPEC §5 classes, input, budget).
 
     ``start`` is the model a fine-tuning run began from (its own budget, nested), so the
-    whole training history stays with the weights.
+    whole training history stays with the weights; ``repeat_factors``, the per-class factors
+    of repeat-factor sampling, if the run used it.
     """
     return {"model": model_kwargs(cfg), "classes": list(seg_metrics.CLASS_NAMES),
             "input_size": list(cfg.size),
@@ -425,5 +441,6 @@ def training_meta(cfg: TrainConfig, step: int, val: dict | None,
                          "learning_rate": cfg.learning_rate, "loss": cfg.loss,
                          "bootstrap_fraction": cfg.bootstrap_fraction, "seed": cfg.seed,
                          "dataset": str(cfg.dataset), "backend": jax.default_backend(),
-                         "init_from": start},
+                         "repeat_threshold": cfg.repeat_threshold,
+                         "repeat_factors": repeat_factors, "init_from": start},
             "val": val}
