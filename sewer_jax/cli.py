@@ -231,11 +231,15 @@ def cmd_evaluate_segmentation(args) -> int:
 
     cfg = _config(args).segment
     dataset = SegmentationDataset(args.dataset, args.split)
-    segmenter, _, checkpoint = load_segmenter(args.checkpoint)
+    segmenter, meta, checkpoint = load_segmenter(args.checkpoint)
     scores = evaluate_dataset(segmenter, dataset, batch=cfg.tiles_per_batch,
                               seam_px=cfg.seam_px, iou_threshold=cfg.iou_threshold,
                               progress=_progress("evaluate", "chunks"))
     print(f"{args.split}: {scores['images']} chunks of {args.dataset}, model {checkpoint}")
+    calibration = meta.get("calibration")
+    if calibration:  # its split scores better than the rest by construction: say so
+        print(f"class priors calibrated on {calibration.get('split')} of "
+              f"{', '.join(calibration.get('datasets', []))}")
     print(format_confusion_table(scores))
     if scores["mean_iou_image_mean"] is not None:
         print(f"mean IoU averaged per chunk (the paper's convention): "
@@ -248,6 +252,56 @@ def cmd_evaluate_segmentation(args) -> int:
     if args.json:
         print(json.dumps({"dataset": str(args.dataset), "split": args.split,
                           "checkpoint": str(checkpoint), **scores}))
+    return 0
+
+
+def cmd_calibrate_segmentation(args) -> int:
+    import json
+
+    import numpy as np
+
+    from sewer_jax.segment.calibrate import collect_logits, fit_offsets
+    from sewer_jax.segment.checkpoint import save_model
+    from sewer_jax.segment.data import SegmentationDataset
+    from sewer_jax.segment.infer import load_segmenter
+    from sewer_jax.segment.metrics import CLASS_NAMES
+
+    from sewer_jax.errors import InputError
+
+    if not args.limit > 0:
+        raise InputError(f"must be a positive number of logits, got {args.limit}", key="--limit")
+    cfg = _config(args).segment
+    datasets = [SegmentationDataset(root, args.split) for root in args.datasets]
+    segmenter, meta, checkpoint = load_segmenter(args.checkpoint)
+    parts = [collect_logits(segmenter, dataset, pixel_stride=args.pixel_stride,
+                            batch=cfg.tiles_per_batch, progress=_progress("logits", "chunks"))
+             for dataset in datasets]
+    result = fit_offsets(np.concatenate([p[0] for p in parts]),
+                         np.concatenate([p[1] for p in parts]),
+                         start=segmenter.logit_offsets, limit=args.limit)
+    record = {"checkpoint": str(checkpoint), "datasets": [str(d) for d in args.datasets],
+              "split": args.split, "chunks": sum(len(d) for d in datasets),
+              "pixel_stride": args.pixel_stride, "pixels": result.pixels,
+              "limit": args.limit, "fitted": [CLASS_NAMES[c] for c in result.fitted],
+              "mean_iou_before": result.mean_iou_before,
+              "mean_iou_after": result.mean_iou_after}
+    out = save_model(args.out, segmenter.model, {**meta, "calibration": record,
+                                                 "logit_offsets": result.offsets.tolist()})
+    print(f"{'class':12s}{'offset':>8s}{'IoU before':>12s}{'after':>8s}")
+    for c, name in enumerate(CLASS_NAMES):
+        note = "" if c in result.fitted or c == 0 else "   (no true pixels: kept)"
+        print(f"{name:12s}{result.offsets[c]:+8.2f}{result.iou_before[c]:12.3f}"
+              f"{result.iou_after[c]:8.3f}{note}")
+    print(f"mean IoU on the {record['chunks']} calibration chunks: "
+          f"{result.mean_iou_before:.3f} -> {result.mean_iou_after:.3f} (score another split "
+          f"with evaluate-segmentation --checkpoint {out})")
+    print(f"wrote {out}")
+    if args.json:
+        print(json.dumps({**record, "out": str(out), "logit_offsets": result.offsets.tolist(),
+                          "iou_before": [None if np.isnan(v) else float(v)
+                                         for v in result.iou_before],
+                          "iou_after": [None if np.isnan(v) else float(v)
+                                        for v in result.iou_after]}))
     return 0
 
 
@@ -482,6 +536,29 @@ def build_parser() -> argparse.ArgumentParser:
                               help="also print every number as one JSON object (last line)")
     _add_config_options(evaluate_seg)
     evaluate_seg.set_defaults(run=cmd_evaluate_segmentation)
+
+    calibrate = commands.add_parser(
+        "calibrate-segmentation", help="fit the FRRN's class priors on labelled chunks",
+        description="Fit one logit offset per class (the class priors; background's stays 0) "
+                    "that maximises the mean IoU on one split of DATASET(s), and write the "
+                    "model with them as OUT (its meta.logit_offsets, used by segment, report "
+                    "and evaluate-segmentation). Fit on val; score on test.")
+    calibrate.add_argument("datasets", metavar="DATASET", type=Path, nargs="+",
+                           help="segmentation dataset folder(s) (SPEC §7), pooled")
+    calibrate.add_argument("--split", choices=("train", "val", "test", "all"), default="val",
+                           help="which chunks to fit on (default: val)")
+    calibrate.add_argument("--checkpoint", metavar="P", type=Path,
+                           help="model file (*.frrn; default: the shipped model)")
+    calibrate.add_argument("--out", metavar="OUT", type=Path, required=True,
+                           help="the calibrated model file to write (*.frrn)")
+    calibrate.add_argument("--pixel-stride", metavar="N", type=_int_at_least(1), default=2,
+                           help="use every N-th network row and column (default: 2)")
+    calibrate.add_argument("--limit", metavar="L", type=float, default=4.0,
+                           help="largest offset in either direction (default: 4)")
+    calibrate.add_argument("--json", action="store_true",
+                           help="also print every number as one JSON object (last line)")
+    _add_config_options(calibrate)
+    calibrate.set_defaults(run=cmd_calibrate_segmentation)
 
     quality = commands.add_parser(
         "evaluate-mosaic", help="mosaic quality against a synthetic inspection's true wall",

@@ -7,7 +7,9 @@ training pipeline (:mod:`sewer_jax.segment.data`): area resize to ``net_cols`` (
 ``tile_rows · net_cols / cols`` rows (256; rounded to a multiple of the model's total stride),
 YCbCr + local contrast normalisation, the network. The logits are then interpolated back to
 the mosaic grid (bilinear; the column interpolation wraps round the pipe), and the label is
-their argmax; the **confidence** is the winning class's softmax probability.
+their argmax; the **confidence** is the winning class's softmax probability. A checkpoint
+calibrated by :mod:`sewer_jax.segment.calibrate` adds its per-class ``logit_offsets`` (the
+class priors) to the logits first.
 
 **Along the pipe** tiles overlap by ``overlap_rows`` (150): each keeps only its centre
 ``tile_rows − overlap_rows`` rows, so every kept pixel has at least ``overlap_rows / 2`` rows
@@ -48,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sewer_jax import io
+from sewer_jax.errors import InputError
 from sewer_jax.segment.data import (DEFAULT_MIN_STD, DEFAULT_WINDOW, NET_SIZE, preprocess,
                                     prefetched, resize_image)
 from sewer_jax.synth.wall.spec import CLASS_COLOURS, CLASS_NAMES
@@ -108,10 +111,16 @@ def _resample(values: jax.Array, taps, axis: int) -> jax.Array:
     return jnp.take(values, i0, axis=axis) * (1 - w1) + jnp.take(values, i1, axis=axis) * w1
 
 
+@functools.partial(jax.jit, static_argnames=("static", "window", "min_std"))
+def _network_logits(static, weights, tiles, *, window, min_std):
+    return _apply(static, weights, preprocess(tiles, window, min_std)).astype(jnp.float32)
+
+
 @functools.partial(jax.jit, static_argnames=("static", "window", "min_std", "out_size", "keep"))
-def _segment_tiles(static, weights, tiles, *, window, min_std, out_size, keep):
-    """Normalise, run the model, interpolate the kept rows' logits to ``out_size``, decide."""
-    logits = _apply(static, weights, preprocess(tiles, window, min_std))
+def _segment_tiles(static, weights, offsets, tiles, *, window, min_std, out_size, keep):
+    """Normalise, run the model, shift the class priors (``offsets``), interpolate the kept
+    rows' logits to ``out_size``, decide."""
+    logits = _apply(static, weights, preprocess(tiles, window, min_std)) + offsets
     net_rows, net_cols = logits.shape[1:3]
     rows = _interpolation(out_size[0], net_rows, keep[0], keep[1], wrap=False)
     cols = _interpolation(out_size[1], net_cols, 0, out_size[1], wrap=True)
@@ -127,10 +136,12 @@ class Segmenter:
     (an :class:`~sewer_jax.segment.frrn.FRRN` or any callable); ``total_stride`` (the model's
     attribute if it has one) is what network rows and columns must be multiples of. An NNX
     model's weights are taken when the Segmenter is made: make a new one after training more.
+    ``logit_offsets`` (one per class) are added to the logits before the decision: the class
+    priors of :mod:`sewer_jax.segment.calibrate` (None: no change).
     """
 
     def __init__(self, model, *, window: int = DEFAULT_WINDOW, min_std: float = DEFAULT_MIN_STD,
-                 net_cols: int = NET_SIZE[1]):
+                 net_cols: int = NET_SIZE[1], logit_offsets: Sequence[float] | None = None):
         self.model = model
         self.total_stride = int(getattr(model, "total_stride", 1))
         if net_cols % self.total_stride:
@@ -138,6 +149,8 @@ class Segmenter:
                              f"stride {self.total_stride}")
         self.net_cols = net_cols
         self.window, self.min_std = window, min_std
+        self.logit_offsets = (None if logit_offsets is None
+                              else np.asarray(logit_offsets, np.float32))
         self._static, self._weights = _split_model(model)
 
     def net_rows(self, rows: int, cols: int) -> int:
@@ -150,10 +163,17 @@ class Segmenter:
         """Network-sized ``uint8 [B, h, w, 3]`` tiles → labels and confidence on an
         ``out_size = (rows, cols)`` grid, rows ``keep = (start, count)`` of it only."""
         keep = (0, out_size[0]) if keep is None else keep
+        offsets = 0.0 if self.logit_offsets is None else jnp.asarray(self.logit_offsets)
         labels, confidence = _segment_tiles(
-            self._static, self._weights, jnp.asarray(tiles), window=self.window,
+            self._static, self._weights, offsets, jnp.asarray(tiles), window=self.window,
             min_std=self.min_std, out_size=tuple(map(int, out_size)), keep=tuple(map(int, keep)))
         return np.asarray(labels), np.asarray(confidence)
+
+    def network_logits(self, tiles: np.ndarray) -> np.ndarray:
+        """The model's own logits ``float32 [B, h, w, classes]`` of network-sized ``uint8``
+        tiles (preprocessed as always; no ``logit_offsets``)."""
+        return np.asarray(_network_logits(self._static, self._weights, jnp.asarray(tiles),
+                                          window=self.window, min_std=self.min_std))
 
     def predict_chunks(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Whole chunks ``uint8 [B, H, W, 3]`` (e.g. a dataset's 600 × 1200) → labels
@@ -180,8 +200,24 @@ def load_segmenter(checkpoint: str | PathLike | None = None) -> tuple[Segmenter,
     net_cols = int((meta.get("input_size") or NET_SIZE)[1])
     segmenter = Segmenter(model, window=int(settings.get("window", DEFAULT_WINDOW)),
                           min_std=float(settings.get("min_std", DEFAULT_MIN_STD)),
-                          net_cols=net_cols)
+                          net_cols=net_cols, logit_offsets=recorded_offsets(meta, path))
     return segmenter, meta, path
+
+
+def recorded_offsets(meta: dict, path: Path) -> np.ndarray | None:
+    """A checkpoint's calibrated class priors (``meta["logit_offsets"]``), checked."""
+    offsets = meta.get("logit_offsets")
+    if offsets is None:
+        return None
+    classes = int(meta.get("model", {}).get("num_classes", len(CLASS_NAMES)))
+    try:
+        values = np.asarray(offsets, np.float64)
+    except (TypeError, ValueError):
+        values = np.zeros(0)
+    if values.shape != (classes,) or not np.all(np.isfinite(values)):
+        raise InputError(f"expected {classes} finite numbers (one per class), got {offsets!r}",
+                         file=path, key="meta.logit_offsets")
+    return values
 
 
 def evaluate_dataset(model, dataset, *, batch: int = DEFAULT_BATCH, seam_px: int = 32,
