@@ -181,3 +181,6 @@ train:
   keep_checkpoints: 2
   # steps between evaluations on the val split (0 = only at the last step)
   eval_every: 1000
+  # also write the metrics as TensorBoard scalars to OUT/tensorboard/ (pip install
+  # 'sewer-jax[tensorboard]')
+  tensorboard: false

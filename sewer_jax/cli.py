@@ -289,7 +289,8 @@ def cmd_calibrate_segmentation(args) -> int:
                                                  "logit_offsets": result.offsets.tolist()})
     print(f"{'class':12s}{'offset':>8s}{'IoU before':>12s}{'after':>8s}")
     for c, name in enumerate(CLASS_NAMES):
-        note = "" if c in result.fitted or c == 0 else "   (no true pixels: kept)"
+        note = ("   (no true pixels: kept)" if c and c not in result.fitted else
+                "   (at --limit)" if c and abs(result.offsets[c]) >= args.limit - 1e-9 else "")
         print(f"{name:12s}{result.offsets[c]:+8.2f}{result.iou_before[c]:12.3f}"
               f"{result.iou_after[c]:8.3f}{note}")
     print(f"mean IoU on the {record['chunks']} calibration chunks: "

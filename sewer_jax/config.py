@@ -328,6 +328,8 @@ class TrainConfig(Section):
     keep_checkpoints: int = option(2, "newest checkpoints kept", gt=0)
     eval_every: int = option(1000, "steps between evaluations on the val split (0 = only "
                                    "at the last step)", ge=0)
+    tensorboard: bool = option(False, "also write the metrics as TensorBoard scalars to "
+                                      "OUT/tensorboard/ (pip install 'sewer-jax[tensorboard]')")
 
 
 @dataclasses.dataclass(frozen=True)

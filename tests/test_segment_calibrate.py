@@ -132,6 +132,8 @@ def test_cli_calibrate_segmentation_writes_a_model_that_segments_with_its_priors
     assert record["fitted"] == ["joint", "residue", "root"] and record["chunks"] == 3
     assert record["mean_iou_after"] >= record["mean_iou_before"]
     assert "(no true pixels: kept)" in printed
+    at_limit = [name for name, b in zip(CLASS_NAMES, record["logit_offsets"]) if abs(b) >= 4]
+    assert printed.count("(at --limit)") == len(at_limit)
     _, meta = load_model(out)
     assert meta["logit_offsets"] == record["logit_offsets"] and meta["input_size"] == [32, 64]
     assert meta["calibration"]["split"] == "val"

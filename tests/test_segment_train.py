@@ -86,7 +86,7 @@ def test_tiny_model_overfits_a_planted_batch():
 
 def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     # Repeat-factor draws (with replacement, from (seed, epoch)) must resume alike too.
-    cfg = tiny_config(dataset, repeat_threshold=0.5)
+    cfg = tiny_config(dataset, repeat_threshold=0.5, tensorboard=True)
     straight = train(cfg, tmp_path / "straight", progress=False)
     first = train(cfg, tmp_path / "resumed", stop_after=2, progress=False)
     assert first.step == 2
@@ -100,6 +100,15 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
                (tmp_path / "resumed" / METRICS_FILE).read_text().splitlines()]
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4]
     assert records[-1]["split"] == "val" and 0.0 <= records[-1]["miou"] <= 1.0
+    # TensorBoard: the same numbers; the resumed run's file purges steps past its start.
+    events = tensorboard_events(tmp_path / "resumed" / "tensorboard")
+    assert [e.session_log.status for e in events if e.HasField("session_log")] == [1]
+    assert [e.step for e in events if e.HasField("session_log")] == [2]
+    scalars = {(e.step, v.tag): v.simple_value for e in events for v in e.summary.value}
+    for r in records:
+        if "loss" in r:
+            assert scalars[(r["step"], "train/loss")] == pytest.approx(r["loss"], rel=1e-6)
+    assert scalars[(4, "val/miou")] == pytest.approx(records[-1]["miou"], rel=1e-6)
     assert meta_a["training"]["steps"] == 4 and meta_a["input_size"] == [32, 64]
     # Every chunk holds background, joint and residue, and no other class: nothing to repeat.
     assert meta_a["training"]["repeat_factors"] == dict.fromkeys(CLASS_NAMES, 1.0)
@@ -110,6 +119,34 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
                                   jax_leaves(b)[0])
     assert meta_a["model"] == {"num_classes": 9, "in_channels": 3, "wrap": True,
                                "per_image_statistics": True, **TINY}
+
+
+def tensorboard_events(log_dir: Path) -> list:
+    """Every event in ``log_dir``'s event files, oldest file first (TFRecord framing:
+    length, its CRC, the serialised Event, its CRC)."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    events = []
+    for path in sorted(log_dir.glob("events.out.tfevents.*")):
+        raw, at = path.read_bytes(), 0
+        while at < len(raw):
+            (length,) = struct.unpack_from("<Q", raw, at)
+            events.append(Event.FromString(raw[at + 12:at + 12 + length]))
+            at += 12 + length + 4
+    return events
+
+
+def test_tensorboard_without_tensorboardx_is_a_clear_error(tmp_path, monkeypatch):
+    import sys
+
+    from sewer_jax.segment.train import TensorBoardLog
+
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # as if not installed
+    with pytest.raises(InputError, match=r"sewer-jax\[tensorboard\]") as err:
+        TensorBoardLog(tmp_path / "tb", 0)
+    assert err.value.key == "train.tensorboard"
 
 
 def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):

@@ -33,7 +33,8 @@ from ``start.json``: ``init_from`` is not read again, so the start file may be g
 **Logs.** ``OUT/metrics.jsonl`` has one record per ``log_every`` steps (loss, mIoU of the
 training batches since the last record, seconds per step) and one per evaluation on the val
 split (mIoU, per-class IoU); it is rewritten atomically, and records past the restored step
-are dropped on resume.
+are dropped on resume. With ``train.tensorboard`` the same records also go to TensorBoard event
+files in ``OUT/tensorboard/`` (:class:`TensorBoardLog`, needs the ``tensorboard`` extra).
 
 **Speed on CPU.** XLA:CPU's own convolution weight gradient is slow (≈ 14x its forward);
 routing dots and convolutions through YNNPACK (:func:`sewer_jax.segment.use_fast_cpu_kernels`,
@@ -71,6 +72,7 @@ MODEL_FILE = "model.frrn"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
 START_FILE = "start.json"
+TENSORBOARD_DIR = "tensorboard"
 
 
 class TrainState(NamedTuple):
@@ -243,10 +245,12 @@ def save_checkpoint(manager, state: TrainState) -> None:
 
 
 class MetricsLog:
-    """``metrics.jsonl``: records in memory, the whole file rewritten atomically on flush."""
+    """``metrics.jsonl``: records in memory, the whole file rewritten atomically on flush;
+    ``mirror`` (a :class:`TensorBoardLog`) gets every new record too."""
 
-    def __init__(self, path: Path, resume_step: int):
+    def __init__(self, path: Path, resume_step: int, mirror: TensorBoardLog | None = None):
         self.path = path
+        self.mirror = mirror
         self.records: list[dict] = []
         if path.is_file() and resume_step > 0:
             for line in path.read_text(encoding="utf-8").splitlines():
@@ -256,9 +260,52 @@ class MetricsLog:
 
     def add(self, record: dict) -> None:
         self.records.append(record)
+        if self.mirror is not None:
+            self.mirror.add(record)
 
     def flush(self) -> None:
         atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in self.records))
+        if self.mirror is not None:
+            self.mirror.flush()
+
+
+class TensorBoardLog:
+    """The metrics.jsonl records as TensorBoard scalars in ``OUT/tensorboard/`` (tensorboardX).
+
+    Training records give ``train/loss``, ``train/miou``, ``train/seconds_per_step``; val
+    records ``val/miou`` and ``val/iou/<class>``. A resumed run starts a new event file that
+    purges what the interrupted one logged past the restored step (TensorBoard's
+    ``purge_step``), as metrics.jsonl drops those records.
+    """
+
+    def __init__(self, log_dir: Path, resume_step: int):
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            raise InputError("TensorBoard logs need tensorboardX: pip install "
+                             "'sewer-jax[tensorboard]'", key="train.tensorboard") from None
+        # The suffix keeps a resume within the same second from overwriting the last file.
+        self.writer = SummaryWriter(str(log_dir), purge_step=resume_step or None,
+                                    filename_suffix=f".from-step-{resume_step:09d}")
+
+    def add(self, record: dict) -> None:
+        step = int(record["step"])
+        if record.get("split") == "val":
+            scalars = {"val/miou": record["miou"]}
+            scalars.update({f"val/iou/{name}": value for name, value in
+                            zip(seg_metrics.CLASS_NAMES, record["iou"]) if value is not None})
+        else:
+            scalars = {"train/loss": record["loss"], "train/miou": record["train_miou"],
+                       "train/seconds_per_step": record["seconds_per_step"]}
+        for tag, value in scalars.items():
+            if value is not None and math.isfinite(value):
+                self.writer.add_scalar(tag, value, step)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
 
 
 class Progress:
@@ -334,7 +381,8 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     first = int(state.step)
     last = cfg.steps if stop_after is None else min(cfg.steps, first + stop_after)
 
-    log = MetricsLog(run_dir / METRICS_FILE, first)
+    mirror = TensorBoardLog(run_dir / TENSORBOARD_DIR, first) if cfg.tensorboard else None
+    log = MetricsLog(run_dir / METRICS_FILE, first, mirror)
     bar = Progress(cfg.steps, progress)
     weights, factors = sampling_weights(train_set, cfg)
     train_step = compiled_train_step(graphdef, cfg)
@@ -372,6 +420,8 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     if first >= cfg.steps:  # already there (or past it: `steps` lowered to end a long run)
         val = evaluate_and_log(state, first)
     bar.close()
+    if mirror is not None:
+        mirror.close()
     manager.wait_until_finished()
     manager.close()
 
