@@ -251,7 +251,8 @@ def cmd_evaluate_segmentation(args) -> int:
     print(format_object_table(scores["objects"]))
     if args.json:
         print(json.dumps({"dataset": str(args.dataset), "split": args.split,
-                          "checkpoint": str(checkpoint), **scores}))
+                          "checkpoint": str(checkpoint),
+                          "logit_offsets": meta.get("logit_offsets"), **scores}))
     return 0
 
 

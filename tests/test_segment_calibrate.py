@@ -146,6 +146,7 @@ def test_cli_calibrate_segmentation_writes_a_model_that_segments_with_its_priors
     assert "class priors calibrated on val" in printed
     scores = json.loads(printed.strip().splitlines()[-1])
     assert scores["mean_iou"] == pytest.approx(record["mean_iou_after"], abs=0.02)
+    assert scores["logit_offsets"] == record["logit_offsets"]
 
     assert main(["calibrate-segmentation", str(tmp_path / "nowhere"), "--out",
                  str(tmp_path / "x.frrn")]) == 2
