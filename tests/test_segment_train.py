@@ -219,6 +219,11 @@ def test_shipped_checkpoint_loads_and_names_its_budget():
     assert meta["classes"] == list(CLASS_NAMES)
     assert meta["training"]["steps"] > 0 and "val" in meta
     assert isinstance(model, FRRN)
+    # Shipped calibrated: its class priors were fitted on val splits, and say so.
+    from sewer_jax.segment.infer import recorded_offsets
+
+    assert recorded_offsets(meta, shipped_checkpoint())[0] == 0.0
+    assert meta["calibration"]["split"] == "val"
     cfg = TrainConfig(init_from="shipped")  # the defaults' architecture is the shipped one
     fresh = FRRN(**model_kwargs(cfg), rngs=nnx.Rngs(1))
     origin = start_from(fresh, cfg)
