@@ -261,13 +261,12 @@ def cmd_calibrate_segmentation(args) -> int:
 
     import numpy as np
 
+    from sewer_jax.errors import InputError
     from sewer_jax.segment.calibrate import collect_logits, fit_offsets
     from sewer_jax.segment.checkpoint import save_model
     from sewer_jax.segment.data import SegmentationDataset
     from sewer_jax.segment.infer import load_segmenter
-    from sewer_jax.segment.metrics import CLASS_NAMES
-
-    from sewer_jax.errors import InputError
+    from sewer_jax.segment.metrics import CLASS_NAMES, finite_or_none
 
     if not args.limit > 0:
         raise InputError(f"must be a positive number of logits, got {args.limit}", key="--limit")
@@ -300,10 +299,8 @@ def cmd_calibrate_segmentation(args) -> int:
     print(f"wrote {out}")
     if args.json:
         print(json.dumps({**record, "out": str(out), "logit_offsets": result.offsets.tolist(),
-                          "iou_before": [None if np.isnan(v) else float(v)
-                                         for v in result.iou_before],
-                          "iou_after": [None if np.isnan(v) else float(v)
-                                        for v in result.iou_after]}))
+                          "iou_before": [finite_or_none(v) for v in result.iou_before],
+                          "iou_after": [finite_or_none(v) for v in result.iou_after]}))
     return 0
 
 

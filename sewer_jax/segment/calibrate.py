@@ -110,6 +110,7 @@ def fit_offsets(logits: np.ndarray, labels: np.ndarray, *, start: np.ndarray | N
     offsets -= offsets[0]
     steps = np.arange(-round(limit / step), round(limit / step) + 1)
     before = iou_from_confusion(confusion_of(logits, labels, offsets))
+    current = _mean(before)  # the score of the offsets as they stand
     present = [c for c in range(classes) if np.any(labels == c)]
     absent = [c for c in range(classes) if c not in present]
     for _ in range(rounds):
@@ -129,11 +130,12 @@ def fit_offsets(logits: np.ndarray, labels: np.ndarray, *, start: np.ndarray | N
             # Of equally good offsets keep the one nearest the current (no drift on a plateau).
             ties = np.flatnonzero(scores >= best - 1e-12)
             choice = grid[ties[np.argmin(np.abs(grid[ties] - offsets[cls]))]]
-            current = _mean(iou_from_confusion(confusion_of(logits, labels, offsets)))
             if best > current + 1e-9 and choice != offsets[cls]:
-                if cls == 0:  # the unfitted classes keep their offset relative to background
-                    offsets[absent] += choice - offsets[0]
                 offsets[cls] = choice
+                current = best
+                if cls == 0 and absent:  # they keep their offset relative to background
+                    offsets[absent] += choice
+                    current = _mean(iou_from_confusion(confusion_of(logits, labels, offsets)))
                 changed = True
         offsets -= offsets[0]
         if not changed:

@@ -120,11 +120,11 @@ def _network_logits(static, weights, tiles, *, window, min_std):
 def _segment_tiles(static, weights, offsets, tiles, *, window, min_std, out_size, keep):
     """Normalise, run the model, shift the class priors (``offsets``), interpolate the kept
     rows' logits to ``out_size``, decide."""
-    logits = _apply(static, weights, preprocess(tiles, window, min_std)) + offsets
+    logits = _network_logits(static, weights, tiles, window=window, min_std=min_std) + offsets
     net_rows, net_cols = logits.shape[1:3]
     rows = _interpolation(out_size[0], net_rows, keep[0], keep[1], wrap=False)
     cols = _interpolation(out_size[1], net_cols, 0, out_size[1], wrap=True)
-    logits = _resample(_resample(logits.astype(jnp.float32), rows, axis=1), cols, axis=2)
+    logits = _resample(_resample(logits, rows, axis=1), cols, axis=2)
     probabilities = jax.nn.softmax(logits, axis=-1)
     return jnp.argmax(logits, axis=-1).astype(jnp.uint8), jnp.max(probabilities, axis=-1)
 

@@ -80,7 +80,8 @@ def row_normalised(cm: np.ndarray) -> np.ndarray:
         return np.where(totals > 0, cm / totals, np.nan)
 
 
-def _finite_or_none(value: float) -> float | None:
+def finite_or_none(value: float) -> float | None:
+    """``value`` as a float, or None where it is nan or infinite (JSON has neither)."""
     return None if not math.isfinite(value) else float(value)
 
 
@@ -97,12 +98,12 @@ def segmentation_scores(cm: np.ndarray, class_names: Sequence[str] = CLASS_NAMES
     defined = iou[np.isfinite(iou)]
     return {
         "mean_iou": float(defined.mean()) if defined.size else None,
-        "per_class_iou": {name: _finite_or_none(v) for name, v in zip(class_names, iou)},
+        "per_class_iou": {name: finite_or_none(v) for name, v in zip(class_names, iou)},
         "pixel_accuracy": float(np.trace(cm) / total) if total else None,
         "pixels": total,
         "class_pixels": {name: int(n) for name, n in zip(class_names, cm.sum(1))},
         "confusion": cm.tolist(),
-        "confusion_row_normalised": [[_finite_or_none(v) for v in row]
+        "confusion_row_normalised": [[finite_or_none(v) for v in row]
                                      for row in row_normalised(cm)],
     }
 
@@ -223,8 +224,8 @@ class ObjectScores:
             "truth_objects": int(self.truth[c]), "predicted_objects": int(self.predicted[c]),
             "detected": int(self.matched[c]),
             "false_positives": int(self.predicted[c] - self.matched[c]),
-            "detection_rate": _finite_or_none(detection[c]),
-            "false_positive_rate": _finite_or_none(false_positive[c])} for c in self.classes}
+            "detection_rate": finite_or_none(detection[c]),
+            "false_positive_rate": finite_or_none(false_positive[c])} for c in self.classes}
 
 
 def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
@@ -299,7 +300,7 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
     return {**segmentation_scores(cm), "images": images, "seam_px": seam_px,
             "iou_threshold": iou_threshold, "seam": segmentation_scores(cm_seam),
             "interior": segmentation_scores(cm - cm_seam), "objects": objects.summary(),
-            "per_class_iou_image_mean": {name: _finite_or_none(v) for name, v
+            "per_class_iou_image_mean": {name: finite_or_none(v) for name, v
                                          in zip(CLASS_NAMES[:num_classes], image_mean)},
             "mean_iou_image_mean": float(defined.mean()) if defined.size else None}
 

@@ -180,7 +180,7 @@ def evaluate_split(model: FRRN, dataset, cfg: TrainConfig) -> dict:
         confusion += seg_metrics.confusion_matrix(predict(images), labels)
     iou = seg_metrics.iou_from_confusion(confusion)
     return {"miou": mean_iou(confusion),
-            "iou": [None if not math.isfinite(v) else float(v) for v in iou],
+            "iou": [seg_metrics.finite_or_none(v) for v in iou],
             "images": len(dataset)}
 
 
