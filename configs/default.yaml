@@ -44,6 +44,10 @@ tracking:
   min_inliers: 12
   # global chain: robust reweighting rounds
   chain_rounds: 4
+  # global chain: how firmly a weak pair (fewer than min_inliers) keeps its starting relative pose (1: a millimetre of wall motion costs as much as a millimetre of match residual)
+  weak_prior_weight: 1.0
+  # global chain: how firmly a still pair (the robot stood, a duplicate frame) keeps its two frames at one pose, as weak_prior_weight
+  still_prior_weight: 100.0
   # matching: motions below this many detection-unroll pixels are fixed patterns, not the wall (3 px = 4.7 mm for DN300; keep it below a wheel slip)
   min_shift_px: 3.0
   # frame pairs whose unrolls differ by less than this median grey level are still (a stop, a duplicate): no motion

@@ -215,6 +215,13 @@ class TrackingConfig(Section):
     min_inliers: int = option(12, "pairs with fewer inlier matches are weak: their frames are "
                                   "bridged from the neighbours and flagged", ge=0)
     chain_rounds: int = option(4, "global chain: robust reweighting rounds", gt=0)
+    weak_prior_weight: float = option(1.0, "global chain: how firmly a weak pair (fewer than "
+                                           "min_inliers) keeps its starting relative pose (1: "
+                                           "a millimetre of wall motion costs as much as a "
+                                           "millimetre of match residual)", ge=0)
+    still_prior_weight: float = option(100.0, "global chain: how firmly a still pair (the "
+                                              "robot stood, a duplicate frame) keeps its two "
+                                              "frames at one pose, as weak_prior_weight", ge=0)
     min_shift_px: float = option(3.0, "matching: motions below this many detection-unroll "
                                       "pixels are fixed patterns, not the wall (3 px = 4.7 mm "
                                       "for DN300; keep it below a wheel slip)", gt=0)

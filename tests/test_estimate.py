@@ -152,3 +152,17 @@ def test_motion_prior_follows_the_frame_spacing():
     assert at_5cm.calibrate_noise
     off = stage_configs(dataclasses.replace(tracking, calibrate_noise=False), 50.0)[2]
     assert not off.calibrate_noise
+
+
+def test_chain_prior_weights_come_from_the_config():
+    from sewer_jax.config import Config
+    from sewer_jax.tracking.chain import ChainConfig
+    from sewer_jax.tracking.estimate import stage_configs
+
+    tracking = Config().tracking
+    chain = stage_configs(tracking, 50.0)[2]
+    assert (chain.weak_prior_weight, chain.still_prior_weight) == (
+        ChainConfig().weak_prior_weight, ChainConfig().still_prior_weight)
+    firmer = dataclasses.replace(tracking, weak_prior_weight=5.0, still_prior_weight=1e3)
+    chain = stage_configs(firmer, 50.0)[2]
+    assert (chain.weak_prior_weight, chain.still_prior_weight) == (5.0, 1e3)

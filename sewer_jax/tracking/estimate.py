@@ -137,6 +137,8 @@ def stage_configs(tracking, spacing_mm: float = SMOOTH_SPACING_MM
                        start_lateral=tracking.pair_start_lateral),
             ChainConfig(robust_scale_mm=tracking.robust_scale_mm, rounds=tracking.chain_rounds,
                         min_inliers=tracking.min_inliers,
+                        weak_prior_weight=tracking.weak_prior_weight,
+                        still_prior_weight=tracking.still_prior_weight,
                         smooth_lateral_mm=tracking.smooth_lateral_mm * curvature,
                         smooth_tilt_deg=tracking.smooth_tilt_deg * curvature,
                         smooth_roll_deg=tracking.smooth_roll_deg * curvature,
