@@ -338,6 +338,68 @@ def test_refinement_of_textureless_patches_finds_nothing():
     np.testing.assert_allclose(rc_b, rc - [4.0, 0.0])
 
 
+def test_plane_free_correlation_is_the_correlation_of_what_the_planes_leave():
+    """Brute force at every offset: remove each side's least-squares plane, then correlate."""
+    rng = np.random.default_rng(4)
+    image = cv2_blur(rng.uniform(0, 255, (60, 60))).astype(np.float32)
+    template = image[20:41, 22:43] + rng.normal(0, 3, (21, 21)).astype(np.float32)
+    scores = F._correlate_plane_free(image, template[None], np.array([[30.0, 32.0]]), 2)[0]
+
+    def planeless(patch):
+        r, c = np.mgrid[:21, :21]
+        basis = np.stack([np.ones(441), r.ravel(), c.ravel()], axis=1)
+        fit = basis @ np.linalg.lstsq(basis, patch.ravel(), rcond=None)[0]
+        return patch.ravel() - fit
+
+    t = planeless(template.astype(np.float64))
+    for i in range(5):
+        for j in range(5):
+            w = planeless(image[18 + i:39 + i, 20 + j:41 + j].astype(np.float64))
+            expected = t @ w / (np.linalg.norm(t) * np.linalg.norm(w))
+            assert scores[i, j] == pytest.approx(expected, abs=2e-4)
+    assert np.unravel_index(np.argmax(scores), scores.shape) == (2, 2)
+
+
+def _ramped_pair(gain: float, offset: float, shift: float = 5.5, n: int = 200):
+    """A wall seen by a, and by b moved ``shift`` rows with a brightness ramp along the rows
+    (``gain`` per row as a factor, ``offset`` grey levels per row added): a flash's falloff
+    that tilts the two views' brightness differently."""
+    rng = np.random.default_rng(1)
+    rows, cols = 160, 400
+    import cv2
+    fine = cv2.GaussianBlur(rng.uniform(0, 255, (4 * rows, 4 * cols)).astype(np.float32),
+                            (0, 0), 6.0)
+
+    def view(rows_moved):
+        moved = np.roll(fine, int(round(4 * rows_moved)), axis=0)
+        return cv2.resize(moved, (cols, rows), interpolation=cv2.INTER_AREA)
+
+    r = np.arange(rows, dtype=np.float32)[:, None]
+    image_b = view(shift) * (1 + gain * (r - rows / 2)) + offset * r
+    rc_a = np.stack([rng.uniform(30, rows - 40, n), rng.uniform(0, cols, n)], axis=1)
+    truth = rc_a + [shift, 0.0]
+    descriptors = np.zeros((n, 32), np.uint8)
+    a = _synthetic_features(rc_a, view(0.0), descriptors)
+    b = _synthetic_features(truth, image_b, descriptors)
+    guess = truth + rng.uniform(-1, 1, truth.shape)
+    return a, b, rc_a, truth, guess
+
+
+@pytest.mark.parametrize("gain, offset", [(0.0, 0.0), (0.0, 1.5), (0.02, -1.5)])
+def test_plane_polish_takes_a_brightness_ramp_out_of_the_match(gain, offset):
+    a, b, rc_a, truth, guess = _ramped_pair(gain, offset)
+    plain, ncc = F.refine(a, b, rc_a, guess, 3.0, CONFIG.patch_px)
+    matches = F.Matches(index_a=np.arange(len(rc_a)), rc_b=plain, score=ncc,
+                        round=np.zeros(len(rc_a), int), per_round=(len(rc_a),))
+    polished = F.plane_polished(a, b, matches, 1.0, CONFIG.patch_px).rc_b
+    error_plain = np.median(np.abs(plain[:, 0] - truth[:, 0]))
+    error_polished = np.median(np.abs(polished[:, 0] - truth[:, 0]))
+    assert error_polished < 0.04
+    if gain or offset:  # the plain correlation follows the ramp part of the way
+        assert error_polished < 0.5 * error_plain
+    assert np.median(np.abs(F.wrapped_delta(polished, truth, a.cols)[:, 1])) < 0.04
+
+
 def test_concurrent_pairs_equal_pairs_matched_one_by_one(inspection, detected):
     ins, _ = inspection
     together = F.match_features(detected, ins.camera, ins.diameter_mm, CONFIG)

@@ -70,6 +70,12 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    odometer's spacing: consecutive frames move 5 cm along the pipe and little else), and
    the pose is solved from all matches so far.
 
+5. *Polish* (``plane_polish_px``). Every match found so far is correlated once more close to
+   where it is, with a brightness plane taken out of both patches. The flash at the lens
+   lights the wall ahead of the two cameras differently, so the brightness tilts differently
+   across a patch in the two views. A plain correlation follows that tilt part of the way,
+   and it does so alike for all matches at one distance, which no robust loss removes.
+
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
 neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
 
@@ -193,6 +199,16 @@ class FeatureConfig:
             or fewer than ``_GUIDE_MIN_MATCHES`` (module doc, 4.); wider than ``guided_px``:
             a camera off the axis or tilted, or a wheel slip, moves the wall a few
             millimetres from the prior. 0 disables it.
+        plane_polish_px: once a pair's matches are found, each one's position in b is
+            correlated once more within this radius (unroll pixels), with a brightness plane
+            (constant, row and column ramp) taken out of a's patch and out of every window of
+            b (:func:`_correlate_plane_free`). The flash's falloff tilts the two views'
+            brightness differently across a patch: a plain correlation's peak follows that
+            tilt part of the way, by 0.04–0.1 px for a 1–2 % per pixel gradient, and does so
+            alike for all matches at one distance ahead. Acceptance keeps the plain
+            correlation, because it relies on those low frequencies: taking the plane out of
+            every search loses most matches (benchmarks/RESULTS.md, session 17). 0 disables
+            it.
     """
 
     detector: str = "orb"
@@ -228,6 +244,7 @@ class FeatureConfig:
     guided_sector_matches: int = 12
     prior_px: float = 8.0
     glint_incidence_deg: float = 20.0
+    plane_polish_px: float = 1.0
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -240,6 +257,8 @@ class FeatureConfig:
         if not 0.0 <= self.glint_incidence_deg < 90.0:
             raise ValueError(f"glint_incidence_deg must lie in [0, 90), got "
                              f"{self.glint_incidence_deg}")
+        if self.plane_polish_px < 0:
+            raise ValueError(f"plane_polish_px must not be negative, got {self.plane_polish_px}")
 
     def grid(self, diameter_mm: float, scale: int = 1) -> UnrollGrid:
         """The provisional unroll grid of the detection band (``scale`` × its resolution)."""
@@ -671,7 +690,7 @@ def refine(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray, radi
 
 
 def _refine_with_maximum(a: Features, b: Features, rc_a: np.ndarray, guess_b: np.ndarray,
-                         radius: float, patch_px: int
+                         radius: float, patch_px: int, plane_free: bool = False
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`refine`, and each search area's correlation maximum, on its border or not
     (NaN where none was computed)."""
@@ -692,7 +711,8 @@ def _refine_with_maximum(a: Features, b: Features, rc_a: np.ndarray, guess_b: np
     candidates, templates = candidates[textured], templates[textured]
     if candidates.size == 0:
         return out, ncc, best
-    scores = _correlate(b.image, templates, at_b[candidates] + [0.0, pad], s)
+    correlate = _correlate_plane_free if plane_free else _correlate
+    scores = correlate(b.image, templates, at_b[candidates] + [0.0, pad], s)
     peak = np.argmax(scores.reshape(candidates.size, -1), axis=1)
     best[candidates] = scores.reshape(candidates.size, -1)[np.arange(candidates.size), peak]
     pr, pc = np.divmod(peak, 2 * s + 1)
@@ -735,6 +755,58 @@ def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
 
     list(_WORKERS.map(run, range(0, templates.shape[0], _CHUNK)))  # wait; re-raises errors
     return scores
+
+
+def _plane_basis(side: int) -> np.ndarray:
+    """Orthonormal constant, row ramp and column ramp over a ``side × side`` patch:
+    ``[3, side, side]`` (float32)."""
+    r, c = np.mgrid[:side, :side].astype(np.float64) - (side - 1) / 2
+    basis = np.stack([np.ones(side * side), r.ravel(), c.ravel()], axis=1)
+    q, _ = np.linalg.qr(basis)
+    return q.T.reshape(3, side, side).astype(np.float32)
+
+
+def _correlate_plane_free(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
+                          radius: int) -> np.ndarray:
+    """:func:`_correlate` with a brightness plane (constant, row and column ramp) taken out of
+    the template and of every window: ``Σ T'W / (|T'| · |W − plane(W)|)``, the correlation of
+    what is left once each side's best-fitting plane is removed."""
+    side_t = templates.shape[1]
+    side = side_t + 2 * radius
+    basis = _plane_basis(side_t)
+    flat = templates.reshape(len(templates), -1).astype(np.float64)
+    q = basis.reshape(3, -1).astype(np.float64)
+    planeless = (flat - (flat @ q.T) @ q).reshape(templates.shape).astype(np.float32)
+    norms = np.linalg.norm(planeless.reshape(len(templates), -1), axis=1)
+    ones = np.ones((side_t, side_t), np.float32)
+    scores = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
+
+    def run(start: int) -> None:
+        for j in range(start, min(start + _CHUNK, templates.shape[0])):
+            row, col = centres[j]
+            area = cv2.getRectSubPix(image, (side, side), (col, row))
+            numerator = cv2.matchTemplate(area, planeless[j], cv2.TM_CCORR)
+            energy = cv2.matchTemplate(area * area, ones, cv2.TM_CCORR)
+            for k in range(3):
+                energy -= cv2.matchTemplate(area, basis[k], cv2.TM_CCORR) ** 2
+            scores[j] = numerator / (norms[j] * np.sqrt(np.maximum(energy, 1e-6)))
+
+    list(_WORKERS.map(run, range(0, templates.shape[0], _CHUNK)))
+    return scores
+
+
+def plane_polished(a: Features, b: Features, matches: Matches, radius: float, patch_px: int
+                   ) -> Matches:
+    """``matches`` with every position in b re-correlated within ``radius`` by
+    :func:`_correlate_plane_free`; a match whose polished peak falls on the search border, or
+    that cannot be correlated, keeps its place."""
+    if not len(matches):
+        return matches
+    rc, ncc, _ = _refine_with_maximum(a, b, a.rc[matches.index_a], matches.rc_b, radius,
+                                      patch_px, plane_free=True)
+    moved = np.linalg.norm(wrapped_delta(rc, matches.rc_b, a.cols), axis=1)
+    polished = (ncc > -1.0) & (moved < radius)
+    return dataclasses.replace(matches, rc_b=np.where(polished[:, None], rc, matches.rc_b))
 
 
 def _parabola(before: np.ndarray, peak: np.ndarray, after: np.ndarray) -> np.ndarray:
@@ -914,8 +986,9 @@ def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()
 
 
 def plain_config(config: FeatureConfig = FeatureConfig(), ratio: float = 0.8) -> FeatureConfig:
-    """The baseline: mutual nearest neighbours + Lowe's ratio test only, no neighbourhoods."""
-    return dataclasses.replace(config, seed_ratio=ratio, rounds=0)
+    """The baseline: mutual nearest neighbours + Lowe's ratio test only, no neighbourhoods
+    and no polish."""
+    return dataclasses.replace(config, seed_ratio=ratio, rounds=0, plane_polish_px=0.0)
 
 
 # ---------------------------------------------------------------------- the pose-guided round
@@ -1093,6 +1166,8 @@ def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: fl
             free = sparse_sector_features(a, matches, config)
         if poses is not None and free.size:
             matches = guided_round(a, b, matches, *poses, diameter_mm, config, free)
+    if config.plane_polish_px > 0:
+        matches = plane_polished(a, b, matches, config.plane_polish_px, config.patch_px)
     return {**pad_matches(a, matches, camera, diameter_mm, config), "still": np.array(still)}
 
 
