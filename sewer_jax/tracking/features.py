@@ -798,8 +798,11 @@ def _correlate_plane_free(image: np.ndarray, templates: np.ndarray, centres: np.
 def plane_polished(a: Features, b: Features, matches: Matches, radius: float, patch_px: int
                    ) -> Matches:
     """``matches`` with every position in b re-correlated within ``radius`` by
-    :func:`_correlate_plane_free`; a match whose polished peak falls on the search border, or
-    that cannot be correlated, keeps its place."""
+    :func:`_correlate_plane_free`. A match keeps its place where that peak falls on the search
+    border or where the patch cannot be correlated. There is deliberately no score gate:
+    polishing only the matches with a high plane-free score (≥ ``min_ncc``) made the panel
+    worse than no polish (0.74 mm against 0.71), since the polished and the unpolished then
+    carry different biases (benchmarks/RESULTS.md, session 17)."""
     if not len(matches):
         return matches
     rc, ncc, _ = _refine_with_maximum(a, b, a.rc[matches.index_a], matches.rc_b, radius,
