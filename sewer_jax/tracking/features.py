@@ -759,40 +759,57 @@ def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
 
 def _plane_basis(side: int) -> np.ndarray:
     """Orthonormal constant, row ramp and column ramp over a ``side × side`` patch:
-    ``[3, side, side]`` (float32)."""
+    ``[3, side, side]``. On a square grid centred ramps are orthogonal to each other and to the
+    constant, so each is the normalised ramp itself."""
     r, c = np.mgrid[:side, :side].astype(np.float64) - (side - 1) / 2
-    basis = np.stack([np.ones(side * side), r.ravel(), c.ravel()], axis=1)
-    q, _ = np.linalg.qr(basis)
-    return q.T.reshape(3, side, side).astype(np.float32)
+    basis = np.stack([np.ones((side, side)), r, c])
+    return basis / np.linalg.norm(basis.reshape(3, -1), axis=1)[:, None, None]
+
+
+def _window_sums(values: np.ndarray, side: int) -> np.ndarray:
+    """Sums of ``values [P, H, W]`` over every ``side × side`` window: ``[P, H−side+1,
+    W−side+1]``, from an integral image (float64)."""
+    total = np.zeros((values.shape[0], values.shape[1] + 1, values.shape[2] + 1))
+    total[:, 1:, 1:] = values.cumsum(axis=1).cumsum(axis=2)
+    return (total[:, side:, side:] - total[:, :-side, side:] - total[:, side:, :-side]
+            + total[:, :-side, :-side])
 
 
 def _correlate_plane_free(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
                           radius: int) -> np.ndarray:
     """:func:`_correlate` with a brightness plane (constant, row and column ramp) taken out of
     the template and of every window: ``Σ T'W / (|T'| · |W − plane(W)|)``, the correlation of
-    what is left once each side's best-fitting plane is removed."""
+    what is left once each side's best-fitting plane is removed. The windows' plane-free
+    energies come from integral images, for all templates at once."""
     side_t = templates.shape[1]
     side = side_t + 2 * radius
     basis = _plane_basis(side_t)
     flat = templates.reshape(len(templates), -1).astype(np.float64)
-    q = basis.reshape(3, -1).astype(np.float64)
+    q = basis.reshape(3, -1)
     planeless = (flat - (flat @ q.T) @ q).reshape(templates.shape).astype(np.float32)
     norms = np.linalg.norm(planeless.reshape(len(templates), -1), axis=1)
-    ones = np.ones((side_t, side_t), np.float32)
-    scores = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
+    areas = np.empty((templates.shape[0], side, side), np.float32)
+    numerators = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
 
     def run(start: int) -> None:
         for j in range(start, min(start + _CHUNK, templates.shape[0])):
             row, col = centres[j]
-            area = cv2.getRectSubPix(image, (side, side), (col, row))
-            numerator = cv2.matchTemplate(area, planeless[j], cv2.TM_CCORR)
-            energy = cv2.matchTemplate(area * area, ones, cv2.TM_CCORR)
-            for k in range(3):
-                energy -= cv2.matchTemplate(area, basis[k], cv2.TM_CCORR) ** 2
-            scores[j] = numerator / (norms[j] * np.sqrt(np.maximum(energy, 1e-6)))
+            areas[j] = cv2.getRectSubPix(image, (side, side), (col, row))
+            numerators[j] = cv2.matchTemplate(areas[j], planeless[j], cv2.TM_CCORR)
 
     list(_WORKERS.map(run, range(0, templates.shape[0], _CHUNK)))
-    return scores
+    w = areas.astype(np.float64)
+    rows, cols = np.mgrid[:side, :side].astype(np.float64)
+    total = _window_sums(w, side_t)
+    # Ramp moments about each window's centre (its centre row is offset + (side_t − 1) / 2).
+    centre = np.arange(2 * radius + 1) + (side_t - 1) / 2
+    moment_r = _window_sums(w * rows, side_t) - centre[:, None] * total
+    moment_c = _window_sums(w * cols, side_t) - centre[None, :] * total
+    ramp = np.sum((np.arange(side_t) - (side_t - 1) / 2) ** 2) * side_t  # Σ r² over a patch
+    energy = (_window_sums(w * w, side_t) - total ** 2 / side_t ** 2
+              - (moment_r ** 2 + moment_c ** 2) / ramp)
+    return (numerators / (norms[:, None, None] * np.sqrt(np.maximum(energy, 1e-6)))
+            ).astype(np.float32)
 
 
 def plane_polished(a: Features, b: Features, matches: Matches, radius: float, patch_px: int
