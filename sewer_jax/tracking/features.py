@@ -739,22 +739,31 @@ _GUIDE_MIN_MATCHES = 48  # fewer from the rounds: the prior round first (see _pa
 def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
                radius: int) -> np.ndarray:
     """NCC maps ``[P, 2·radius+1, 2·radius+1]`` of each template ``[P, S, S]`` over the area of
-    ``image`` around its centre ``[P, 2]`` (row, col; sub-pixel, bilinear).
+    ``image`` around its centre ``[P, 2]`` (row, col; sub-pixel, bilinear)."""
+    return _template_maps(image, templates, centres, radius, cv2.TM_CCOEFF_NORMED)
+
+
+def _template_maps(image: np.ndarray, templates: np.ndarray, centres: np.ndarray, radius: int,
+                   method: int, areas: np.ndarray | None = None) -> np.ndarray:
+    """``cv2.matchTemplate(area, template, method)`` of each template over the area of
+    ``image`` around its centre, the areas also written to ``areas [P, S+2r, S+2r]`` if given.
 
     The maps are computed on the CPU's cores at once: OpenCV releases the GIL, and the
     correlations are most of the matching time.
     """
     side = templates.shape[1] + 2 * radius
-    scores = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
+    maps = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
 
     def run(start: int) -> None:
         for j in range(start, min(start + _CHUNK, templates.shape[0])):
             row, col = centres[j]
             area = cv2.getRectSubPix(image, (side, side), (col, row))
-            scores[j] = cv2.matchTemplate(area, templates[j], cv2.TM_CCOEFF_NORMED)
+            maps[j] = cv2.matchTemplate(area, templates[j], method)
+            if areas is not None:
+                areas[j] = area
 
     list(_WORKERS.map(run, range(0, templates.shape[0], _CHUNK)))  # wait; re-raises errors
-    return scores
+    return maps
 
 
 def _plane_basis(side: int) -> np.ndarray:
@@ -789,15 +798,7 @@ def _correlate_plane_free(image: np.ndarray, templates: np.ndarray, centres: np.
     planeless = (flat - (flat @ q.T) @ q).reshape(templates.shape).astype(np.float32)
     norms = np.linalg.norm(planeless.reshape(len(templates), -1), axis=1)
     areas = np.empty((templates.shape[0], side, side), np.float32)
-    numerators = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
-
-    def run(start: int) -> None:
-        for j in range(start, min(start + _CHUNK, templates.shape[0])):
-            row, col = centres[j]
-            areas[j] = cv2.getRectSubPix(image, (side, side), (col, row))
-            numerators[j] = cv2.matchTemplate(areas[j], planeless[j], cv2.TM_CCORR)
-
-    list(_WORKERS.map(run, range(0, templates.shape[0], _CHUNK)))
+    numerators = _template_maps(image, planeless, centres, radius, cv2.TM_CCORR, areas)
     w = areas.astype(np.float64)
     rows, cols = np.mgrid[:side, :side].astype(np.float64)
     total = _window_sums(w, side_t)
