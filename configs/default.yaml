@@ -58,7 +58,7 @@ tracking:
   prior_px: 8.0
   # matching: where the flash meets the wall within this angle of its normal, keypoints do not vote for the motion and matches stay out of the pose solves (its highlights on glossy walls move with the camera; 20 = 55 mm for DN300; 0 = off)
   glint_incidence_deg: 20.0
-  # matching: each accepted match is correlated once more within this radius with a brightness plane taken out of both patches, so the flash falloff's tilt does not pull it (detection-unroll pixels; 0 = off)
+  # matching: each accepted match is correlated once more within this radius with a brightness plane taken out of both patches of the log-brightness unrolls, so the flash falloff's tilt does not pull it (detection-unroll pixels; 0 = off)
   plane_polish_px: 1.0
   # global chain: motion prior, the sigma of the second difference of the camera's lateral position over three frames (mm at 5 cm spacing, scaled by the spacing squared; weighed against the matches' own noise; 0 = off)
   smooth_lateral_mm: 0.1

@@ -244,9 +244,9 @@ class TrackingConfig(Section):
                                               "0 = off)", ge=0, lt=90)
     plane_polish_px: float = option(1.0, "matching: each accepted match is correlated once "
                                          "more within this radius with a brightness plane "
-                                         "taken out of both patches, so the flash falloff's "
-                                         "tilt does not pull it (detection-unroll pixels; "
-                                         "0 = off)", ge=0)
+                                         "taken out of both patches of the log-brightness "
+                                         "unrolls, so the flash falloff's tilt does not "
+                                         "pull it (detection-unroll pixels; 0 = off)", ge=0)
     smooth_lateral_mm: float = option(0.1, "global chain: motion prior, the sigma of the "
                                            "second difference of the camera's lateral "
                                            "position over three frames (mm at 5 cm "

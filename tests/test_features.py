@@ -400,6 +400,49 @@ def test_plane_polish_takes_a_brightness_ramp_out_of_the_match(gain, offset):
     assert np.median(np.abs(F.wrapped_delta(polished, truth, a.cols)[:, 1])) < 0.04
 
 
+def _with_log(features: F.Features) -> F.Features:
+    return dataclasses.replace(
+        features, log_image=(100.0 * np.log(np.maximum(features.image, 1.0))).astype(np.float32))
+
+
+@pytest.mark.parametrize("falloff", [0.02, 0.04])
+def test_polish_on_log_brightness_takes_out_a_multiplicative_falloff(falloff):
+    """The flash's falloff multiplies the brightness, here by ``exp(falloff · row)`` in b: 2–4 %
+    a pixel, 1.5–2.2× across a patch. The plane-free polish of the linear images follows it;
+    on the log images (``Features.log_image``) the factor is a plane, and the polish does not."""
+    a, b, rc_a, truth, guess = _ramped_pair(0.0, 0.0)
+    rows = np.arange(b.image.shape[0], dtype=np.float32)[:, None]
+    b = dataclasses.replace(b, image=(b.image * np.exp(falloff * (rows - b.rows / 2))
+                                      ).astype(np.float32))
+    plain, ncc = F.refine(a, b, rc_a, guess, 3.0, CONFIG.patch_px)
+    matches = F.Matches(index_a=np.arange(len(rc_a)), rc_b=plain, score=ncc,
+                        round=np.zeros(len(rc_a), int), per_round=(len(rc_a),))
+    linear = F.plane_polished(a, b, matches, 1.0, CONFIG.patch_px).rc_b
+    logged = F.plane_polished(_with_log(a), _with_log(b), matches, 1.0, CONFIG.patch_px).rc_b
+    error_linear = np.median(np.abs(linear[:, 0] - truth[:, 0]))
+    error_log = np.median(np.abs(logged[:, 0] - truth[:, 0]))
+    assert error_log < 0.03
+    assert error_log < 0.5 * error_linear
+
+
+def test_log_unroll_turns_a_gain_into_an_offset(inspection, detected):
+    """What the polish relies on: a frame twice as bright reads 100 · ln 2 higher wherever it
+    is not clipped, and the log unroll has the enhanced unroll's pixels."""
+    ins, _ = inspection
+    frame = np.asarray(ins.frames[0]).astype(np.float32) * 0.4
+    config = CONFIG
+    dark = F.log_unroll(frame, ins.camera, ins.diameter_mm, config, config.refine_scale)
+    bright = F.log_unroll(2.0 * frame, ins.camera, ins.diameter_mm, config,
+                          config.refine_scale)
+    fine_mask = F._axis_maps(ins.camera, ins.diameter_mm,
+                             config.grid(ins.diameter_mm, config.refine_scale))[2]
+    lit = fine_mask & (dark > 100.0 * np.log(2.0))  # above the floor of 1 grey level
+    assert lit.mean() > 0.5 * fine_mask.mean()
+    np.testing.assert_allclose(bright[lit] - dark[lit], 100.0 * np.log(2.0), atol=1e-3)
+    assert np.all(dark[~fine_mask] == 0.0)
+    assert detected[0].log_image.shape == detected[0].image.shape
+
+
 def test_concurrent_pairs_equal_pairs_matched_one_by_one(inspection, detected):
     ins, _ = inspection
     together = F.match_features(detected, ins.camera, ins.diameter_mm, CONFIG)

@@ -74,7 +74,12 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    where it is, with a brightness plane taken out of both patches. The flash at the lens
    lights the wall ahead of the two cameras differently, so the brightness tilts differently
    across a patch in the two views. A plain correlation follows that tilt part of the way,
-   and it does so alike for all matches at one distance, which no robust loss removes.
+   and it does so alike for all matches at one distance, which no robust loss removes. The
+   polish correlates the logarithm of the grey unroll, not the CLAHE one the rounds use:
+   the flash's falloff multiplies the wall's brightness, so in the logarithm it is a
+   smooth term added to the texture, which the plane takes out to first order, and CLAHE's
+   tone curves, which differ from tile to tile and so between the two views of a patch,
+   are not in it.
 
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
 neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
@@ -202,10 +207,12 @@ class FeatureConfig:
         plane_polish_px: once a pair's matches are found, each one's position in b is
             correlated once more within this radius (unroll pixels), with a brightness plane
             (constant, row and column ramp) taken out of a's patch and out of every window of
-            b (:func:`_correlate_plane_free`). The flash's falloff tilts the two views'
-            brightness differently across a patch: a plain correlation's peak follows that
-            tilt part of the way, by 0.04–0.1 px for a 1–2 % per pixel gradient, and does so
-            alike for all matches at one distance ahead. Acceptance keeps the plain
+            b (:func:`_correlate_plane_free`), on the logarithm of the grey unroll
+            (:func:`log_unroll`). The flash's falloff tilts the two views' brightness
+            differently across a patch: a plain correlation's peak follows that tilt part of
+            the way, by 0.04–0.1 px for a 1–2 % per pixel gradient, and does so alike for
+            all matches at one distance ahead. The falloff is a factor, which the logarithm
+            makes a term the plane removes. Acceptance keeps the plain
             correlation, because it relies on those low frequencies: taking the plane out of
             every search loses most matches (benchmarks/RESULTS.md, session 17). 0 disables
             it.
@@ -281,6 +288,8 @@ class Features:
         image, seen: the enhanced unroll and its mask at ``scale`` × the detection
             resolution, padded by ``scale · _PAD_COLS`` wrapped columns on each side (for the
             correlation refinement of matches).
+        log_image: the log-brightness unroll on the same pixels (:func:`log_unroll`), for
+            the polish; None where there is no polish (it then correlates ``image``).
     """
 
     uv: np.ndarray
@@ -293,6 +302,7 @@ class Features:
     image: np.ndarray
     seen: np.ndarray
     scale: int = 1
+    log_image: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.rc.shape[0])
@@ -485,10 +495,28 @@ def detect(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
         fine, fine_mask = _remap_axis(grey, camera, diameter_mm, config, scale)
         padded = _enhance(_pad_circular(fine, _PAD_COLS * scale), config, scale)
         padded_mask = _pad_circular(fine_mask, _PAD_COLS * scale)
+    log_image = None
+    if config.plane_polish_px > 0:
+        log_image = _pad_circular(log_unroll(frame, camera, diameter_mm, config, scale),
+                                  _PAD_COLS * scale)
     return Features(uv=uv, rays=rays, rc=rc, descriptors=descriptors, cols=config.cols,
                     rows=config.grid(diameter_mm).rows, detector=config.detector,
                     image=np.where(padded_mask, padded, 0).astype(np.float32),
-                    seen=padded_mask, scale=scale)
+                    seen=padded_mask, scale=scale, log_image=log_image)
+
+
+def log_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
+               config: FeatureConfig, scale: int = 1) -> np.ndarray:
+    """``100 · ln`` of the blurred grey axis unroll at ``scale`` (float32, 0 outside the
+    image; one unit is about 1 % of brightness). Blurred and sampled in floating point: the
+    logarithm magnifies the rounding of dark pixels."""
+    frame = np.asarray(frame, np.float32)
+    grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
+    if config.blur_px > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), config.blur_px)
+    map_x, map_y, mask = _axis_maps(camera, diameter_mm, config.grid(diameter_mm, scale))
+    values = cv2.remap(grey, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.where(mask, 100.0 * np.log(np.maximum(values, 1.0)), 0.0).astype(np.float32)
 
 
 # ---------------------------------------------------------------------- geometry helpers
@@ -816,13 +844,17 @@ def _correlate_plane_free(image: np.ndarray, templates: np.ndarray, centres: np.
 def plane_polished(a: Features, b: Features, matches: Matches, radius: float, patch_px: int
                    ) -> Matches:
     """``matches`` with every position in b re-correlated within ``radius`` by
-    :func:`_correlate_plane_free`. A match keeps its place where that peak falls on the search
+    :func:`_correlate_plane_free`, on the two frames' log-brightness unrolls where they have
+    them (``Features.log_image``; on the CLAHE ones the panel's lateral error is 0.63 mm
+    against 0.59, benchmarks/RESULTS.md, session 18). A match keeps its place where that peak falls on the search
     border or where the patch cannot be correlated. There is deliberately no score gate:
     polishing only the matches with a high plane-free score (≥ ``min_ncc``) made the panel
     worse than no polish (0.74 mm against 0.71), since the polished and the unpolished then
     carry different biases (benchmarks/RESULTS.md, session 17)."""
     if not len(matches):
         return matches
+    if a.log_image is not None and b.log_image is not None:
+        a, b = (dataclasses.replace(f, image=f.log_image) for f in (a, b))
     rc, ncc, _ = _refine_with_maximum(a, b, a.rc[matches.index_a], matches.rc_b, radius,
                                       patch_px, plane_free=True)
     moved = np.linalg.norm(wrapped_delta(rc, matches.rc_b, a.cols), axis=1)
