@@ -847,10 +847,11 @@ def plane_polished(a: Features, b: Features, matches: Matches, radius: float, pa
     :func:`_correlate_plane_free`, on the two frames' log-brightness unrolls where they have
     them (``Features.log_image``; on the CLAHE ones the panel's lateral error is 0.63 mm
     against 0.59, benchmarks/RESULTS.md, session 18). A match keeps its place where that peak
-    falls on the search border or where the patch cannot be correlated. There is deliberately no score gate:
-    polishing only the matches with a high plane-free score (≥ ``min_ncc``) made the panel
-    worse than no polish (0.74 mm against 0.71), since the polished and the unpolished then
-    carry different biases (benchmarks/RESULTS.md, session 17)."""
+    falls on the search border or where the patch cannot be correlated. There is
+    deliberately no score gate: polishing only the matches with a high plane-free score
+    (≥ ``min_ncc``) made the panel worse than no polish (0.74 mm against 0.71), since the
+    polished and the unpolished then carry different biases (benchmarks/RESULTS.md,
+    session 17)."""
     if not len(matches):
         return matches
     if a.log_image is not None and b.log_image is not None:
