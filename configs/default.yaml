@@ -60,6 +60,8 @@ tracking:
   glint_incidence_deg: 20.0
   # matching: each accepted match is correlated once more within this radius with a brightness plane taken out of both patches of the log-brightness unrolls, so the flash falloff's tilt does not pull it (detection-unroll pixels; 0 = off)
   plane_polish_px: 1.0
+  # matching: Gaussian sigma of the frame before the polish's log unroll, less than the rounds' 1.5: the polish moves a match by a pixel at most and a sharper patch locates it better (fisheye pixels; 0 = not blurred)
+  polish_blur_px: 1.0
   # global chain: motion prior, the sigma of the second difference of the camera's lateral position over three frames (mm at 5 cm spacing, scaled by the spacing squared; weighed against the matches' own noise; 0 = off)
   smooth_lateral_mm: 0.1
   # global chain: motion prior on the viewing direction, as smooth_lateral_mm (degrees)

@@ -247,6 +247,11 @@ class TrackingConfig(Section):
                                          "taken out of both patches of the log-brightness "
                                          "unrolls, so the flash falloff's tilt does not "
                                          "pull it (detection-unroll pixels; 0 = off)", ge=0)
+    polish_blur_px: float = option(1.0, "matching: Gaussian sigma of the frame before the "
+                                        "polish's log unroll, less than the rounds' 1.5: "
+                                        "the polish moves a match by a pixel at most and a "
+                                        "sharper patch locates it better (fisheye pixels; "
+                                        "0 = not blurred)", ge=0)
     smooth_lateral_mm: float = option(0.1, "global chain: motion prior, the sigma of the "
                                            "second difference of the camera's lateral "
                                            "position over three frames (mm at 5 cm "

@@ -303,6 +303,9 @@ def test_config_validation():
         F.FeatureConfig(detector="akaze")
     with pytest.raises(ValueError):
         F.FeatureConfig(rounds=5, windows_px=(4.0,))
+    for key in ("plane_polish_px", "polish_blur_px", "glint_incidence_deg"):
+        with pytest.raises(ValueError, match=key):
+            F.FeatureConfig(**{key: -1.0})
 
 
 def test_match_sequence_streams_like_match_features(inspection, detected):

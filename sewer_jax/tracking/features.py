@@ -216,6 +216,11 @@ class FeatureConfig:
             correlation, because it relies on those low frequencies: taking the plane out of
             every search loses most matches (benchmarks/RESULTS.md, session 17). 0 disables
             it.
+        polish_blur_px: Gaussian sigma (fisheye pixels) of the frame before its log unroll
+            for the polish: less than ``blur_px``, which the rounds need against JPEG's
+            block edges, since the polish only moves a match within ``plane_polish_px`` and
+            a sharper patch locates it better (panel 0.59 mm at 1.5, 0.54 at 1.0;
+            benchmarks/RESULTS.md, session 18). 0: not blurred.
     """
 
     detector: str = "orb"
@@ -252,6 +257,7 @@ class FeatureConfig:
     prior_px: float = 8.0
     glint_incidence_deg: float = 20.0
     plane_polish_px: float = 1.0
+    polish_blur_px: float = 1.0
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -266,6 +272,8 @@ class FeatureConfig:
                              f"{self.glint_incidence_deg}")
         if self.plane_polish_px < 0:
             raise ValueError(f"plane_polish_px must not be negative, got {self.plane_polish_px}")
+        if self.polish_blur_px < 0:
+            raise ValueError(f"polish_blur_px must not be negative, got {self.polish_blur_px}")
 
     def grid(self, diameter_mm: float, scale: int = 1) -> UnrollGrid:
         """The provisional unroll grid of the detection band (``scale`` × its resolution)."""
@@ -507,13 +515,14 @@ def detect(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
 
 def log_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
                config: FeatureConfig, scale: int = 1) -> np.ndarray:
-    """``100 · ln`` of the blurred grey axis unroll at ``scale`` (float32, 0 outside the
-    image; one unit is about 1 % of brightness). Blurred and sampled in floating point: the
-    logarithm magnifies the rounding of dark pixels."""
+    """``100 · ln`` of the grey axis unroll at ``scale``, the frame blurred by
+    ``config.polish_blur_px`` (float32, 0 outside the image; one unit is about 1 % of
+    brightness). Blurred and sampled in floating point: the logarithm magnifies the rounding
+    of dark pixels."""
     frame = np.asarray(frame, np.float32)
     grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
-    if config.blur_px > 0:
-        grey = cv2.GaussianBlur(grey, (0, 0), config.blur_px)
+    if config.polish_blur_px > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), config.polish_blur_px)
     map_x, map_y, mask = _axis_maps(camera, diameter_mm, config.grid(diameter_mm, scale))
     values = cv2.remap(grey, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.where(mask, 100.0 * np.log(np.maximum(values, 1.0)), 0.0).astype(np.float32)
