@@ -430,16 +430,15 @@ def test_polish_on_log_brightness_takes_out_a_multiplicative_falloff(falloff):
 
 def test_log_unroll_turns_a_gain_into_an_offset(inspection, detected):
     """What the polish relies on: a frame twice as bright reads 100 · ln 2 higher wherever it
-    is not clipped, and the log unroll has the enhanced unroll's pixels."""
+    is above the floor of one grey level, and the log unroll has the enhanced unroll's pixels."""
     ins, _ = inspection
     frame = np.asarray(ins.frames[0]).astype(np.float32) * 0.4
-    config = CONFIG
-    dark = F.log_unroll(frame, ins.camera, ins.diameter_mm, config, config.refine_scale)
-    bright = F.log_unroll(2.0 * frame, ins.camera, ins.diameter_mm, config,
-                          config.refine_scale)
+    scale = CONFIG.refine_scale
+    dark = F.log_unroll(frame, ins.camera, ins.diameter_mm, CONFIG, scale)
+    bright = F.log_unroll(2.0 * frame, ins.camera, ins.diameter_mm, CONFIG, scale)
     fine_mask = F._axis_maps(ins.camera, ins.diameter_mm,
-                             config.grid(ins.diameter_mm, config.refine_scale))[2]
-    lit = fine_mask & (dark > 100.0 * np.log(2.0))  # above the floor of 1 grey level
+                             CONFIG.grid(ins.diameter_mm, scale))[2]
+    lit = fine_mask & (dark > 100.0 * np.log(2.0))  # 2 grey levels: both above the floor
     assert lit.mean() > 0.5 * fine_mask.mean()
     np.testing.assert_allclose(bright[lit] - dark[lit], 100.0 * np.log(2.0), atol=1e-3)
     assert np.all(dark[~fine_mask] == 0.0)

@@ -855,7 +855,7 @@ def plane_polished(a: Features, b: Features, matches: Matches, radius: float, pa
     """``matches`` with every position in b re-correlated within ``radius`` by
     :func:`_correlate_plane_free`, on the two frames' log-brightness unrolls where they have
     them (``Features.log_image``; on the CLAHE ones the panel's lateral error is 0.63 mm
-    against 0.59, benchmarks/RESULTS.md, session 18). A match keeps its place where that peak
+    against 0.54, benchmarks/RESULTS.md, session 18). A match keeps its place where that peak
     falls on the search border or where the patch cannot be correlated. There is
     deliberately no score gate: polishing only the matches with a high plane-free score
     (≥ ``min_ncc``) made the panel worse than no polish (0.74 mm against 0.71), since the
