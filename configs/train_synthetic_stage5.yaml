@@ -6,8 +6,9 @@
 #   sewer-jax train configs/train_synthetic_stage4.yaml --set train.steps=325   (stage 4)
 #   sewer-jax train configs/train_synthetic_stage5.yaml      (run again to resume)
 # A CPU budget (see benchmarks/RESULTS.md, "Stage 5"): the run was stopped at its step-350
-# checkpoint in session 16, resumed to its step-650 checkpoint in session 17 and exported with
-# --set train.steps=650; on a GPU raise train.steps.
+# checkpoint in session 16, resumed to its step-650 checkpoint in session 17 and to its
+# step-925 checkpoint in session 18, exported with --set train.steps=925; on a GPU raise
+# train.steps.
 # The shipped model is that export with class priors fitted on both datasets' val splits:
 #   sewer-jax calibrate-segmentation data/synthetic data/synthetic-b \
 #       --checkpoint runs/stage5/model.frrn --out frrn-synthetic.frrn
