@@ -384,10 +384,10 @@ def axis_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
 
 def _remap_axis(grey: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
                 config: FeatureConfig, scale: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`axis_unroll` of a frame already made grey."""
+    """:func:`axis_unroll` of a frame already made grey, in its dtype (uint8 or float32)."""
     map_x, map_y, mask = _axis_maps(camera, diameter_mm, config.grid(diameter_mm, scale))
     values = cv2.remap(grey, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.where(mask, values, 0).astype(np.uint8), mask
+    return np.where(mask, values, 0).astype(grey.dtype), mask
 
 
 _AXIS_MAPS: dict = {}   # (camera, diameter, grid) → the axis unroll's remap maps and mask
@@ -523,8 +523,7 @@ def log_unroll(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
     grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
     if config.polish_blur_px > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), config.polish_blur_px)
-    map_x, map_y, mask = _axis_maps(camera, diameter_mm, config.grid(diameter_mm, scale))
-    values = cv2.remap(grey, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    values, mask = _remap_axis(grey, camera, diameter_mm, config, scale)
     return np.where(mask, 100.0 * np.log(np.maximum(values, 1.0)), 0.0).astype(np.float32)
 
 
