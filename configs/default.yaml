@@ -143,6 +143,12 @@ segment:
   seam_px: 32
   # evaluate-segmentation: a predicted object detects a true one when their IoU is at least this
   iou_threshold: 0.3
+  # a region of absorb_classes whose border is at least this fraction one opening class
+  # (connection, shaft) becomes that class: patches the network labels inside an opening
+  # (segment and evaluate-segmentation; 0 = off)
+  absorb_border_fraction: 0.5
+  # the classes whose regions an opening may absorb (any of these and joint)
+  absorb_classes: [residue, crack, root, obstacle, spalling]
 
 # Training the segmentation network (FRRN) on a SPEC §7 dataset: sewer-jax train.
 train:

@@ -208,12 +208,14 @@ def cmd_report(args) -> int:
 
 
 def cmd_segment(args) -> int:
+    from sewer_jax.segment.cleanup import OpeningCleanup
     from sewer_jax.segment.infer import segment_run
 
     cfg = _config(args).segment
     result = segment_run(args.run_dir, args.checkpoint, tile_rows=cfg.chunk_rows,
                          overlap_rows=cfg.overlap_rows, batch=cfg.tiles_per_batch,
-                         overlay_alpha=cfg.overlay_alpha, progress=_progress("segment", "tiles"))
+                         overlay_alpha=cfg.overlay_alpha, cleanup=OpeningCleanup.from_config(cfg),
+                         progress=_progress("segment", "tiles"))
     for path in result.files:
         print(f"wrote {path}")
     rows, cols = result.labels.shape
@@ -225,6 +227,7 @@ def cmd_segment(args) -> int:
 def cmd_evaluate_segmentation(args) -> int:
     import json
 
+    from sewer_jax.segment.cleanup import OpeningCleanup
     from sewer_jax.segment.data import SegmentationDataset
     from sewer_jax.segment.infer import evaluate_dataset, load_segmenter
     from sewer_jax.segment.metrics import format_confusion_table, format_object_table
@@ -232,10 +235,15 @@ def cmd_evaluate_segmentation(args) -> int:
     cfg = _config(args).segment
     dataset = SegmentationDataset(args.dataset, args.split)
     segmenter, meta, checkpoint = load_segmenter(args.checkpoint)
+    cleanup = OpeningCleanup.from_config(cfg)
     scores = evaluate_dataset(segmenter, dataset, batch=cfg.tiles_per_batch,
                               seam_px=cfg.seam_px, iou_threshold=cfg.iou_threshold,
-                              progress=_progress("evaluate", "chunks"))
+                              cleanup=cleanup, progress=_progress("evaluate", "chunks"))
     print(f"{args.split}: {scores['images']} chunks of {args.dataset}, model {checkpoint}")
+    if cleanup.enabled:
+        print(f"labels cleaned as segment writes them: {', '.join(cleanup.absorbable)} inside an "
+              f"opening (border >= {cleanup.border_fraction:g}) become the opening "
+              f"(segment.absorb_border_fraction=0: the network's own)")
     calibration = meta.get("calibration")
     if calibration:  # its split scores better than the rest by construction: say so
         print(f"class priors calibrated on {calibration.get('split')} of "
@@ -252,7 +260,8 @@ def cmd_evaluate_segmentation(args) -> int:
     if args.json:
         print(json.dumps({"dataset": str(args.dataset), "split": args.split,
                           "checkpoint": str(checkpoint),
-                          "logit_offsets": meta.get("logit_offsets"), **scores}))
+                          "logit_offsets": meta.get("logit_offsets"),
+                          "cleanup": cleanup.as_record(), **scores}))
     return 0
 
 

@@ -349,6 +349,10 @@ class TrainConfig(Section):
                                       "OUT/tensorboard/ (pip install 'sewer-jax[tensorboard]')")
 
 
+#: the classes an opening may absorb (sewer_jax.segment.cleanup): not the openings themselves
+AbsorbableClass = Literal["residue", "crack", "root", "obstacle", "spalling", "joint"]
+
+
 @dataclasses.dataclass(frozen=True)
 class SegmentConfig(Section):
     """Segmenting mosaics with the trained FRRN (sewer-jax segment, evaluate-segmentation)."""
@@ -365,6 +369,13 @@ class SegmentConfig(Section):
                               "seam (column 0 / cols-1) on their own (px; 0 = off)", ge=0)
     iou_threshold: float = option(0.3, "evaluate-segmentation: a predicted object detects a "
                                        "true one when their IoU is at least this", gt=0, le=1)
+    absorb_border_fraction: float = option(
+        0.5, "a region of absorb_classes whose border is at least this fraction one opening "
+             "class (connection, shaft) becomes that class (patches the network labels inside "
+             "an opening; 0 = off)", ge=0, le=1)
+    absorb_classes: tuple[AbsorbableClass, ...] = option(
+        ("residue", "crack", "root", "obstacle", "spalling"),
+        "the classes whose regions an opening may absorb")
 
 
 @dataclasses.dataclass(frozen=True)

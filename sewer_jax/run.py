@@ -66,6 +66,7 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     a stage; ``log`` receives one line per stage.
     """
     from sewer_jax.report.run import report_run
+    from sewer_jax.segment.cleanup import OpeningCleanup
     from sewer_jax.segment.infer import segment_run
 
     out = Path(out_dir)
@@ -89,7 +90,7 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
         cfg = config.segment
         segment_run(out, checkpoint, tile_rows=cfg.chunk_rows, overlap_rows=cfg.overlap_rows,
                     batch=cfg.tiles_per_batch, overlay_alpha=cfg.overlay_alpha,
-                    progress=reporter("segment", "tiles"))
+                    cleanup=OpeningCleanup.from_config(cfg), progress=reporter("segment", "tiles"))
 
     def report():
         report_run(out, inspection_dir=inspection.root, config=config)

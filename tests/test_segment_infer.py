@@ -12,6 +12,7 @@ from scipy.ndimage import map_coordinates
 from sewer_jax import io
 from sewer_jax.geometry import WallGrid
 from sewer_jax.segment import data, infer
+from sewer_jax.segment.cleanup import OpeningCleanup
 from sewer_jax.synth.wall.spec import CLASS_COLOURS
 
 CLASS_WEIGHTS = np.array([[1.5, -0.5, 0.2, 0.0], [-1.0, 1.0, 0.8, 0.1], [0.3, 0.9, -1.2, 0.2]],
@@ -188,7 +189,7 @@ def test_cli_evaluate_segmentation_and_segment(tmp_path, tiny_checkpoint, capsys
     scores = json.loads(out.strip().splitlines()[-1])
     segmenter, _, _ = infer.load_segmenter(tiny_checkpoint)
     direct = infer.evaluate_dataset(segmenter, data.SegmentationDataset(dataset, "test"),
-                                    seam_px=8)
+                                    seam_px=8, cleanup=OpeningCleanup())
     assert scores["mean_iou"] == pytest.approx(direct["mean_iou"])
     assert scores["per_class_iou"] == pytest.approx(direct["per_class_iou"])
     assert scores["split"] == "test" and scores["images"] == 3 and scores["seam_px"] == 8
@@ -201,7 +202,8 @@ def test_cli_evaluate_segmentation_and_segment(tmp_path, tiny_checkpoint, capsys
                  "--set", "segment.chunk_rows=75", "--set", "segment.overlap_rows=30"]) == 0
     labels, _, meta = io.read_mosaic(run, "labels", unchanged=True)
     expected, _ = infer.segment_mosaic(segmenter, mosaic, tile_rows=75, overlap_rows=30)
-    np.testing.assert_array_equal(labels, expected)
+    np.testing.assert_array_equal(labels, OpeningCleanup()(expected))
+    assert meta["cleanup"]["absorb_border_fraction"] == 0.5
     assert meta["checkpoint"] == str(tiny_checkpoint)
     assert meta["model"]["base_filters"] == 4 and meta["model"]["input_size"] == "32x64"
     assert (run / "overlay.png").is_file() and (run / "confidence.png").is_file()

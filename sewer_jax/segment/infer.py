@@ -51,6 +51,7 @@ import numpy as np
 
 from sewer_jax import io
 from sewer_jax.errors import InputError
+from sewer_jax.segment.cleanup import OpeningCleanup
 from sewer_jax.segment.data import (DEFAULT_MIN_STD, DEFAULT_WINDOW, NET_SIZE, preprocess,
                                     prefetched, resize_image)
 from sewer_jax.synth.wall.spec import CLASS_COLOURS, CLASS_NAMES
@@ -221,17 +222,19 @@ def recorded_offsets(meta: dict, path: Path) -> np.ndarray | None:
 
 
 def evaluate_dataset(model, dataset, *, batch: int = DEFAULT_BATCH, seam_px: int = 32,
-                     iou_threshold: float = 0.3, progress: Callable[[int, int], None] | None = None
-                     ) -> dict:
+                     iou_threshold: float = 0.3, cleanup: OpeningCleanup | None = None,
+                     progress: Callable[[int, int], None] | None = None) -> dict:
     """:func:`sewer_jax.segment.metrics.evaluate` of ``model`` (or a Segmenter) on every chunk
     of ``dataset`` (a :class:`~sewer_jax.segment.data.SegmentationDataset`), each chunk
-    segmented whole at the training scale; chunks are read ahead in a background thread."""
+    segmented whole at the training scale, then ``cleanup`` applied to its labels (as
+    :func:`segment_run` does); chunks are read ahead in a background thread."""
     from sewer_jax.segment.metrics import evaluate
 
     segmenter = as_segmenter(model)
     total = len(dataset)
+    clean = cleanup or OpeningCleanup(border_fraction=0.0)
     return evaluate(prefetched(lambda: (dataset[i] for i in range(total)), depth=2 * batch),
-                    lambda images: segmenter.predict_chunks(images)[0], batch=batch,
+                    lambda images: clean(segmenter.predict_chunks(images)[0]), batch=batch,
                     seam_px=seam_px, iou_threshold=iou_threshold,
                     progress=None if progress is None else (lambda done: progress(done, total)))
 
@@ -365,13 +368,15 @@ def _section_rows(meta: dict) -> int | None:
 def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = None, *,
                 model=None, tile_rows: int = DEFAULT_TILE_ROWS,
                 overlap_rows: int = DEFAULT_OVERLAP_ROWS, batch: int = DEFAULT_BATCH,
-                overlay_alpha: float = DEFAULT_OVERLAY_ALPHA,
+                overlay_alpha: float = DEFAULT_OVERLAY_ALPHA, cleanup: OpeningCleanup | None = None,
                 progress: Callable[[int, int], None] | None = None) -> SegmentResult:
     """Segment ``run_dir/mosaic.json`` (any layout) and write labels, overlay and confidence
     beside it, in the mosaic's sections.
 
     The model is ``model`` if given (a model or :class:`Segmenter`), else loaded from
-    ``checkpoint``, else the shipped checkpoint.
+    ``checkpoint``, else the shipped checkpoint. ``cleanup``
+    (:class:`~sewer_jax.segment.cleanup.OpeningCleanup`) turns the network's labels into the
+    written ones; the confidence stays the network's, for the class it chose.
     """
     run_dir = Path(run_dir)
     mosaic, grid, meta = io.read_mosaic(run_dir)
@@ -383,12 +388,15 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     labels, confidence = segment_mosaic(model, mosaic, tile_rows=tile_rows,
                                         overlap_rows=overlap_rows, batch=batch,
                                         progress=progress)
+    if cleanup is not None:
+        labels = cleanup(labels)
     seconds = time.perf_counter() - started
     diameter_mm = float(meta["diameter_mm"])
     section_rows = _section_rows(meta)
     about = {"classes": list(CLASS_NAMES), "colours": CLASS_COLOURS.tolist(),
              "checkpoint": None if checkpoint is None else str(checkpoint),
-             "model": model_summary(checkpoint, model_meta, seconds)}
+             "model": model_summary(checkpoint, model_meta, seconds),
+             "cleanup": None if cleanup is None else cleanup.as_record()}
 
     def write(stem: str, array: np.ndarray, **extra) -> list[Path]:
         return io.write_mosaic(run_dir, array, grid, diameter_mm, stem=stem,
