@@ -813,11 +813,20 @@ def _plane_basis(side: int) -> np.ndarray:
 
 def _window_sums(values: np.ndarray, side: int) -> np.ndarray:
     """Sums of ``values [P, H, W]`` over every ``side × side`` window: ``[P, H−side+1,
-    W−side+1]``, from an integral image (float64)."""
-    total = np.zeros((values.shape[0], values.shape[1] + 1, values.shape[2] + 1))
-    total[:, 1:, 1:] = values.cumsum(axis=1).cumsum(axis=2)
-    return (total[:, side:, side:] - total[:, :-side, side:] - total[:, side:, :-side]
-            + total[:, :-side, :-side])
+    W−side+1]`` (float64).
+
+    Separable: a band matrix of ones sums the columns of every window (one matrix product
+    over all P at once), another its rows. The search areas are only a few windows wide, so
+    this is far less work than the integral images it replaced (about a tenth of the time).
+    """
+    count, height, width = values.shape
+    rows_out, cols_out = height - side + 1, width - side + 1
+    row_band = (np.arange(height)[None, :] - np.arange(rows_out)[:, None])
+    row_band = ((row_band >= 0) & (row_band < side)).astype(np.float64)  # [rows_out, H]
+    col_band = (np.arange(width)[:, None] - np.arange(cols_out)[None, :])
+    col_band = ((col_band >= 0) & (col_band < side)).astype(np.float64)  # [W, cols_out]
+    by_cols = np.asarray(values, np.float64).reshape(-1, width) @ col_band
+    return row_band @ by_cols.reshape(count, height, cols_out)  # [P, rows_out, cols_out]
 
 
 def _correlate_plane_free(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
