@@ -114,6 +114,9 @@ report:
   min_area_cm2: 1.0
   # pixels of one class closer than this are one object (m; pieces of a connection cut by a root, strands of one root, a broken crack)
   group_distance_m: 0.02
+  # shaft pixels closer than this are one object (m): a manhole is one start or end node
+  # however the network breaks up the edge of its opening
+  shaft_group_distance_m: 0.3
   # an object longer than this along the pipe is a continuous defect (m; German practice: 0.30)
   continuous_m: 0.3
   # an observation this close to a joint along the pipe is flagged at_joint (m)

@@ -254,14 +254,17 @@ def test_fragments_closer_than_the_group_distance_are_one_object():
     assert len(apart) == 5
 
 
-def test_row_bands_cover_occupied_rows_with_margin():
-    from sewer_jax.report.observations import _row_bands
-
-    present = np.zeros(100, bool)
-    present[[10, 12, 40, 99]] = True
-    assert _row_bands(present, 3) == [(7, 16), (37, 44), (96, 100)]
-    assert _row_bands(present, 15) == [(0, 56), (84, 100)]
-    assert _row_bands(np.zeros(5, bool), 3) == []
+def test_the_fragments_of_a_shaft_are_one_node():
+    labels = np.zeros((400, COLS), np.uint8)
+    labels[0:40, 100:400] = SHAFT
+    labels[0:40, 460:520] = SHAFT    # 60 mm apart: one node
+    labels[0:40, 1150:] = SHAFT      # and 150 mm from column 100 the other way, over the seam
+    labels[300:400, :] = SHAFT       # 0.26 m along the pipe from the first: still one node
+    node = extract_observations(labels, None, grid_of(400))
+    assert len(node) == 1 and node[0].class_name == "shaft" and node[0].col_span == COLS
+    apart = extract_observations(labels, None, grid_of(400),
+                               config=ReportConfig(shaft_group_distance_m=0.02))
+    assert len(apart) == 4
 
 
 def test_clock_positions_follow_theta0():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sewer_jax.config import ConfigError, load_config
-from sewer_jax.segment.cleanup import OpeningCleanup, absorb_into_openings
+from sewer_jax.segment.cleanup import OpeningCleanup, absorb_into_openings, row_bands
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 BACKGROUND, JOINT, CONNECTION, RESIDUE, CRACK, ROOT, OBSTACLE, SPALLING, SHAFT = range(9)
@@ -88,3 +88,11 @@ def test_bad_settings_are_refused():
     cfg = load_config(None, ["segment.absorb_classes=[root]",
                              "segment.absorb_border_fraction=0.7"]).segment
     assert OpeningCleanup.from_config(cfg) == OpeningCleanup(0.7, ("root",))
+
+
+def test_row_bands_cover_occupied_rows_with_margin():
+    present = np.zeros(100, bool)
+    present[[10, 12, 40, 99]] = True
+    assert row_bands(present, 3) == [(7, 16), (37, 44), (96, 100)]
+    assert row_bands(present, 15) == [(0, 56), (84, 100)]
+    assert row_bands(np.zeros(5, bool), 3) == []

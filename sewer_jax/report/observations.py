@@ -12,7 +12,9 @@ A label map (SPEC §5 class per mosaic pixel, 255 = not annotated) becomes one
    (union–find over the few labels on the seam). Pixels of one class closer than
    ``report.group_distance_m`` are one object (components of the mask dilated by half that
    distance; the object keeps only its own pixels): a connection's opening cut in two by a
-   root, the strands of one root, the pieces of a crack. Objects below
+   root, the strands of one root, the pieces of a crack; shaft pixels within
+   ``report.shaft_group_distance_m`` (0.3 m), since a manhole is one node however the
+   network breaks up the edge of its opening. Objects below
    ``report.min_area_cm2`` go.
    A long mosaic read with :func:`sewer_jax.io.read_mosaic` is one array, so an object across
    a section boundary is one object.
@@ -54,6 +56,7 @@ from sewer_jax.config import Config, ReportConfig
 from sewer_jax.geometry import WallGrid, clock_hour
 from sewer_jax.io import atomic_write_json, atomic_write_text
 from sewer_jax.report.codes import Geometry, assign_codes
+from sewer_jax.segment.cleanup import row_bands
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 NOT_ANNOTATED = 255
@@ -189,20 +192,6 @@ def wrap_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return lookup[raw], count
 
 
-def _row_bands(present: np.ndarray, margin: int) -> list[tuple[int, int]]:
-    """Row ranges ``[r0, r1)`` covering every ``present`` row with ``margin`` rows around it;
-    runs closer than that are one band. Pixels in different bands never meet, not even after
-    a clean-up whose elements are at most ``margin`` rows tall, so bands are independent."""
-    rows = np.flatnonzero(present)
-    if rows.size == 0:
-        return []
-    breaks = np.flatnonzero(np.diff(rows) > 2 * margin)
-    starts = np.concatenate([rows[:1], rows[breaks + 1]])
-    ends = np.concatenate([rows[breaks], rows[-1:]])
-    return [(max(0, int(a) - margin), min(present.size, int(b) + margin + 1))
-            for a, b in zip(starts, ends)]
-
-
 # ---------------------------------------------------------------------- measuring one object
 def occupied_arc(columns: np.ndarray, cols: int) -> tuple[int, int]:
     """``(start column, span)`` of the shortest clockwise arc holding every column given.
@@ -273,9 +262,10 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
     opening = 1 if name in THIN_CLASSES else cfg.opening_px
     min_px = cfg.min_area_cm2 * 100.0 / grid.mm_per_px ** 2
     measured = []
-    group_px = int(round(cfg.group_distance_m / 2 / grid.m_per_px))
+    group_m = cfg.shaft_group_distance_m if name == "shaft" else cfg.group_distance_m
+    group_px = int(round(group_m / 2 / grid.m_per_px))
     margin = max(opening, cfg.closing_px, 2 * group_px) + 1
-    for r0, r1 in _row_bands(mask.any(axis=1), margin):
+    for r0, r1 in row_bands(mask.any(axis=1), margin):
         band = clean_mask(mask[r0:r1], opening_px=opening, closing_px=cfg.closing_px)
         raw, lookup, count = _components(grouping_mask(band, group_px))
         rows, cols_ = np.nonzero(band)
