@@ -16,6 +16,7 @@ of lateral error / lateral σ: 0.67–0.83 for a Gaussian error of that σ in th
 when the uncertainty is too small). Targets (issue 4, ``paper``): 0.5 mm, 0.1°, 0.3 %.
 
     python benchmarks/poses.py [--only NAME ...] [--variant NAME OVERRIDES] [--out FILE] [--json]
+        [--poses-out DIR]
 """
 
 from __future__ import annotations
@@ -61,8 +62,9 @@ def inspection(data: Path, name: str, size: int) -> Path:
     return folder
 
 
-def accuracy(folder: Path, overrides: list[str]) -> dict:
-    """Run the tracking with ``overrides`` on one inspection; its errors and chain figures."""
+def accuracy(folder: Path, overrides: list[str], poses_csv: Path | None = None) -> dict:
+    """Run the tracking with ``overrides`` on one inspection; its errors and chain figures
+    (and the estimated path written to ``poses_csv``, SPEC §3, if given)."""
     config = load_config(None, overrides)
     ins = io.load_inspection(folder)
     truth = io.read_poses_csv(ins.truth_dir / "poses.csv", ins.frame_count)
@@ -74,6 +76,8 @@ def accuracy(folder: Path, overrides: list[str]) -> dict:
                               features=features, pair=pair, chain=chain,
                               odometry_tolerance=config.tracking.odometry_tolerance)
     seconds = time.perf_counter() - started
+    if poses_csv is not None:
+        io.write_poses_csv(poses_csv, estimate.poses)
     errors = pose_errors(estimate.poses, truth)
     sigma_lateral_mm = 1000.0 * np.hypot(estimate.chain.sigma[:, 3], estimate.chain.sigma[:, 4])
     ratio = errors.lateral_mm[1:] / np.maximum(sigma_lateral_mm[1:], 1e-12)  # frame 0: gauge
@@ -118,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", type=Path, default=Path("/tmp/sewer-jax-bench"))
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     parser.add_argument("--json", action="store_true", help="print them as the last line")
+    parser.add_argument("--poses-out", type=Path, default=None, metavar="DIR",
+                        help="write each estimated path to DIR/VARIANT/NAME.csv, to study it")
     args = parser.parse_args(argv)
 
     for name in args.only:
@@ -135,7 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.only:
         folder = inspection(args.data, name, args.size)
         for variant, overrides in variants.items():  # alternating: the machine's speed drifts
-            results[variant][name] = accuracy(folder, overrides)
+            out = None if args.poses_out is None else args.poses_out / variant / f"{name}.csv"
+            results[variant][name] = accuracy(folder, overrides, out)
     for variant, rows in results.items():
         print_table(variant, rows)
     summary = {"panel": {name: panel_entry(name) for name in args.only}, "targets": TARGETS,
