@@ -57,6 +57,7 @@ from sewer_jax.geometry import WallGrid, clock_hour
 from sewer_jax.io import atomic_write_json, atomic_write_text
 from sewer_jax.report.codes import Geometry, assign_codes
 from sewer_jax.segment.cleanup import row_bands
+from sewer_jax.segment.metrics import connected_objects
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 NOT_ANNOTATED = 255
@@ -145,51 +146,14 @@ def grouping_mask(mask: np.ndarray, group_px: int) -> np.ndarray:
     return _wrap_padded(mask, group_px + 1, lambda image: cv2.dilate(image, element))
 
 
-def _find(parent: dict[int, int], a: int) -> int:
-    while parent.get(a, a) != a:
-        a = parent[a]
-    return a
-
-
-def _seam_merges(labels: np.ndarray, count: int) -> np.ndarray:
-    """Lookup ``raw label → object label`` joining components that meet across the seam."""
-    first, last = labels[:, 0], labels[:, -1]
-    pairs = []
-    for shift in (-1, 0, 1):  # 8-connectivity: the row above, the same row, the row below
-        other = np.roll(last, shift)
-        valid = (first > 0) & (other > 0)
-        if shift == -1:
-            valid[-1] = False
-        elif shift == 1:
-            valid[0] = False
-        pairs.append(np.stack([first[valid], other[valid]], axis=1))
-    pairs = np.unique(np.concatenate(pairs), axis=0)
-    parent: dict[int, int] = {}
-    for a, b in pairs:
-        root_a, root_b = _find(parent, int(a)), _find(parent, int(b))
-        if root_a != root_b:
-            parent[max(root_a, root_b)] = min(root_a, root_b)
-    lookup = np.arange(count, dtype=np.int32)
-    for label in parent:
-        lookup[label] = _find(parent, label)
-    return lookup
-
-
-def _components(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """cv2's raw component labels and a lookup ``raw → object`` (1..n, seam merged), n."""
-    count, raw = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8,
-                                         ltype=cv2.CV_32S)
-    _, dense = np.unique(_seam_merges(raw, count), return_inverse=True)  # 0 stays 0
-    return raw, dense.astype(np.int32), int(dense.max())
-
-
 def wrap_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     """8-connected components of a bool map whose column ``cols−1`` neighbours column 0.
 
-    Returns ``(ids int32 [R, C], n)``: 0 = background, objects ``1..n``.
+    Returns ``(ids int32 [R, C], n)``: 0 = background, objects ``1..n``
+    (:func:`sewer_jax.segment.metrics.connected_objects`, which the evaluation's object scores
+    count with too).
     """
-    raw, lookup, count = _components(mask)
-    return lookup[raw], count
+    return connected_objects(mask, wrap=True)
 
 
 # ---------------------------------------------------------------------- measuring one object
@@ -267,9 +231,9 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
     margin = max(opening, cfg.closing_px, 2 * group_px) + 1
     for r0, r1 in row_bands(mask.any(axis=1), margin):
         band = clean_mask(mask[r0:r1], opening_px=opening, closing_px=cfg.closing_px)
-        raw, lookup, count = _components(grouping_mask(band, group_px))
+        ids, count = wrap_components(grouping_mask(band, group_px))
         rows, cols_ = np.nonzero(band)
-        object_of = lookup[raw[rows, cols_]]
+        object_of = ids[rows, cols_]
         order = np.argsort(object_of, kind="stable")
         rows, cols_, object_of = rows[order] + r0, cols_[order], object_of[order]
         bounds = np.searchsorted(object_of, np.arange(1, count + 2))
