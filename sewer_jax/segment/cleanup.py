@@ -13,8 +13,8 @@ absorbable classes are one region, so a patch nested in another goes with it) an
 each region's border, the pixels just outside it: where at least ``border_fraction`` of them
 belong to one opening class, the region becomes that class. A region that touches plain wall
 on most of its border (a root growing at a connection's rim, deposits below it) keeps its
-labels. Joints are not absorbable (a ring does not lie inside anything), nor are the openings
-themselves.
+labels. Joints are not absorbable by default (a ring does not lie inside anything), and the
+openings themselves never are.
 """
 
 from __future__ import annotations
