@@ -817,16 +817,15 @@ def _window_sums(values: np.ndarray, side: int) -> np.ndarray:
 
     Separable: a band matrix of ones sums the columns of every window (one matrix product
     over all P at once), another its rows. The search areas are only a few windows wide, so
-    this is far less work than the integral images it replaced (about a tenth of the time).
+    this is far less work than the integral images it replaced (about a third of the time).
     """
+    def band(length: int) -> np.ndarray:  # [length − side + 1, length]: ones over each window
+        offset = np.arange(length)[None, :] - np.arange(length - side + 1)[:, None]
+        return ((offset >= 0) & (offset < side)).astype(np.float64)
+
     count, height, width = values.shape
-    rows_out, cols_out = height - side + 1, width - side + 1
-    row_band = (np.arange(height)[None, :] - np.arange(rows_out)[:, None])
-    row_band = ((row_band >= 0) & (row_band < side)).astype(np.float64)  # [rows_out, H]
-    col_band = (np.arange(width)[:, None] - np.arange(cols_out)[None, :])
-    col_band = ((col_band >= 0) & (col_band < side)).astype(np.float64)  # [W, cols_out]
-    by_cols = np.asarray(values, np.float64).reshape(-1, width) @ col_band
-    return row_band @ by_cols.reshape(count, height, cols_out)  # [P, rows_out, cols_out]
+    by_cols = np.asarray(values, np.float64).reshape(-1, width) @ band(width).T
+    return band(height) @ by_cols.reshape(count, height, -1)  # [P, rows_out, cols_out]
 
 
 def _correlate_plane_free(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
