@@ -18,6 +18,7 @@ from sewer_jax.geometry import WallGrid
 from sewer_jax.pipeline import run_unroll
 from sewer_jax.stitch import mosaic_quality, plain_mosaic, plan_mosaic, stitched_mosaic
 from sewer_jax.stitch.mosaic import MosaicBlock, write_mosaic_stream
+from sewer_jax.stitch.quality import truth_rows
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 
 STRAIGHT = StitchConfig(lighting=False, seam=False, poisson=False)
@@ -63,6 +64,26 @@ def test_plan_keeps_advancing_frames_and_skips_stops():
     np.testing.assert_array_equal(plan.frames, [0, 1, 4, 5])
     assert np.all(np.diff(plan.bounds) >= 2 * 12)
     assert plan.grid.rows == plan.bounds[-1] and plan.grid.z0_m == pytest.approx(0.05)
+
+
+def test_the_true_wall_is_read_at_the_mosaics_own_rows():
+    """A mosaic's first row is rarely on the true wall's lattice: its rows are interpolated
+    there, so the same wall sampled off the lattice scores as itself, shift 0."""
+    truth_grid = WallGrid.spanning(300.0, -0.5, 0.5, cols=96)
+    rows = np.arange(truth_grid.rows, dtype=np.float64)[:, None]
+    ramp = np.repeat((rows / 8.0 + np.zeros((1, 96)))[..., None], 3, axis=-1)
+    start = 20.3  # truth rows from the true wall's first to the mosaic's
+    grid = dataclasses.replace(truth_grid, rows=60,
+                               z0_m=truth_grid.z0_m + start * truth_grid.m_per_px)
+    got = truth_rows(ramp, truth_grid, grid, margin=2)
+    np.testing.assert_allclose(got[:, 0], (start - 2 + np.arange(64)) / 8.0, atol=1e-4)
+    rng = np.random.default_rng(0)
+    texture = np.repeat(rng.uniform(0, 255, (truth_grid.rows, 96))[..., None], 3, axis=-1)
+    sampled = np.asarray(truth_rows(texture, truth_grid, grid, margin=0))
+    mosaic = np.clip(np.round(np.repeat(sampled[..., None], 3, axis=-1)), 1, 255).astype(np.uint8)
+    score = mosaic_quality(mosaic, grid, texture.astype(np.uint8), truth_grid,
+                           np.array([30]), max_shift_px=2, local_shift_px=2)
+    assert score.shift_rows == 0 and score.fidelity > 0.99
 
 
 def test_straight_cut_is_the_plain_mosaic(inspection, truth, straight):
@@ -115,7 +136,8 @@ def test_cli_unroll_flags_and_evaluate_mosaic(inspection, tmp_path, capsys):
     run = tmp_path / "run"
     truth_csv = str(inspection.truth_dir / "poses.csv")
     assert main(["unroll", str(inspection.root), "--out", str(run), "--poses", truth_csv,
-                 "--no-lighting", "--no-seam", "--no-poisson"]) == 0
+                 "--no-lighting", "--no-seam", "--no-poisson",
+                 "--set", "unroll.lookahead_m=0.04"]) == 0
     _, _, meta = io.read_mosaic(run)
     assert meta["kind"] == "plain" and meta["stitch"]["lighting"] is False
     capsys.readouterr()
@@ -124,8 +146,10 @@ def test_cli_unroll_flags_and_evaluate_mosaic(inspection, tmp_path, capsys):
     numbers = json.loads(out.strip().splitlines()[-1])
     assert list(numbers) == [truth_csv, "true poses", "axis"]
     assert "fidelity (NCC)" in out and "seam ripple / wall" in out
-    # The run used the true poses: the same mosaic as the reference made with them.
+    # The run used the true poses: the same mosaic as the reference made with them (with the
+    # run's steps and band, not the defaults).
     assert numbers[truth_csv] == numbers["true poses"]
+    assert io.read_mosaic(run / "evaluate" / "true-poses")[2]["lookahead_m"] == 0.04
     assert numbers["axis"]["fidelity"] < 0.5 * numbers["true poses"]["fidelity"]
     assert (run / "evaluate" / "axis" / "mosaic.json").is_file()
 

@@ -82,18 +82,31 @@ def high_pass(image: np.ndarray, sigmas: tuple[float, float] = _TEXTURE_SIGMAS_P
 
 def truth_rows(truth: np.ndarray, truth_grid: WallGrid, grid: WallGrid, margin: int,
                *, file=None) -> np.ndarray:
-    """The true wall's rows of ``grid`` with ``margin`` extra rows on either side."""
+    """The true wall's grey rows at the axial positions of ``grid``'s rows, with ``margin``
+    extra rows on either side: ``[rows + 2·margin, cols]`` float32.
+
+    A mosaic starts where its first frame's band does, which is rarely on the true wall's
+    pixel lattice, so its rows fall between the wall's; each is interpolated linearly from
+    the two wall rows around it (taking the nearest one instead misregisters the two images
+    by up to half a row, which the whole-pixel shift search cannot take back).
+    """
     if truth_grid.cols != grid.cols or not math.isclose(truth_grid.mm_per_px, grid.mm_per_px,
                                                         rel_tol=1e-6):
         raise InputError(f"the true wall's grid ({truth_grid.cols} columns, "
                          f"{truth_grid.mm_per_px:.4f} mm/px) differs from the mosaic's "
                          f"({grid.cols}, {grid.mm_per_px:.4f}); unroll with the same cols",
                          file=file, key="cols")
-    first = int(round((float(grid.z0_m) - float(truth_grid.z0_m)) / grid.m_per_px)) - margin
-    last = first + grid.rows + 2 * margin
+    start = (float(grid.z0_m) - float(truth_grid.z0_m)) / grid.m_per_px - margin
+    first = math.floor(start + 1e-6)  # a row within 1e-6 of the lattice is on it
+    weight = start - first if start - first > 1e-6 else 0.0
+    count = grid.rows + 2 * margin
+    last = first + count + (1 if weight else 0)
     if first < 0 or last > truth_grid.rows:
         raise InputError("the mosaic reaches beyond the true wall", file=file, key="z0_m")
-    return truth[first:last]
+    grey = _grey(truth[first:last])
+    if not weight:
+        return grey
+    return (1.0 - weight) * grey[:count] + weight * grey[1:count + 1]
 
 
 def _ncc(a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> float:
@@ -214,23 +227,24 @@ def _quality_of_run(mosaic_dir, truth: np.ndarray, truth_grid: WallGrid, truth_f
 
 
 def _made_with(mosaic_dir, config) -> bool:
-    """Whether ``mosaic_dir`` holds a mosaic stitched with ``config``'s stitching settings
-    (a reference made for an earlier run with other settings is made again)."""
+    """Whether ``mosaic_dir`` holds a mosaic made with ``config``'s stitching settings and
+    band (a reference made for an earlier run with other settings is made again)."""
     from sewer_jax import io
     from sewer_jax.config import config_to_dict
 
     index = mosaic_dir / "mosaic.json"
     if not index.is_file():
         return False
-    recorded = io.read_sidecar(mosaic_dir / "mosaic.png").get("stitch")
-    return recorded == config_to_dict(config)["stitch"]
+    recorded = io.read_sidecar(mosaic_dir / "mosaic.png")
+    return (recorded.get("stitch") == config_to_dict(config)["stitch"]
+            and recorded.get("lookahead_m") == config.unroll.lookahead_m)
 
 
 def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
                  ) -> dict[str, MosaicQuality]:
     """Quality of the mosaic in ``run_dir`` and, for contrast, of the same inspection
     stitched with its true poses and with the axis assumption (made once, with the same
-    stitching settings as the run, under ``run_dir/evaluate/``).
+    stitching settings and band look-ahead as the run, under ``run_dir/evaluate/``).
 
     Returns ``{label: quality}``, the run first (labelled by its poses: ``estimated``, a
     file, ``axis``).
@@ -257,6 +271,14 @@ def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
             raise InputError(err.message, file=io.sidecar_path(run_dir / "mosaic.png"),
                              key=f"stitch.{err.key}") from None
         config = dc.replace(config, stitch=stitch)
+    lookahead = meta.get("lookahead_m")  # ... and the band each frame contributes
+    if isinstance(lookahead, (int, float)) and not isinstance(lookahead, bool):
+        try:
+            config = dc.replace(config, unroll=dc.replace(config.unroll,
+                                                          lookahead_m=float(lookahead)))
+        except InputError as err:
+            raise InputError(err.message, file=io.sidecar_path(run_dir / "mosaic.png"),
+                             key="lookahead_m") from None
     label = str(meta.get("poses") or "this run")
     results = {label: _quality_of_run(run_dir, truth, truth_grid, truth_file,
                                       config.stitch.overlap_px)}
