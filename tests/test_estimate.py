@@ -14,7 +14,7 @@ from sewer_jax.geometry import Pose, axis_poses
 from sewer_jax.synth import inspection as inspection_mod
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 from sewer_jax.synth.wall import CLASS_NAMES
-from sewer_jax.tracking.estimate import estimate_poses
+from sewer_jax.tracking.estimate import estimate_poses, solve_matches
 from sewer_jax.tracking.evaluate import pose_errors
 
 CLASS_INDEX = {name: index for index, name in enumerate(CLASS_NAMES)}
@@ -102,6 +102,12 @@ def test_dark_frame_is_bridged_and_flagged(drive):
     # Frame 3's pose comes from its neighbours; every pose stays within a step's odometry
     # error of the truth.
     _assert_sane(estimate, _subset(truth, range(6)), range(6), axial_mm=25.0)
+    # The solvers alone on the same matches (bridged pairs included) give the same path:
+    # benchmarks/pose_limits.py re-solves edited matches this way.
+    _, _, alone, again = solve_matches(estimate.matches, ins.radius_m, ins.spacing_mm / 1000.0)
+    np.testing.assert_allclose(np.asarray(again.poses.t), np.asarray(estimate.poses.t),
+                               atol=1e-9)
+    assert np.flatnonzero(alone).tolist() == [3]  # the dark frame is in no solved pair
 
 
 def test_missing_frame_is_flagged_by_the_odometer(drive):

@@ -159,6 +159,29 @@ def pair_guide(radius: float, spacing_m: float, config: PairConfig = PairConfig(
     return guide
 
 
+def solve_matches(matches: MatchSet, radius: float, spacing_m: float, *,
+                  pair: PairConfig = PairConfig(), chain: ChainConfig = ChainConfig(),
+                  seconds: dict[str, float] | None = None
+                  ) -> tuple[list[PairResult], Pose, np.ndarray, ChainResult]:
+    """The poses from a sequence's matches: every pair solved from the axis + odometry
+    start, the pairs chained (:func:`initial_path`) and the chain refined. Returns ``(pairs,
+    initial path, frames without any pair, chain result)``; the stages' wall times are added
+    to ``seconds`` under ``"pairs"`` and ``"chain"`` if given."""
+    seconds = {} if seconds is None else seconds
+    start_a, start_b = _axis_start(0.0, spacing_m)
+    started = time.perf_counter()
+    pairs = [solve_pair(start_a, start_b, matches.rays_a[k], matches.rays_b[k], matches.mask[k],
+                        radius, config=pair, seed=k) for k in range(len(matches.counts))]
+    seconds["pairs"] = time.perf_counter() - started
+    initial, alone = initial_path(pairs, spacing_m, matches.still)
+    started = time.perf_counter()
+    inliers = np.stack([np.asarray(p.inliers) for p in pairs])
+    result = solve_chain(initial, matches.rays_a, matches.rays_b, inliers, radius, config=chain,
+                         still=matches.still)
+    seconds["chain"] = time.perf_counter() - started
+    return pairs, initial, alone, result
+
+
 def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm: float, *,
                    features: FeatureConfig = FeatureConfig(), pair: PairConfig = PairConfig(),
                    chain: ChainConfig = ChainConfig(), odometry_tolerance: float = 0.5,
@@ -179,19 +202,8 @@ def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm
                              guide=pair_guide(radius, spacing_m, pair), prior=(start_a, start_b))
     seconds["features"] = time.perf_counter() - started
 
-    started = time.perf_counter()
-    pairs = []
-    for k in range(len(matches.counts)):
-        pairs.append(solve_pair(start_a, start_b, matches.rays_a[k], matches.rays_b[k],
-                                matches.mask[k], radius, config=pair, seed=k))
-    seconds["pairs"] = time.perf_counter() - started
-
-    initial, alone = initial_path(pairs, spacing_m, matches.still)
-    started = time.perf_counter()
-    inliers = np.stack([np.asarray(p.inliers) for p in pairs])
-    result = solve_chain(initial, matches.rays_a, matches.rays_b, inliers, radius, config=chain,
-                         still=matches.still)
-    seconds["chain"] = time.perf_counter() - started
+    pairs, initial, alone, result = solve_matches(matches, radius, spacing_m, pair=pair,
+                                                  chain=chain, seconds=seconds)
     flags = frame_flags(np.asarray(result.poses.t)[:, 2], np.asarray(result.weak) | alone,
                         matches.still, spacing_m, odometry_tolerance)
     return PoseEstimate(
