@@ -24,12 +24,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from sewer_jax.config import SegmentConfig
 from sewer_jax.segment.metrics import connected_objects
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 OPENING_CLASSES = ("connection", "shaft")
-ABSORBABLE_CLASSES = ("residue", "crack", "root", "obstacle", "spalling")
-DEFAULT_BORDER_FRACTION = 0.5
+# The defaults live with the config options (segment.absorb_*), so that the two cannot part.
+_DEFAULTS = SegmentConfig()
+ABSORBABLE_CLASSES = tuple(_DEFAULTS.absorb_classes)
+DEFAULT_BORDER_FRACTION = float(_DEFAULTS.absorb_border_fraction)
 
 
 def row_bands(present: np.ndarray, margin: int) -> list[tuple[int, int]]:
