@@ -31,28 +31,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from common import write_results
-from poses import panel_entry
+from poses import inspection
 
 from sewer_jax import io
 from sewer_jax.config import load_config
 from sewer_jax.geometry import Pose
-from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 from sewer_jax.tracking.estimate import estimate_poses, solve_matches, stage_configs
 from sewer_jax.tracking.evaluate import local_axis_truth, pose_errors
 from sewer_jax.tracking.residuals import wall_hits
 
 SEPARATIONS_MM = (0, 3, 6, 12, 25, 50, 100, 200)
 GOOD_MM = 1.5  # measured errors within this are the ones correlated (the rest: outliers)
-
-
-def render(data: Path, name: str, size: int, jpeg_quality: int | None) -> Path:
-    preset, seed, frames = panel_entry(name)
-    suffix = "" if jpeg_quality is None else f"-q{jpeg_quality}"
-    folder = data / f"panel-{name}-{size}{suffix}"
-    if not (folder / io.INSPECTION_JSON).exists():
-        write_synthetic_inspection(folder, SynthSpec(frames=frames, seed=seed, preset=preset,
-                                                     size_px=size, jpeg_quality=jpeg_quality))
-    return folder
 
 
 def wall_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,7 +175,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     results = {}
     for name in args.only:
-        results[name] = limits(render(args.data, name, args.size, args.jpeg_quality),
+        results[name] = limits(inspection(args.data, name, args.size, args.jpeg_quality),
                                args.noise_mm)
         print(f"\n{name} (JPEG {args.jpeg_quality or 'preset'}): errors of good matches "
               f"{results[name]['error_std_mm']['axial']:.2f} mm axial, "

@@ -53,12 +53,15 @@ def panel_entry(name: str) -> tuple[str, int, int]:
     return found[1], int(found[2]), PANEL_FRAMES
 
 
-def inspection(data: Path, name: str, size: int) -> Path:
+def inspection(data: Path, name: str, size: int, jpeg_quality: int | None = None) -> Path:
+    """The panel inspection ``name`` rendered under ``data`` (once; at the preset's JPEG
+    quality unless ``jpeg_quality`` is given, into a folder of its own)."""
     preset, seed, frames = panel_entry(name)
-    folder = data / f"panel-{name}-{size}"
+    suffix = "" if jpeg_quality is None else f"-q{jpeg_quality}"
+    folder = data / f"panel-{name}-{size}{suffix}"
     if not (folder / io.INSPECTION_JSON).exists():  # written last: a finished rendering
         write_synthetic_inspection(folder, SynthSpec(frames=frames, seed=seed, preset=preset,
-                                                     size_px=size))
+                                                     size_px=size, jpeg_quality=jpeg_quality))
     return folder
 
 
