@@ -195,3 +195,20 @@ def test_a_lateral_seen_through_its_opening_keeps_the_true_fit():
     lateral, rotation, axial = errors(result, truth)
     assert axial < 0.3 and lateral < 1.0 and rotation < 0.5
     assert np.asarray(result.inliers)[on_wall].mean() > 0.9
+
+
+def test_a_lateral_keeps_the_true_fit_when_the_odometer_is_a_little_off():
+    # The same lateral, the odometer 6 mm (12 %) short of the true 51.5 mm step: the fit of
+    # the lateral's matches alone (a step of about 40.6 mm) is then a millimetre nearer the
+    # odometer than the wall's, which is no sign that the wall's fit is wrong.
+    truth, a, b, rays_a, rays_b, on_wall = layered_pair(5, 200, 60, 0.04, (60, 360), (0, 40))
+    short = Pose(np.asarray(b.R), np.array([0.0, 0.0, float(truth.t[1, 2]) - 0.006]))
+    mask = np.ones(len(rays_a), bool)
+    result = solve_pair(a, short, rays_a, rays_b, mask, RADIUS)
+    lateral, rotation, axial = errors(result, truth)
+    assert axial < 0.3 and lateral < 1.0 and rotation < 0.5
+    assert np.asarray(result.inliers)[on_wall].mean() > 0.9
+    # Without the margin the lateral's fit would have won.
+    eager = solve_pair(a, short, rays_a, rays_b, mask, RADIUS,
+                       config=PairConfig(second_opinion_margin=0.0))
+    assert errors(eager, truth)[2] > 5.0

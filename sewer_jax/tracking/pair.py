@@ -59,6 +59,8 @@ class PairConfig:
     behind_wall_mm: float = 20.0    # a match whose rays meet this far behind the wall ...
     ray_gap_mm: float = 5.0         # ... and this close to each other is hidden by the wall
     second_opinion: bool = True     # refit a winner's hidden matches (a root taken for wall)
+    second_opinion_margin: float = 0.1  # ... taken if its step is nearer the odometer's by
+                                        # more than this fraction of it
     start_tilt_deg: float = 3.0     # every fit's weak pull to the start: tilts (0 = none) ...
     start_lateral: float = 0.1      # ... and lateral position, as a fraction of the radius
 
@@ -229,7 +231,11 @@ def _second_opinion(best, pose_a, pose_b, rays_a, rays_b, mask, radius, key,
     that fit when it puts the winner's matches in front of the wall (no hole needed) and
     agrees better with the odometer's step — two independent signs, so that a textured
     lateral seen through its opening (also behind the wall, but with the true step) keeps
-    the first fit.
+    the first fit. "Better" means nearer by more than ``second_opinion_margin`` of the
+    odometer's step: a body's wrong scale is off by far more, while the true step itself
+    strays from the odometer's by a few per cent, and a lateral's fit that happened to land a
+    millimetre nearer took the place of the wall's (the demo drive rendered at JPEG q60: a
+    step of 29 instead of 49 mm after the chain, benchmarks/RESULTS.md, session 20).
     """
     def hidden_by(params):
         inliers = _inliers(params, pose_a, pose_b, rays_a, rays_b, mask, radius, config)
@@ -243,7 +249,8 @@ def _second_opinion(best, pose_a, pose_b, rays_a, rays_b, mask, radius, key,
         other, other_found = _ransac(pose_a, pose_b, rays_a, rays_b, hidden, radius, key, config)
         other_inliers, other_hidden = hidden_by(other)
         odometer = pose_b.t[2] - pose_a.t[2]
-        closer = (jnp.abs(_step_m(other, pose_a, pose_b) - odometer)
+        margin = config.second_opinion_margin * jnp.abs(odometer)
+        closer = (jnp.abs(_step_m(other, pose_a, pose_b) - odometer) + margin
                   < jnp.abs(_step_m(best, pose_a, pose_b) - odometer))
         take = (other_found & (jnp.sum(other_inliers) >= config.min_inliers)
                 & (jnp.sum(other_hidden) * 4 <= hidden_count) & closer)
