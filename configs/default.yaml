@@ -34,6 +34,9 @@ tracking:
   # of it (a root) for the wall; those matches are refitted alone and the refit kept if it
   # needs no hole and fits the odometer's step better
   pair_second_opinion: true
+  # RANSAC: ... better by more than this fraction of the odometer's step (a true step strays by
+  # a few per cent; a body taken for the wall is off by far more)
+  pair_second_opinion_margin: 0.1
   # pair fits: weak pull of both cameras' tilts towards the axis (deg; 0 = none)
   pair_start_tilt_deg: 3.0
   # pair fits: weak pull of the lateral position towards the axis (fraction of the radius, 0 = none)

@@ -205,6 +205,9 @@ class TrackingConfig(Section):
         True, "RANSAC: a winner that puts min_inliers matches behind the wall has taken a "
               "body in front of it (a root) for the wall; those matches are refitted alone and "
               "the refit kept if it needs no hole and fits the odometer's step better")
+    pair_second_opinion_margin: float = option(
+        0.1, "RANSAC: ... better by more than this fraction of the odometer's step (a true step "
+             "strays by a few per cent; a body taken for the wall is off by far more)", ge=0)
     pair_start_tilt_deg: float = option(3.0, "pair fits: weak pull of both cameras' tilts "
                                              "towards the axis (deg; 0 = none)", ge=0)
     pair_start_lateral: float = option(0.1, "pair fits: weak pull of the lateral position "

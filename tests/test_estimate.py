@@ -179,3 +179,15 @@ def test_chain_prior_weights_come_from_the_config():
     firmer = dataclasses.replace(tracking, weak_prior_weight=5.0, still_prior_weight=1e3)
     chain = stage_configs(firmer, 50.0)[2]
     assert (chain.weak_prior_weight, chain.still_prior_weight) == (5.0, 1e3)
+
+
+def test_pair_second_opinion_margin_comes_from_the_config():
+    from sewer_jax.config import Config
+    from sewer_jax.tracking.estimate import stage_configs
+    from sewer_jax.tracking.pair import PairConfig
+
+    tracking = Config().tracking
+    assert stage_configs(tracking, 50.0)[1].second_opinion_margin == (
+        PairConfig().second_opinion_margin)
+    eager = dataclasses.replace(tracking, pair_second_opinion_margin=0.0)
+    assert stage_configs(eager, 50.0)[1].second_opinion_margin == 0.0

@@ -135,6 +135,7 @@ def stage_configs(tracking, spacing_mm: float = SMOOTH_SPACING_MM
             PairConfig(inlier_mm=tracking.pair_inlier_mm, hypotheses=tracking.ransac_hypotheses,
                        min_inliers=tracking.min_inliers,
                        second_opinion=tracking.pair_second_opinion,
+                       second_opinion_margin=tracking.pair_second_opinion_margin,
                        start_tilt_deg=tracking.pair_start_tilt_deg,
                        start_lateral=tracking.pair_start_lateral),
             ChainConfig(robust_scale_mm=tracking.robust_scale_mm, rounds=tracking.chain_rounds,
