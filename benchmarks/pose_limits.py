@@ -129,9 +129,8 @@ def limits(folder: Path, noise_mm: float, seed: int = 0) -> dict:
     measured = measured_errors(hits_a, hits_b)
     rng = np.random.default_rng(seed)
     valid = [matches.mask[k] for k in range(len(measured))]
-    pooled = np.concatenate([e[v] for e, v in zip(measured, valid)])[
-        rng.permutation(int(sum(v.sum() for v in valid)))]
     cuts = np.cumsum([0] + [int(v.sum()) for v in valid])
+    pooled = np.concatenate([e[v] for e, v in zip(measured, valid)])[rng.permutation(cuts[-1])]
     variants = {
         "exact + noise": [rng.normal(0.0, noise_mm, e.shape) for e in measured],
         "shuffled": [np.zeros_like(e) for e in measured],
