@@ -168,6 +168,10 @@ train:
   batch_size: 2
   # Adam learning rate (the paper's)
   learning_rate: 0.0001
+  # the learning rate ramps linearly from 0 to learning_rate over a run's first steps
+  # (fine-tuning: fresh Adam moments make every first step full-size, whatever the gradient's
+  # scale; 0 = no ramp)
+  warmup_steps: 0
   # bootstrapped: mean cross-entropy of each image's hardest pixels
   loss: bootstrapped
   # fraction of pixels per image the bootstrapped loss keeps (the paper's 10 %)

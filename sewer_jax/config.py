@@ -321,6 +321,10 @@ class TrainConfig(Section):
                         gt=0)
     batch_size: int = option(2, "images per step", gt=0)
     learning_rate: float = option(1e-4, "Adam learning rate (the paper's)", gt=0)
+    warmup_steps: int = option(
+        0, "the learning rate ramps linearly from 0 to learning_rate over a run's first "
+           "steps (fine-tuning: fresh Adam moments make every first step full-size, whatever "
+           "the gradient's scale; 0 = no ramp)", ge=0)
     loss: Literal["bootstrapped", "cross_entropy"] = option(
         "bootstrapped", "bootstrapped: mean cross-entropy of each image's hardest pixels")
     bootstrap_fraction: float = option(0.10, "fraction of pixels per image the bootstrapped "

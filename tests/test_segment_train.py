@@ -63,6 +63,22 @@ def tiny_config(dataset: Path, **changes) -> TrainConfig:
     return TrainConfig(**{**base, **changes})
 
 
+def test_warmup_ramps_the_step_and_keeps_the_optimiser_state_alike():
+    """Adam's steps of a constant gradient are lr long; the ramp scales them by t / N."""
+    params = {"w": jnp.zeros(3)}
+    grads = {"w": jnp.array([2.0, -0.5, 1e-3])}
+    states = {}
+    for warmup in (0, 4):
+        tx = optimizer(TrainConfig(learning_rate=1e-3, warmup_steps=warmup))
+        state = states[warmup] = tx.init(params)
+        for t in range(6):
+            updates, state = tx.update(grads, state, params)
+            expected = 1e-3 * (min(t / warmup, 1.0) if warmup else 1.0)
+            np.testing.assert_allclose(np.abs(updates["w"]), expected, rtol=1e-4, atol=1e-12)
+    # One structure with and without the ramp: a run resumes under a changed warm-up.
+    assert jax.tree.structure(states[0]) == jax.tree.structure(states[4])
+
+
 def test_tiny_model_overfits_a_planted_batch():
     rng = np.random.default_rng(1)
     pairs = [planted_chunk(rng, 32, 64) for _ in range(2)]

@@ -100,7 +100,15 @@ def loss_function(cfg: TrainConfig) -> Callable[[jax.Array, jax.Array], jax.Arra
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    return optax.adam(cfg.learning_rate)
+    """Adam on ``cfg``'s learning-rate schedule.
+
+    Always a schedule (a constant one without warm-up), so the optimiser state has one
+    structure whatever ``warmup_steps`` is and a run resumes under a changed ramp."""
+    if cfg.warmup_steps:
+        rate = optax.linear_schedule(0.0, cfg.learning_rate, cfg.warmup_steps)
+    else:
+        rate = optax.constant_schedule(cfg.learning_rate)
+    return optax.adam(rate)
 
 
 def init_state(model: FRRN, tx: optax.GradientTransformation) -> tuple[nnx.GraphDef, TrainState]:
@@ -136,13 +144,14 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
 def compiled_train_step(graphdef: nnx.GraphDef, cfg: TrainConfig):
     """:func:`make_train_step` for ``cfg``, one per model structure and optimisation setting
     in a process, so chunks of a run and repeated runs reuse the compiled step."""
-    return _cached_train_step(graphdef, cfg.learning_rate, cfg.loss, cfg.bootstrap_fraction)
+    return _cached_train_step(graphdef, cfg.learning_rate, cfg.warmup_steps, cfg.loss,
+                              cfg.bootstrap_fraction)
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_train_step(graphdef: nnx.GraphDef, learning_rate: float, loss: str,
-                       bootstrap_fraction: float):
-    cfg = TrainConfig(learning_rate=learning_rate, loss=loss,
+def _cached_train_step(graphdef: nnx.GraphDef, learning_rate: float, warmup_steps: int,
+                       loss: str, bootstrap_fraction: float):
+    cfg = TrainConfig(learning_rate=learning_rate, warmup_steps=warmup_steps, loss=loss,
                       bootstrap_fraction=bootstrap_fraction)
     return make_train_step(graphdef, optimizer(cfg), loss_function(cfg))
 
@@ -488,7 +497,8 @@ def training_meta(cfg: TrainConfig, step: int, val: dict | None,
                               "min_std": seg_data.DEFAULT_MIN_STD,
                               "resize_from": list(seg_data.CHUNK_SIZE)},
             "training": {"steps": step, "batch_size": cfg.batch_size,
-                         "learning_rate": cfg.learning_rate, "loss": cfg.loss,
+                         "learning_rate": cfg.learning_rate,
+                         "warmup_steps": cfg.warmup_steps, "loss": cfg.loss,
                          "bootstrap_fraction": cfg.bootstrap_fraction, "seed": cfg.seed,
                          "dataset": str(cfg.dataset), "backend": jax.default_backend(),
                          "repeat_threshold": cfg.repeat_threshold,
