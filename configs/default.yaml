@@ -149,6 +149,10 @@ segment:
   seam_px: 32
   # evaluate-segmentation: a predicted object detects a true one when their IoU is at least this
   iou_threshold: 0.3
+  # evaluate-segmentation's objects: as the report forms its observations (report.opening_px,
+  # closing_px, group_distance_m, min_area_cm2; the truth grouped and sized alike) or every
+  # 8-connected component
+  objects: report
   # a region of absorb_classes whose border is at least this fraction one opening class
   # (connection, shaft) becomes that class: patches the network labels inside an opening
   # (segment and evaluate-segmentation; 0 = off)

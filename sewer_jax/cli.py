@@ -224,6 +224,11 @@ def cmd_segment(args) -> int:
     return 0
 
 
+#: the report.* options that form evaluate-segmentation's objects (recorded with its scores)
+OBJECT_SETTINGS = ("opening_px", "closing_px", "group_distance_m", "shaft_group_distance_m",
+                   "min_area_cm2")
+
+
 def cmd_evaluate_segmentation(args) -> int:
     import json
 
@@ -232,13 +237,16 @@ def cmd_evaluate_segmentation(args) -> int:
     from sewer_jax.segment.infer import evaluate_dataset, load_segmenter
     from sewer_jax.segment.metrics import format_confusion_table, format_object_table
 
-    cfg = _config(args).segment
+    config = _config(args)
+    cfg = config.segment
     dataset = SegmentationDataset(args.dataset, args.split)
     segmenter, meta, checkpoint = load_segmenter(args.checkpoint)
     cleanup = OpeningCleanup.from_config(cfg)
+    report = config.report if cfg.objects == "report" else None
     scores = evaluate_dataset(segmenter, dataset, batch=cfg.tiles_per_batch,
                               seam_px=cfg.seam_px, iou_threshold=cfg.iou_threshold,
-                              cleanup=cleanup, progress=_progress("evaluate", "chunks"))
+                              cleanup=cleanup, report=report,
+                              progress=_progress("evaluate", "chunks"))
     print(f"{args.split}: {scores['images']} chunks of {args.dataset}, model {checkpoint}")
     if cleanup.enabled:
         print(f"labels cleaned as segment writes them: {', '.join(cleanup.absorbable)} inside an "
@@ -255,13 +263,19 @@ def cmd_evaluate_segmentation(args) -> int:
     if cfg.seam_px:
         print(f"columns within {cfg.seam_px} px of the seam: mean IoU "
               f"{scores['seam']['mean_iou']:.3f}; the rest: {scores['interior']['mean_iou']:.3f}")
-    print(f"objects (IoU >= {cfg.iou_threshold:g}):")
+    formed = ("as the report forms them: report.* clean-up, grouping, minimum area; "
+              "segment.objects=components: every connected piece" if report is not None
+              else "every 8-connected component")
+    print(f"objects (IoU >= {cfg.iou_threshold:g}; {formed}):")
     print(format_object_table(scores["objects"]))
     if args.json:
         print(json.dumps({"dataset": str(args.dataset), "split": args.split,
                           "checkpoint": str(checkpoint),
                           "logit_offsets": meta.get("logit_offsets"),
-                          "cleanup": cleanup.as_record(), **scores}))
+                          "cleanup": cleanup.as_record(),
+                          "object_settings": None if report is None else {
+                              key: getattr(report, key) for key in OBJECT_SETTINGS},
+                          **scores}))
     return 0
 
 

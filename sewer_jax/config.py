@@ -379,6 +379,10 @@ class SegmentConfig(Section):
                               "seam (column 0 / cols-1) on their own (px; 0 = off)", ge=0)
     iou_threshold: float = option(0.3, "evaluate-segmentation: a predicted object detects a "
                                        "true one when their IoU is at least this", gt=0, le=1)
+    objects: Literal["report", "components"] = option(
+        "report", "evaluate-segmentation's objects: as the report forms its observations "
+                  "(report.opening_px, closing_px, group_distance_m, min_area_cm2; the truth "
+                  "grouped and sized alike) or every 8-connected component")
     absorb_border_fraction: float = option(
         0.5, "a region of absorb_classes whose border is at least this fraction one opening "
              "class (connection, shaft) becomes that class (patches the network labels inside "

@@ -123,7 +123,8 @@ def test_cli_calibrate_segmentation_writes_a_model_that_segments_with_its_priors
         io.write_image(dataset / "val" / "images" / f"{k:06d}.png", image)
         io.write_image(dataset / "val" / "labels" / f"{k:06d}.png", label)
     io.atomic_write_json(dataset / "dataset.json", {"format": data.FORMAT,
-                                                    "classes": list(CLASS_NAMES)})
+                                                    "classes": list(CLASS_NAMES),
+                                                    "mm_per_px": 1.0})
     out = tmp_path / "calibrated.frrn"
     assert main(["calibrate-segmentation", str(dataset), "--checkpoint", str(checkpoint),
                  "--out", str(out), "--pixel-stride", "1", "--json"]) == 0

@@ -10,6 +10,7 @@ import pytest
 from scipy.ndimage import map_coordinates
 
 from sewer_jax import io
+from sewer_jax.config import ReportConfig
 from sewer_jax.geometry import WallGrid
 from sewer_jax.segment import data, infer
 from sewer_jax.segment.cleanup import OpeningCleanup
@@ -182,18 +183,32 @@ def test_cli_evaluate_segmentation_and_segment(tmp_path, tiny_checkpoint, capsys
         io.write_image(dataset / "test" / "labels" / f"{k:06d}.png",
                        rng.integers(0, 9, (75, 150)).astype(np.uint8))
     io.atomic_write_json(dataset / "dataset.json", {
-        "format": data.FORMAT, "classes": list(infer.CLASS_NAMES), "chunk": [75, 150]})
+        "format": data.FORMAT, "classes": list(infer.CLASS_NAMES), "chunk": [75, 150],
+        "mm_per_px": 2.0})
     assert main(["evaluate-segmentation", str(dataset), "--checkpoint", str(tiny_checkpoint),
                  "--json", "--set", "segment.seam_px=8"]) == 0
     out = capsys.readouterr().out
     scores = json.loads(out.strip().splitlines()[-1])
     segmenter, _, _ = infer.load_segmenter(tiny_checkpoint)
     direct = infer.evaluate_dataset(segmenter, data.SegmentationDataset(dataset, "test"),
-                                    seam_px=8, cleanup=OpeningCleanup())
+                                    seam_px=8, cleanup=OpeningCleanup(), report=ReportConfig())
     assert scores["mean_iou"] == pytest.approx(direct["mean_iou"])
     assert scores["per_class_iou"] == pytest.approx(direct["per_class_iou"])
+    assert scores["objects"] == direct["objects"] and scores["object_rule"] == "report"
+    assert scores["object_settings"]["group_distance_m"] == ReportConfig().group_distance_m
     assert scores["split"] == "test" and scores["images"] == 3 and scores["seam_px"] == 8
-    assert "background" in out and "false pos." in out
+    assert "background" in out and "false pos." in out and "as the report forms them" in out
+    # Objects as connected pieces; a dataset without its scale needs them.
+    assert main(["evaluate-segmentation", str(dataset), "--checkpoint", str(tiny_checkpoint),
+                 "--json", "--set", "segment.objects=components"]) == 0
+    pieces = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert pieces["object_rule"] == "components" and pieces["object_settings"] is None
+    assert pieces["mean_iou"] == pytest.approx(scores["mean_iou"])
+    manifest = json.loads((dataset / "dataset.json").read_text())
+    io.atomic_write_json(dataset / "dataset.json", {**manifest, "mm_per_px": None})
+    assert main(["evaluate-segmentation", str(dataset), "--checkpoint",
+                 str(tiny_checkpoint)]) == 2
+    assert "dataset.json: mm_per_px: expected the wall's scale" in capsys.readouterr().err
 
     run = tmp_path / "run"
     mosaic = textured_mosaic(200, cols=150, seed=9)

@@ -1,7 +1,10 @@
 """Observations: the objects of a label map as an inspection engineer records them (SPEC §6).
 
 A label map (SPEC §5 class per mosaic pixel, 255 = not annotated) becomes one
-:class:`Observation` per connected object of a class:
+:class:`Observation` per connected object of a class. Steps 1 and 2 are
+:func:`sewer_jax.segment.objects.class_objects` with the report's
+:class:`~sewer_jax.segment.objects.ObjectRule`, which ``evaluate-segmentation``'s object rates
+count with too:
 
 1. **Clean-up, per class.** A square *opening* (``report.opening_px``) removes specks a
    segmentation leaves; cracks are thinner than any useful element, so they are only *closed*.
@@ -49,7 +52,6 @@ from os import PathLike
 from pathlib import Path
 from typing import Any, Sequence
 
-import cv2
 import numpy as np
 
 from sewer_jax.config import Config, ReportConfig
@@ -57,12 +59,10 @@ from sewer_jax.geometry import WallGrid, clock_hour
 from sewer_jax.io import atomic_write_json, atomic_write_text
 from sewer_jax.report.codes import Geometry, assign_codes
 from sewer_jax.segment.cleanup import row_bands
-from sewer_jax.segment.metrics import connected_objects
+from sewer_jax.segment.objects import THIN_CLASSES, ObjectRule, class_objects, connected_objects
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 NOT_ANNOTATED = 255
-#: Classes thinner than a morphological opening would keep: closed, never opened.
-THIN_CLASSES = frozenset({"crack"})
 
 #: SPEC §6 columns, in order, then the extras this module adds.
 SPEC_COLUMNS = ("id", "class", "code_en13508", "code_pacp", "z_start_m", "z_end_m", "length_m",
@@ -110,48 +110,11 @@ class Observation:
 
 
 # ---------------------------------------------------------------------- clean-up, components
-def _square(size: int) -> np.ndarray:
-    return np.ones((size, size), np.uint8)
-
-
-def _wrap_padded(mask: np.ndarray, pad: int, operation) -> np.ndarray:
-    """``operation`` on ``mask`` padded by ``pad`` columns of wrap-around and ``pad`` rows of
-    background (nothing lies beyond the map's ends), cropped back."""
-    padded = np.pad(mask.astype(np.uint8), ((0, 0), (pad, pad)), mode="wrap")
-    padded = np.pad(padded, ((pad, pad), (0, 0)))
-    return operation(padded)[pad:-pad, pad:-pad].astype(bool)
-
-
-def clean_mask(mask: np.ndarray, *, opening_px: int, closing_px: int) -> np.ndarray:
-    """Opening then closing with square elements, wrapping around the columns (bool map)."""
-    if max(opening_px, closing_px) <= 1:
-        return mask.astype(bool)
-
-    def open_close(image: np.ndarray) -> np.ndarray:
-        if opening_px > 1:
-            image = cv2.morphologyEx(image, cv2.MORPH_OPEN, _square(opening_px))
-        if closing_px > 1:
-            image = cv2.morphologyEx(image, cv2.MORPH_CLOSE, _square(closing_px))
-        return image
-
-    return _wrap_padded(mask, max(opening_px, closing_px), open_close)
-
-
-def grouping_mask(mask: np.ndarray, group_px: int) -> np.ndarray:
-    """``mask`` dilated by ``group_px`` (wrap-aware): pixels whose dilations touch, i.e. closer
-    than about ``2 · group_px``, fall into one component and so into one object."""
-    if group_px <= 0:
-        return mask.astype(bool)
-    element = _square(2 * group_px + 1)
-    return _wrap_padded(mask, group_px + 1, lambda image: cv2.dilate(image, element))
-
-
 def wrap_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     """8-connected components of a bool map whose column ``cols−1`` neighbours column 0.
 
     Returns ``(ids int32 [R, C], n)``: 0 = background, objects ``1..n``
-    (:func:`sewer_jax.segment.metrics.connected_objects`, which the evaluation's object scores
-    count with too).
+    (:func:`sewer_jax.segment.objects.connected_objects`).
     """
     return connected_objects(mask, wrap=True)
 
@@ -223,16 +186,11 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
     a long pipe is mostly background for every class)."""
     name = CLASS_NAMES[class_index]
     mask = labels == class_index
-    opening = 1 if name in THIN_CLASSES else cfg.opening_px
-    min_px = cfg.min_area_cm2 * 100.0 / grid.mm_per_px ** 2
+    rule = ObjectRule.for_class(name, cfg, grid.mm_per_px)
     measured = []
-    group_m = cfg.shaft_group_distance_m if name == "shaft" else cfg.group_distance_m
-    group_px = int(round(group_m / 2 / grid.m_per_px))
-    margin = max(opening, cfg.closing_px, 2 * group_px) + 1
-    for r0, r1 in row_bands(mask.any(axis=1), margin):
-        band = clean_mask(mask[r0:r1], opening_px=opening, closing_px=cfg.closing_px)
-        ids, count = wrap_components(grouping_mask(band, group_px))
-        rows, cols_ = np.nonzero(band)
+    for r0, r1 in row_bands(mask.any(axis=1), rule.reach_px):
+        ids, count = class_objects(mask[r0:r1], rule)
+        rows, cols_ = np.nonzero(ids)
         object_of = ids[rows, cols_]
         order = np.argsort(object_of, kind="stable")
         rows, cols_, object_of = rows[order] + r0, cols_[order], object_of[order]
@@ -240,8 +198,6 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
         conf = None if confidence is None else confidence[rows, cols_]
         for k in range(count):
             lo, hi = bounds[k], bounds[k + 1]
-            if hi - lo == 0 or hi - lo < min_px:
-                continue
             measured.append(_measure(name, rows[lo:hi], cols_[lo:hi],
                                      None if conf is None else conf[lo:hi], grid))
     return measured

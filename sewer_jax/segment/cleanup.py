@@ -25,7 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from sewer_jax.config import SegmentConfig
-from sewer_jax.segment.metrics import connected_objects
+from sewer_jax.segment.objects import connected_objects
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 OPENING_CLASSES = ("connection", "shaft")

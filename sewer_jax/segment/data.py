@@ -32,6 +32,7 @@ resizes and preprocesses the next batches while the caller trains on the current
 from __future__ import annotations
 
 import functools
+import math
 import queue
 import threading
 from os import PathLike
@@ -168,6 +169,14 @@ def apply_flip(array: np.ndarray, flip: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- the dataset
+def _positive(value, file: Path, key: str) -> float:
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and value > 0):
+        raise InputError(f"expected the wall's scale in mm per pixel (a positive number), got "
+                         f"{value!r}", file=file, key=key)
+    return float(value)
+
+
 class SegmentationDataset:
     """The chunks of one split of a SPEC §7 dataset folder (``split="all"``: every split).
 
@@ -196,8 +205,11 @@ class SegmentationDataset:
             raise InputError(f"unknown split {split!r}; use one of {', '.join(SPLITS)}, all",
                              key="split")
         self.items: list[tuple[Path, Path]] = []
+        self._origins: list[tuple[str, int]] = []  # (split, position in it) of each item
         for name in (SPLITS if split == "all" else (split,)):
-            self.items += self._split_items(name, required=split != "all")
+            found = self._split_items(name, required=split != "all")
+            self.items += found
+            self._origins += [(name, position) for position in range(len(found))]
         if not self.items:
             raise InputError(f"no images in split {split!r}", file=self.root, key="split")
 
@@ -217,6 +229,23 @@ class SegmentationDataset:
 
     def __len__(self) -> int:
         return len(self.items)
+
+    def mm_per_px(self, index: int) -> float:
+        """The wall's scale in chunk ``index`` (mm per pixel, SPEC §2): from its wall's entry
+        in ``dataset.json`` (``walls.SPLIT[k]``, whose ``chunks: [first, end)`` are positions
+        in the split's sorted images, as ``synth-dataset`` writes them), else the dataset's
+        own ``mm_per_px`` (null where the walls' diameters differ)."""
+        split, position = self._origins[index]
+        manifest = self.root / "dataset.json"
+        walls = self.meta.get("walls")
+        entries = walls.get(split, []) if isinstance(walls, dict) else []
+        for k, wall in enumerate(entries if isinstance(entries, list) else []):
+            chunks = wall.get("chunks") if isinstance(wall, dict) else None
+            if (isinstance(chunks, list) and len(chunks) == 2
+                    and all(isinstance(v, int) for v in chunks)
+                    and chunks[0] <= position < chunks[1]):
+                return _positive(wall.get("mm_per_px"), manifest, f"walls.{split}[{k}].mm_per_px")
+        return _positive(self.meta.get("mm_per_px"), manifest, "mm_per_px")
 
     def __getitem__(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         image_path, label_path = self.items[index]

@@ -223,19 +223,29 @@ def recorded_offsets(meta: dict, path: Path) -> np.ndarray | None:
 
 def evaluate_dataset(model, dataset, *, batch: int = DEFAULT_BATCH, seam_px: int = 32,
                      iou_threshold: float = 0.3, cleanup: OpeningCleanup | None = None,
-                     progress: Callable[[int, int], None] | None = None) -> dict:
+                     report=None, progress: Callable[[int, int], None] | None = None) -> dict:
     """:func:`sewer_jax.segment.metrics.evaluate` of ``model`` (or a Segmenter) on every chunk
     of ``dataset`` (a :class:`~sewer_jax.segment.data.SegmentationDataset`), each chunk
     segmented whole at the training scale, then ``cleanup`` applied to its labels (as
-    :func:`segment_run` does); chunks are read ahead in a background thread."""
+    :func:`segment_run` does); chunks are read ahead in a background thread.
+
+    With ``report`` (a :class:`~sewer_jax.config.ReportConfig`) the objects are formed by its
+    rules at each chunk's scale (:func:`sewer_jax.segment.objects.report_rules`), as the
+    inspection report forms its observations; without it they are connected components."""
     from sewer_jax.segment.metrics import evaluate
+    from sewer_jax.segment.objects import report_rules
 
     segmenter = as_segmenter(model)
     total = len(dataset)
     clean = cleanup or OpeningCleanup(border_fraction=0.0)
+    rules = None
+    if report is not None:
+        scales = [dataset.mm_per_px(i) for i in range(total)]  # checked before segmenting
+        by_scale = {scale: report_rules(report, scale) for scale in set(scales)}
+        rules = lambda index: by_scale[scales[index]]  # noqa: E731
     return evaluate(prefetched(lambda: (dataset[i] for i in range(total)), depth=2 * batch),
                     lambda images: clean(segmenter.predict_chunks(images)[0]), batch=batch,
-                    seam_px=seam_px, iou_threshold=iou_threshold,
+                    seam_px=seam_px, iou_threshold=iou_threshold, object_rules=rules,
                     progress=None if progress is None else (lambda done: progress(done, total)))
 
 

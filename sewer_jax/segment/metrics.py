@@ -15,8 +15,12 @@ two sides of the seam only as image borders; :func:`seam_columns` picks the colu
 ablation).
 
 **Objects** (the paper's outlook: "detection rate and false positive rate are perhaps the most
-interesting measures"). Per class, the truth and the prediction are cut into 8-connected
-components, joined across the seam (a crack crossing the crown is one crack). A true object
+interesting measures"). Per class, the truth and the prediction are cut into objects, joined
+across the seam (a crack crossing the crown is one crack): either as the inspection report
+forms its observations (:mod:`sewer_jax.segment.objects`: the prediction cleaned of specks,
+pieces closer than the group distance joined, objects below the minimum area dropped; the
+truth grouped and sized alike), so the rates are those of what an engineer reads, or as plain
+8-connected components, where one root's strands or a crack's pieces each count. A true object
 and a predicted object *match* when their IoU is at least ``iou_threshold`` (0.3); matching is
 one-to-one, greedily by decreasing IoU. Then, per class:
 
@@ -34,10 +38,10 @@ import dataclasses
 import math
 from typing import Callable, Iterable, Mapping, Sequence
 
-import cv2
 import numpy as np
 
 from sewer_jax.segment.data import IGNORE_INDEX
+from sewer_jax.segment.objects import ObjectRule, class_objects, connected_objects
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 NUM_CLASSES = len(CLASS_NAMES)
@@ -117,41 +121,6 @@ def seam_columns(cols: int, seam_px: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- objects
-def connected_objects(mask: np.ndarray, *, wrap: bool = True) -> tuple[np.ndarray, int]:
-    """8-connected components of ``mask [H, W]`` → (``int32`` ids, 0 = none; count).
-
-    With ``wrap``, components touching across the seam (column ``W − 1`` next to column 0,
-    diagonals included) are one object. Ids are ``1..count``.
-    """
-    mask = np.ascontiguousarray(mask, np.uint8)
-    count, ids = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
-    count -= 1
-    if not wrap or count < 2 or mask.shape[1] < 2:
-        return ids, count
-    right, left = ids[:, -1], ids[:, 0]
-    pairs = [np.stack([right[max(0, -d):len(right) - max(0, d)],
-                       left[max(0, d):len(left) - max(0, -d)]], 1) for d in (-1, 0, 1)]
-    pairs = np.concatenate(pairs)
-    pairs = np.unique(pairs[(pairs[:, 0] > 0) & (pairs[:, 1] > 0)], axis=0)
-    if not len(pairs):
-        return ids, count
-    parent = np.arange(count + 1)
-
-    def root(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for a, b in pairs:
-        ra, rb = root(int(a)), root(int(b))
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([root(i) for i in range(count + 1)])
-    _, compact = np.unique(roots, return_inverse=True)  # root 0 (none) stays 0
-    return compact[ids].astype(np.int32), int(compact.max())
-
-
 def match_objects(truth_ids: np.ndarray, truth_count: int, pred_ids: np.ndarray,
                   pred_count: int, iou_threshold: float = DEFAULT_IOU_THRESHOLD
                   ) -> list[tuple[int, int, float]]:
@@ -231,10 +200,16 @@ class ObjectScores:
 def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
                   iou_threshold: float = DEFAULT_IOU_THRESHOLD,
                   ignore_index: int = IGNORE_INDEX, wrap: bool = True,
-                  classes: Iterable[int] | None = None) -> ObjectScores:
+                  classes: Iterable[int] | None = None,
+                  rules: Sequence[ObjectRule] | None = None) -> ObjectScores:
     """Object counts of one label map (see the module docstring): ``pred``, ``label [H, W]``.
 
     ``classes`` defaults to every class but background; ``wrap`` joins objects across the seam.
+    ``rules`` (one :class:`~sewer_jax.segment.objects.ObjectRule` per class, e.g.
+    :func:`~sewer_jax.segment.objects.report_rules`) forms the objects as the inspection
+    report does: the prediction cleaned, grouped and sized by its class's rule, the truth
+    grouped and sized alike but not cleaned (an annotation has no specks); always across the
+    seam. Without them every 8-connected component is an object.
     """
     pred = np.asarray(pred)
     label = np.asarray(label)
@@ -245,8 +220,13 @@ def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
     annotated = label != ignore_index
     truth, predicted, matched = (np.zeros(num_classes, np.int64) for _ in range(3))
     for c in classes:
-        truth_ids, truth[c] = connected_objects(label == c, wrap=wrap)
-        pred_ids, predicted[c] = connected_objects((pred == c) & annotated, wrap=wrap)
+        truth_mask, pred_mask = label == c, (pred == c) & annotated
+        if rules is None:
+            truth_ids, truth[c] = connected_objects(truth_mask, wrap=wrap)
+            pred_ids, predicted[c] = connected_objects(pred_mask, wrap=wrap)
+        else:
+            truth_ids, truth[c] = class_objects(truth_mask, rules[c].without_clean_up())
+            pred_ids, predicted[c] = class_objects(pred_mask, rules[c])
         matched[c] = len(match_objects(truth_ids, int(truth[c]), pred_ids, int(predicted[c]),
                                        iou_threshold))
     return ObjectScores(truth, predicted, matched, CLASS_NAMES[:num_classes], classes)
@@ -259,6 +239,7 @@ Predict = Callable[[np.ndarray], np.ndarray]
 def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *,
              batch: int = 4, seam_px: int = 32, num_classes: int = NUM_CLASSES,
              iou_threshold: float = DEFAULT_IOU_THRESHOLD, wrap: bool = True,
+             object_rules: Callable[[int], Sequence[ObjectRule]] | None = None,
              progress: Callable[[int], None] | None = None) -> dict:
     """Score ``predict`` (``uint8 [B, H, W, 3]`` images → ``[B, H, W]`` labels) on
     ``(image, label)`` pairs of one size.
@@ -268,8 +249,10 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
     (the columns within ``seam_px`` of the seam and the rest), ``"objects"``
     (:meth:`ObjectScores.summary`), ``"per_class_iou_image_mean"`` and
     ``"mean_iou_image_mean"`` (each image's IoU averaged over the images where the class is
-    present or predicted: the paper's Table 2 convention), ``"images"``, ``"seam_px"`` and
-    ``"iou_threshold"``.
+    present or predicted: the paper's Table 2 convention), ``"images"``, ``"seam_px"``,
+    ``"iou_threshold"`` and ``"object_rule"``. ``object_rules(i)`` gives the ``i``-th image's
+    :func:`object_scores` rules (``"object_rule": "report"``); without it objects are
+    connected components (``"components"``).
     """
     cm = np.zeros((num_classes, num_classes), np.int64)
     cm_seam = cm.copy()
@@ -283,14 +266,16 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
         predicted = np.asarray(predict(batch_images))
         seam = seam_columns(labels.shape[2], seam_px)
         cm_seam += confusion_matrix(predicted[:, :, seam], labels[:, :, seam], num_classes)
-        for pred_map, label_map in zip(predicted, labels):
+        for index, (pred_map, label_map) in enumerate(zip(predicted, labels), images):
             image_cm = confusion_matrix(pred_map, label_map, num_classes)
             cm += image_cm
             iou = iou_from_confusion(image_cm)
             image_iou_sum += np.nan_to_num(iou)
             image_iou_count += np.isfinite(iou)
+            rules = None if object_rules is None else object_rules(index)
             objects = objects + object_scores(pred_map, label_map, num_classes=num_classes,
-                                              iou_threshold=iou_threshold, wrap=wrap)
+                                              iou_threshold=iou_threshold, wrap=wrap,
+                                              rules=rules)
         images += len(chunk)
         if progress is not None:
             progress(images)
@@ -298,7 +283,9 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
         image_mean = np.where(image_iou_count > 0, image_iou_sum / image_iou_count, np.nan)
     defined = image_mean[np.isfinite(image_mean)]
     return {**segmentation_scores(cm), "images": images, "seam_px": seam_px,
-            "iou_threshold": iou_threshold, "seam": segmentation_scores(cm_seam),
+            "iou_threshold": iou_threshold,
+            "object_rule": "components" if object_rules is None else "report",
+            "seam": segmentation_scores(cm_seam),
             "interior": segmentation_scores(cm - cm_seam), "objects": objects.summary(),
             "per_class_iou_image_mean": {name: finite_or_none(v) for name, v
                                          in zip(CLASS_NAMES[:num_classes], image_mean)},

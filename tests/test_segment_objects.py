@@ -1,0 +1,117 @@
+"""Objects as the report forms them: clean-up, grouping, size; and the evaluation's use of it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sewer_jax import io
+from sewer_jax.config import ReportConfig
+from sewer_jax.errors import InputError
+from sewer_jax.geometry import WallGrid
+from sewer_jax.report import extract_observations
+from sewer_jax.segment import data, metrics
+from sewer_jax.segment.objects import ObjectRule, class_objects, report_rules
+from sewer_jax.synth.wall.spec import CLASS_NAMES
+
+ROOT, CRACK = CLASS_NAMES.index("root"), CLASS_NAMES.index("crack")
+
+
+def test_rule_from_the_report_settings():
+    cfg = ReportConfig(opening_px=3, closing_px=5, group_distance_m=0.02,
+                       shaft_group_distance_m=0.3, min_area_cm2=1.0)
+    root = ObjectRule.for_class("root", cfg, mm_per_px=2.0)
+    assert (root.opening_px, root.closing_px, root.group_px) == (3, 5, 5)  # 10 mm each way
+    assert root.min_area_px == pytest.approx(25.0)                         # 100 mm² / 4 mm²
+    assert ObjectRule.for_class("crack", cfg, 2.0).opening_px == 1         # thin: never opened
+    assert ObjectRule.for_class("shaft", cfg, 2.0).group_px == 75
+    assert report_rules(cfg, 2.0)[ROOT] == root and len(report_rules(cfg, 2.0)) == 9
+    assert root.without_clean_up() == ObjectRule(1, 1, 5, 25.0)
+
+
+def test_class_objects_clean_group_and_size():
+    mask = np.zeros((40, 60), bool)
+    mask[5:15, 2:8] = mask[5:15, 12:18] = True   # two pieces 4 px apart: one object
+    mask[30:34, 40:44] = True                    # 16 px: below the minimum area
+    mask[25, 25] = True                          # a speck: opened away
+    mask[24:34, 57:60] = mask[24:34, 0:3] = True  # across the seam: one object
+    rule = ObjectRule(opening_px=3, closing_px=3, group_px=3, min_area_px=20)
+    ids, count = class_objects(mask, rule)
+    assert count == 2 and ids.dtype == np.int32
+    assert len(np.unique(ids[5:15, 2:18][mask[5:15, 2:18]])) == 1
+    assert ids[25, 25] == 0 and (ids[30:34, 40:44] == 0).all()
+    assert ids[24, 59] == ids[24, 0] != 0
+    assert (ids[~mask] == 0).all()                # objects keep their own pixels only
+    # Without grouping the two pieces are two objects; without a minimum the square stays.
+    assert class_objects(mask, ObjectRule(3, 3, 0, 20))[1] == 3
+    assert class_objects(mask, ObjectRule(3, 3, 3, 0))[1] == 3
+
+
+def strands(rows: int, cols: int, broken: bool) -> np.ndarray:
+    """Five root strands 4 px apart (one root); ``broken``: each cut in two."""
+    label = np.zeros((rows, cols), np.uint8)
+    for k in range(5):
+        label[10:50, 20 + 6 * k:22 + 6 * k] = ROOT
+        if broken:
+            label[29:31, 20 + 6 * k:22 + 6 * k] = 0
+    return label
+
+
+def test_object_rates_of_a_root_in_strands():
+    """Counted as components, five true strands predicted in ten pieces are five detections
+    and half the predictions false; as the report forms objects, one root found once."""
+    truth, pred = strands(60, 80, broken=False), strands(60, 80, broken=True)
+    pieces = metrics.object_scores(pred, truth)
+    assert (pieces.truth[ROOT], pieces.predicted[ROOT], pieces.matched[ROOT]) == (5, 10, 5)
+    rules = report_rules(ReportConfig(opening_px=1, group_distance_m=0.01, min_area_cm2=0.1),
+                         mm_per_px=1.0)
+    grouped = metrics.object_scores(pred, truth, rules=rules)
+    assert (grouped.truth[ROOT], grouped.predicted[ROOT], grouped.matched[ROOT]) == (1, 1, 1)
+    assert grouped.false_positive_rate[ROOT] == 0.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_evaluation_counts_the_objects_the_report_lists(seed):
+    """One rule serves both: per class, as many predicted objects as observations."""
+    rng = np.random.default_rng(seed)
+    labels = np.zeros((120, 150), np.uint8)
+    for _ in range(25):
+        r, c = rng.integers(0, 110), rng.integers(0, 150)
+        h, w = rng.integers(1, 12, 2)
+        labels[r:r + h, c:c + w] = rng.choice([ROOT, CRACK, CLASS_NAMES.index("residue")])
+    labels = np.roll(labels, 7, axis=1)  # some objects cross the seam
+    grid = WallGrid.for_pipe(300.0, rows=120, cols=150)
+    cfg = ReportConfig(min_area_cm2=0.5)
+    observations = extract_observations(labels, None, grid, config=cfg)
+    scores = metrics.object_scores(labels, labels, rules=report_rules(cfg, grid.mm_per_px))
+    for c in (ROOT, CRACK, CLASS_NAMES.index("residue")):
+        listed = sum(o.class_name == CLASS_NAMES[c] for o in observations)
+        assert scores.predicted[c] == listed
+
+
+def write_chunks(root, walls, top_level=None):
+    for k in range(4):
+        io.write_image(root / "val" / "images" / f"{k:06d}.png", np.zeros((8, 16, 3), np.uint8))
+        io.write_image(root / "val" / "labels" / f"{k:06d}.png", np.zeros((8, 16), np.uint8))
+    io.atomic_write_json(root / "dataset.json", {
+        "format": data.FORMAT, "classes": list(CLASS_NAMES), "chunk": [8, 16],
+        "mm_per_px": top_level, "walls": {"val": walls}})
+    return data.SegmentationDataset(root, "val")
+
+
+def test_each_chunk_has_its_walls_scale(tmp_path):
+    dataset = write_chunks(tmp_path / "a", [{"mm_per_px": 0.5, "chunks": [0, 3]},
+                                            {"mm_per_px": 1.5, "chunks": [3, 4]}])
+    assert [dataset.mm_per_px(i) for i in range(4)] == [0.5, 0.5, 0.5, 1.5]
+    one_scale = write_chunks(tmp_path / "b", [], top_level=math.pi / 4)
+    assert one_scale.mm_per_px(2) == pytest.approx(math.pi / 4)
+    unknown = write_chunks(tmp_path / "c", [{"mm_per_px": 0.5, "chunks": [0, 2]}])
+    with pytest.raises(InputError, match="mm per pixel") as err:
+        unknown.mm_per_px(3)
+    assert err.value.key == "mm_per_px" and err.value.file.endswith("dataset.json")
+    broken = write_chunks(tmp_path / "d", [{"mm_per_px": -1, "chunks": [0, 4]}])
+    with pytest.raises(InputError) as err:
+        broken.mm_per_px(0)
+    assert err.value.key == "walls.val[0].mm_per_px"
