@@ -115,6 +115,9 @@ report:
   closing_px: 3
   # objects smaller than this wall area are dropped (cm2)
   min_area_cm2: 1.0
+  # objects whose mean segmentation confidence is below this are not listed (0 = every
+  # object; a label map without its confidence: every object)
+  min_confidence: 0.5
   # pixels of one class closer than this are one object (m; pieces of a connection cut by a root, strands of one root, a broken crack)
   group_distance_m: 0.02
   # shaft pixels closer than this are one object (m): a manhole is one start or end node
@@ -150,8 +153,8 @@ segment:
   # evaluate-segmentation: a predicted object detects a true one when their IoU is at least this
   iou_threshold: 0.3
   # evaluate-segmentation's objects: as the report forms its observations (report.opening_px,
-  # closing_px, group_distance_m, min_area_cm2; the truth grouped and sized alike) or every
-  # 8-connected component
+  # closing_px, group_distance_m, min_area_cm2, min_confidence; the truth grouped and sized
+  # alike) or every 8-connected component
   objects: report
   # a region of absorb_classes whose border is at least this fraction one opening class
   # (connection, shaft) becomes that class: patches the network labels inside an opening

@@ -289,6 +289,9 @@ class ReportConfig(Section):
                                 "one object a pixel or two apart (px; 1 = off)", ge=1)
     min_area_cm2: float = option(1.0, "objects smaller than this wall area are dropped (cm2)",
                                  ge=0)
+    min_confidence: float = option(
+        0.5, "objects whose mean segmentation confidence is below this are not listed (0 = "
+             "every object; a label map without its confidence: every object)", ge=0, le=1)
     group_distance_m: float = option(0.02, "pixels of one class closer than this are one "
                                            "object (m; pieces of a connection cut by a root, "
                                            "strands of one root, a broken crack)", ge=0)
@@ -381,8 +384,9 @@ class SegmentConfig(Section):
                                        "true one when their IoU is at least this", gt=0, le=1)
     objects: Literal["report", "components"] = option(
         "report", "evaluate-segmentation's objects: as the report forms its observations "
-                  "(report.opening_px, closing_px, group_distance_m, min_area_cm2; the truth "
-                  "grouped and sized alike) or every 8-connected component")
+                  "(report.opening_px, closing_px, group_distance_m, min_area_cm2, "
+                  "min_confidence; the truth grouped and sized alike) or every 8-connected "
+                  "component")
     absorb_border_fraction: float = option(
         0.5, "a region of absorb_classes whose border is at least this fraction one opening "
              "class (connection, shaft) becomes that class (patches the network labels inside "

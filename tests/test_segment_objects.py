@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -25,6 +26,7 @@ def test_rule_from_the_report_settings():
     root = ObjectRule.for_class("root", cfg, mm_per_px=2.0)
     assert (root.opening_px, root.closing_px, root.group_px) == (3, 5, 5)  # 10 mm each way
     assert root.min_area_px == pytest.approx(25.0)                         # 100 mm² / 4 mm²
+    assert root.min_confidence == ReportConfig().min_confidence == 0.5
     assert ObjectRule.for_class("crack", cfg, 2.0).opening_px == 1         # thin: never opened
     assert ObjectRule.for_class("shaft", cfg, 2.0).group_px == 75
     assert report_rules(cfg, 2.0)[ROOT] == root and len(report_rules(cfg, 2.0)) == 9
@@ -47,6 +49,14 @@ def test_class_objects_clean_group_and_size():
     # Without grouping the two pieces are two objects; without a minimum the square stays.
     assert class_objects(mask, ObjectRule(3, 3, 0, 20))[1] == 3
     assert class_objects(mask, ObjectRule(3, 3, 3, 0))[1] == 3
+    # Confidence: the mean over an object's own pixels decides.
+    confidence = np.full(mask.shape, 0.9)
+    confidence[5:15, 2:8] = 0.2                  # the pair's mean: 0.55
+    unsure = dataclasses.replace(rule, min_confidence=0.6)
+    ids, count = class_objects(mask, unsure, confidence)
+    assert count == 1 and ids[24, 0] != 0 and (ids[5:15] == 0).all()
+    assert class_objects(mask, dataclasses.replace(rule, min_confidence=0.5), confidence)[1] == 2
+    assert class_objects(mask, unsure)[1] == 2    # unknown confidence: nothing is unsure
 
 
 def strands(rows: int, cols: int, broken: bool) -> np.ndarray:
@@ -82,10 +92,14 @@ def test_the_evaluation_counts_the_objects_the_report_lists(seed):
         h, w = rng.integers(1, 12, 2)
         labels[r:r + h, c:c + w] = rng.choice([ROOT, CRACK, CLASS_NAMES.index("residue")])
     labels = np.roll(labels, 7, axis=1)  # some objects cross the seam
+    confidence = rng.uniform(0.3, 0.9, (12, 15)).repeat(10, axis=0).repeat(10, axis=1)
     grid = WallGrid.for_pipe(300.0, rows=120, cols=150)
-    cfg = ReportConfig(min_area_cm2=0.5)
-    observations = extract_observations(labels, None, grid, config=cfg)
-    scores = metrics.object_scores(labels, labels, rules=report_rules(cfg, grid.mm_per_px))
+    cfg = ReportConfig(min_area_cm2=0.5, min_confidence=0.6)
+    observations = extract_observations(labels, confidence, grid, config=cfg)
+    assert min(o.confidence for o in observations) >= 0.6
+    assert len(observations) < len(extract_observations(labels, None, grid, config=cfg))
+    scores = metrics.object_scores(labels, labels, rules=report_rules(cfg, grid.mm_per_px),
+                                   confidence=confidence)
     for c in (ROOT, CRACK, CLASS_NAMES.index("residue")):
         listed = sum(o.class_name == CLASS_NAMES[c] for o in observations)
         assert scores.predicted[c] == listed

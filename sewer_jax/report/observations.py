@@ -18,7 +18,8 @@ count with too:
    root, the strands of one root, the pieces of a crack; shaft pixels within
    ``report.shaft_group_distance_m`` (0.3 m), since a manhole is one node however the
    network breaks up the edge of its opening. Objects below
-   ``report.min_area_cm2`` go.
+   ``report.min_area_cm2`` go, and so do those whose mean confidence is below
+   ``report.min_confidence`` (where the label map comes with its confidence).
    A long mosaic read with :func:`sewer_jax.io.read_mosaic` is one array, so an object across
    a section boundary is one object.
 3. **Measures**, with the grid of SPEC §2 (:class:`sewer_jax.geometry.WallGrid`): row ``i``
@@ -189,7 +190,8 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
     rule = ObjectRule.for_class(name, cfg, grid.mm_per_px)
     measured = []
     for r0, r1 in row_bands(mask.any(axis=1), rule.reach_px):
-        ids, count = class_objects(mask[r0:r1], rule)
+        ids, count = class_objects(mask[r0:r1], rule,
+                                   None if confidence is None else confidence[r0:r1])
         rows, cols_ = np.nonzero(ids)
         object_of = ids[rows, cols_]
         order = np.argsort(object_of, kind="stable")

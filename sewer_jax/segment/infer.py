@@ -243,8 +243,13 @@ def evaluate_dataset(model, dataset, *, batch: int = DEFAULT_BATCH, seam_px: int
         scales = [dataset.mm_per_px(i) for i in range(total)]  # checked before segmenting
         by_scale = {scale: report_rules(report, scale) for scale in set(scales)}
         rules = lambda index: by_scale[scales[index]]  # noqa: E731
+
+    def predict(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        labels, confidence = segmenter.predict_chunks(images)
+        return clean(labels), confidence
+
     return evaluate(prefetched(lambda: (dataset[i] for i in range(total)), depth=2 * batch),
-                    lambda images: clean(segmenter.predict_chunks(images)[0]), batch=batch,
+                    predict, batch=batch,
                     seam_px=seam_px, iou_threshold=iou_threshold, object_rules=rules,
                     progress=None if progress is None else (lambda done: progress(done, total)))
 

@@ -201,7 +201,8 @@ def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
                   iou_threshold: float = DEFAULT_IOU_THRESHOLD,
                   ignore_index: int = IGNORE_INDEX, wrap: bool = True,
                   classes: Iterable[int] | None = None,
-                  rules: Sequence[ObjectRule] | None = None) -> ObjectScores:
+                  rules: Sequence[ObjectRule] | None = None,
+                  confidence: np.ndarray | None = None) -> ObjectScores:
     """Object counts of one label map (see the module docstring): ``pred``, ``label [H, W]``.
 
     ``classes`` defaults to every class but background; ``wrap`` joins objects across the seam.
@@ -209,7 +210,8 @@ def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
     :func:`~sewer_jax.segment.objects.report_rules`) forms the objects as the inspection
     report does: the prediction cleaned, grouped and sized by its class's rule, the truth
     grouped and sized alike but not cleaned (an annotation has no specks); always across the
-    seam. Without them every 8-connected component is an object.
+    seam; ``confidence [H, W]``, the prediction's, lets the rules drop unsure objects. Without
+    rules every 8-connected component is an object.
     """
     pred = np.asarray(pred)
     label = np.asarray(label)
@@ -226,14 +228,14 @@ def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
             pred_ids, predicted[c] = connected_objects(pred_mask, wrap=wrap)
         else:
             truth_ids, truth[c] = class_objects(truth_mask, rules[c].without_clean_up())
-            pred_ids, predicted[c] = class_objects(pred_mask, rules[c])
+            pred_ids, predicted[c] = class_objects(pred_mask, rules[c], confidence)
         matched[c] = len(match_objects(truth_ids, int(truth[c]), pred_ids, int(predicted[c]),
                                        iou_threshold))
     return ObjectScores(truth, predicted, matched, CLASS_NAMES[:num_classes], classes)
 
 
 # ---------------------------------------------------------------------- a whole dataset
-Predict = Callable[[np.ndarray], np.ndarray]
+Predict = Callable[[np.ndarray], np.ndarray | tuple[np.ndarray, np.ndarray]]
 
 
 def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *,
@@ -241,8 +243,8 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
              iou_threshold: float = DEFAULT_IOU_THRESHOLD, wrap: bool = True,
              object_rules: Callable[[int], Sequence[ObjectRule]] | None = None,
              progress: Callable[[int], None] | None = None) -> dict:
-    """Score ``predict`` (``uint8 [B, H, W, 3]`` images → ``[B, H, W]`` labels) on
-    ``(image, label)`` pairs of one size.
+    """Score ``predict`` (``uint8 [B, H, W, 3]`` images → ``[B, H, W]`` labels, or labels
+    and their confidence ``float [B, H, W]``) on ``(image, label)`` pairs of one size.
 
     Consecutive pairs of one image size are predicted together, up to ``batch`` at a time.
     Returns :func:`segmentation_scores` of all pixels, plus ``"seam"`` and ``"interior"``
@@ -263,10 +265,14 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
     for chunk in _chunks(pairs, batch):
         batch_images = np.stack([image for image, _ in chunk])
         labels = np.stack([label for _, label in chunk])
-        predicted = np.asarray(predict(batch_images))
+        predicted = predict(batch_images)
+        predicted, confidence = (predicted if isinstance(predicted, tuple)
+                                 else (predicted, [None] * len(chunk)))
+        predicted = np.asarray(predicted)
         seam = seam_columns(labels.shape[2], seam_px)
         cm_seam += confusion_matrix(predicted[:, :, seam], labels[:, :, seam], num_classes)
-        for index, (pred_map, label_map) in enumerate(zip(predicted, labels), images):
+        for index, (pred_map, label_map, sure) in enumerate(zip(predicted, labels, confidence),
+                                                            images):
             image_cm = confusion_matrix(pred_map, label_map, num_classes)
             cm += image_cm
             iou = iou_from_confusion(image_cm)
@@ -275,7 +281,7 @@ def evaluate(pairs: Iterable[tuple[np.ndarray, np.ndarray]], predict: Predict, *
             rules = None if object_rules is None else object_rules(index)
             objects = objects + object_scores(pred_map, label_map, num_classes=num_classes,
                                               iou_threshold=iou_threshold, wrap=wrap,
-                                              rules=rules)
+                                              rules=rules, confidence=sure)
         images += len(chunk)
         if progress is not None:
             progress(images)

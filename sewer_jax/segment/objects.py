@@ -11,7 +11,11 @@ thins. An engineer records each of them once. Per class, the report (SPEC §6,
    would erase) then a square closing (joins pieces a pixel or two apart);
 2. **grouping**: pixels closer than the group distance are one object (components of the
    mask dilated by half that distance; each object keeps only its own pixels);
-3. **size**: objects below the minimum area go.
+3. **size**: objects below the minimum area go;
+4. **confidence**: where the segmentation's confidence is known, objects whose mean
+   confidence is below the minimum go (the report's false observations are mostly such:
+   on both val splits a minimum of 0.5 drops 25 of 91 false objects and 1 of 126 true ones,
+   benchmarks/RESULTS.md, session 21).
 
 Every morphological step runs on the map padded by wrap-around along the columns, so the seam
 at the crown is no edge, and components are joined across it.
@@ -39,6 +43,7 @@ class ObjectRule:
     closing_px: int = 1    # square closing (1 = none)
     group_px: int = 0      # dilation radius that joins nearby pieces (0 = none)
     min_area_px: float = 0.0
+    min_confidence: float = 0.0  # mean confidence an object needs (where it is known)
 
     @classmethod
     def for_class(cls, class_name: str, report_cfg, mm_per_px: float) -> "ObjectRule":
@@ -50,7 +55,8 @@ class ObjectRule:
         return cls(opening_px=1 if class_name in THIN_CLASSES else report_cfg.opening_px,
                    closing_px=report_cfg.closing_px,
                    group_px=int(round(group_m * 1000.0 / 2 / mm_per_px)),
-                   min_area_px=report_cfg.min_area_cm2 * 100.0 / mm_per_px ** 2)
+                   min_area_px=report_cfg.min_area_cm2 * 100.0 / mm_per_px ** 2,
+                   min_confidence=report_cfg.min_confidence)
 
     @property
     def reach_px(self) -> int:
@@ -59,8 +65,9 @@ class ObjectRule:
         return max(self.opening_px, self.closing_px, 2 * self.group_px) + 1
 
     def without_clean_up(self) -> "ObjectRule":
-        """The rule for an exact (annotated) map: grouping and size, no opening or closing."""
-        return dataclasses.replace(self, opening_px=1, closing_px=1)
+        """The rule for an exact (annotated) map: grouping and size, no opening or closing
+        and no confidence."""
+        return dataclasses.replace(self, opening_px=1, closing_px=1, min_confidence=0.0)
 
 
 def report_rules(report_cfg, mm_per_px: float) -> tuple[ObjectRule, ...]:
@@ -140,14 +147,21 @@ def connected_objects(mask: np.ndarray, *, wrap: bool = True) -> tuple[np.ndarra
     return compact[ids].astype(np.int32), int(compact.max())
 
 
-def class_objects(mask: np.ndarray, rule: ObjectRule) -> tuple[np.ndarray, int]:
+def class_objects(mask: np.ndarray, rule: ObjectRule, confidence: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, int]:
     """The objects of one class's bool map ``[R, C]`` under ``rule``: ``(ids int32 [R, C],
-    n)``, 0 where no object is (background, cleaned away, too small), objects ``1..n``."""
+    n)``, 0 where no object is (background, cleaned away, too small, too unsure), objects
+    ``1..n``. ``confidence [R, C]`` (the segmentation's, per pixel) applies
+    ``rule.min_confidence`` to each object's mean; without it no object is too unsure."""
     kept = clean_mask(mask, opening_px=rule.opening_px, closing_px=rule.closing_px)
     ids, count = connected_objects(grouping_mask(kept, rule.group_px), wrap=True)
     ids = np.where(kept, ids, 0)
     area = np.bincount(ids.ravel(), minlength=count + 1)
-    big = (area >= max(rule.min_area_px, 1)) & (np.arange(count + 1) > 0)
+    chosen = (area >= max(rule.min_area_px, 1)) & (np.arange(count + 1) > 0)
+    if confidence is not None and rule.min_confidence > 0:
+        total = np.bincount(ids.ravel(), weights=np.asarray(confidence, np.float64).ravel(),
+                            minlength=count + 1)
+        chosen &= total >= rule.min_confidence * area
     renumber = np.zeros(count + 1, np.int32)
-    renumber[big] = np.arange(1, int(big.sum()) + 1)
-    return renumber[ids], int(big.sum())
+    renumber[chosen] = np.arange(1, int(chosen.sum()) + 1)
+    return renumber[ids], int(chosen.sum())
