@@ -115,9 +115,12 @@ report:
   closing_px: 3
   # objects smaller than this wall area are dropped (cm2)
   min_area_cm2: 1.0
-  # objects whose mean segmentation confidence is below this are not listed (0 = every
-  # object; a label map without its confidence: every object)
+  # objects of confidence_classes whose mean segmentation confidence is below this are not
+  # listed (0 = every object; a label map without its confidence: every object)
   min_confidence: 0.5
+  # the classes min_confidence applies to: the defects; joints, connections and shafts are
+  # the landmarks the report places defects by, and a manhole is never dropped
+  confidence_classes: [residue, crack, root, obstacle, spalling]
   # pixels of one class closer than this are one object (m; pieces of a connection cut by a root, strands of one root, a broken crack)
   group_distance_m: 0.02
   # shaft pixels closer than this are one object (m): a manhole is one start or end node

@@ -226,7 +226,7 @@ def cmd_segment(args) -> int:
 
 #: the report.* options that form evaluate-segmentation's objects (recorded with its scores)
 OBJECT_SETTINGS = ("opening_px", "closing_px", "group_distance_m", "shaft_group_distance_m",
-                   "min_area_cm2", "min_confidence")
+                   "min_area_cm2", "min_confidence", "confidence_classes")
 
 
 def cmd_evaluate_segmentation(args) -> int:

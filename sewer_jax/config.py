@@ -278,6 +278,13 @@ class TrackingConfig(Section):
                                             "of it (slip, skipped frame)", gt=0)
 
 
+#: the classes an opening may absorb (sewer_jax.segment.cleanup): not the openings themselves
+AbsorbableClass = Literal["residue", "crack", "root", "obstacle", "spalling", "joint"]
+#: the classes that form objects (every class but background)
+ObjectClass = Literal["joint", "connection", "residue", "crack", "root", "obstacle", "spalling",
+                      "shaft"]
+
+
 @dataclasses.dataclass(frozen=True)
 class ReportConfig(Section):
     """Observations (objects in the label map) and the HTML inspection report (SPEC §6)."""
@@ -290,8 +297,13 @@ class ReportConfig(Section):
     min_area_cm2: float = option(1.0, "objects smaller than this wall area are dropped (cm2)",
                                  ge=0)
     min_confidence: float = option(
-        0.5, "objects whose mean segmentation confidence is below this are not listed (0 = "
-             "every object; a label map without its confidence: every object)", ge=0, le=1)
+        0.5, "objects of confidence_classes whose mean segmentation confidence is below this "
+             "are not listed (0 = every object; a label map without its confidence: every "
+             "object)", ge=0, le=1)
+    confidence_classes: tuple[ObjectClass, ...] = option(
+        ("residue", "crack", "root", "obstacle", "spalling"),
+        "the classes min_confidence applies to: the defects; joints, connections and shafts "
+        "are the landmarks the report places defects by, and a manhole is never dropped")
     group_distance_m: float = option(0.02, "pixels of one class closer than this are one "
                                            "object (m; pieces of a connection cut by a root, "
                                            "strands of one root, a broken crack)", ge=0)
@@ -360,10 +372,6 @@ class TrainConfig(Section):
                                    "at the last step)", ge=0)
     tensorboard: bool = option(False, "also write the metrics as TensorBoard scalars to "
                                       "OUT/tensorboard/ (pip install 'sewer-jax[tensorboard]')")
-
-
-#: the classes an opening may absorb (sewer_jax.segment.cleanup): not the openings themselves
-AbsorbableClass = Literal["residue", "crack", "root", "obstacle", "spalling", "joint"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -27,6 +27,7 @@ def test_rule_from_the_report_settings():
     assert (root.opening_px, root.closing_px, root.group_px) == (3, 5, 5)  # 10 mm each way
     assert root.min_area_px == pytest.approx(25.0)                         # 100 mm² / 4 mm²
     assert root.min_confidence == ReportConfig().min_confidence == 0.5
+    assert ObjectRule.for_class("shaft", ReportConfig(), 2.0).min_confidence == 0.0  # landmark
     assert ObjectRule.for_class("crack", cfg, 2.0).opening_px == 1         # thin: never opened
     assert ObjectRule.for_class("shaft", cfg, 2.0).group_px == 75
     assert report_rules(cfg, 2.0)[ROOT] == root and len(report_rules(cfg, 2.0)) == 9

@@ -12,10 +12,12 @@ thins. An engineer records each of them once. Per class, the report (SPEC §6,
 2. **grouping**: pixels closer than the group distance are one object (components of the
    mask dilated by half that distance; each object keeps only its own pixels);
 3. **size**: objects below the minimum area go;
-4. **confidence**: where the segmentation's confidence is known, objects whose mean
-   confidence is below the minimum go (the report's false observations are mostly such:
-   on both val splits a minimum of 0.5 drops 25 of 91 false objects and 1 of 126 true ones,
-   benchmarks/RESULTS.md, session 21).
+4. **confidence**: where the segmentation's confidence is known, defects whose mean
+   confidence is below the minimum go (many of the report's false observations are such: on
+   both val splits a minimum of 0.5 for the defect classes drops 16 of the 91 false objects
+   and 1 of 126 true ones, benchmarks/RESULTS.md, session 21). Joints, connections and
+   shafts stay whatever their confidence: the report places defects by them, and the
+   calibrated model is least sure of true shafts.
 
 Every morphological step runs on the map padded by wrap-around along the columns, so the seam
 at the crown is no edge, and components are joined across it.
@@ -56,7 +58,8 @@ class ObjectRule:
                    closing_px=report_cfg.closing_px,
                    group_px=int(round(group_m * 1000.0 / 2 / mm_per_px)),
                    min_area_px=report_cfg.min_area_cm2 * 100.0 / mm_per_px ** 2,
-                   min_confidence=report_cfg.min_confidence)
+                   min_confidence=(report_cfg.min_confidence
+                                   if class_name in report_cfg.confidence_classes else 0.0))
 
     @property
     def reach_px(self) -> int:
