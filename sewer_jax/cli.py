@@ -263,8 +263,8 @@ def cmd_evaluate_segmentation(args) -> int:
     if cfg.seam_px:
         print(f"columns within {cfg.seam_px} px of the seam: mean IoU "
               f"{scores['seam']['mean_iou']:.3f}; the rest: {scores['interior']['mean_iou']:.3f}")
-    formed = ("as the report forms them: report.* clean-up, grouping, minimum area; "
-              "segment.objects=components: every connected piece" if report is not None
+    formed = ("as the report forms them: report.* clean-up, grouping, minimum area and "
+              "confidence; segment.objects=components: every connected piece" if report is not None
               else "every 8-connected component")
     print(f"objects (IoU >= {cfg.iou_threshold:g}; {formed}):")
     print(format_object_table(scores["objects"]))

@@ -18,8 +18,9 @@ count with too:
    root, the strands of one root, the pieces of a crack; shaft pixels within
    ``report.shaft_group_distance_m`` (0.3 m), since a manhole is one node however the
    network breaks up the edge of its opening. Objects below
-   ``report.min_area_cm2`` go, and so do those whose mean confidence is below
-   ``report.min_confidence`` (where the label map comes with its confidence).
+   ``report.min_area_cm2`` go, and so do defects (``report.confidence_classes``) whose mean
+   confidence is below ``report.min_confidence`` (where the label map comes with its
+   confidence).
    A long mosaic read with :func:`sewer_jax.io.read_mosaic` is one array, so an object across
    a section boundary is one object.
 3. **Measures**, with the grid of SPEC §2 (:class:`sewer_jax.geometry.WallGrid`): row ``i``

@@ -242,7 +242,7 @@ def evaluate_dataset(model, dataset, *, batch: int = DEFAULT_BATCH, seam_px: int
     if report is not None:
         scales = [dataset.mm_per_px(i) for i in range(total)]  # checked before segmenting
         by_scale = {scale: report_rules(report, scale) for scale in set(scales)}
-        rules = lambda index: by_scale[scales[index]]  # noqa: E731
+        rules = [by_scale[scale] for scale in scales].__getitem__
 
     def predict(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         labels, confidence = segmenter.predict_chunks(images)

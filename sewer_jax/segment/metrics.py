@@ -18,8 +18,9 @@ ablation).
 interesting measures"). Per class, the truth and the prediction are cut into objects, joined
 across the seam (a crack crossing the crown is one crack): either as the inspection report
 forms its observations (:mod:`sewer_jax.segment.objects`: the prediction cleaned of specks,
-pieces closer than the group distance joined, objects below the minimum area dropped; the
-truth grouped and sized alike), so the rates are those of what an engineer reads, or as plain
+pieces closer than the group distance joined, objects below the minimum area and defects
+below the minimum confidence dropped; the truth grouped and sized alike), so the rates are
+those of what an engineer reads, or as plain
 8-connected components, where one root's strands or a crack's pieces each count. A true object
 and a predicted object *match* when their IoU is at least ``iou_threshold`` (0.3); matching is
 one-to-one, greedily by decreasing IoU. Then, per class:
