@@ -196,7 +196,8 @@ def cmd_evaluate_poses(args) -> int:
 def cmd_report(args) -> int:
     from sewer_jax.report.run import report_run
 
-    result = report_run(args.run_dir, inspection_dir=args.inspection, config=_config(args))
+    config = _config(args)
+    result = report_run(args.run_dir, inspection_dir=args.inspection, config=config)
     counts: dict[str, int] = {}
     for obs in result.observations:
         counts[obs.class_name] = counts.get(obs.class_name, 0) + 1
@@ -204,6 +205,10 @@ def cmd_report(args) -> int:
         print(f"wrote {path}")
     per_class = ", ".join(f"{name} {n}" for name, n in counts.items()) or "none"
     print(f"{len(result.observations)} observations ({per_class}) in {result.seconds:.1f} s")
+    if result.unsure:
+        print(f"{len(result.unsure)} more defects not listed, their confidence below "
+              f"report.min_confidence ({config.report.min_confidence:g}): "
+              + ", ".join(f"{o.class_name} at {o.z_start_m:.2f} m" for o in result.unsure))
     return 0
 
 

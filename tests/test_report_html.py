@@ -185,6 +185,17 @@ def test_cli_report_writes_observations_and_report(tmp_path, capsys):
     text = (run_dir / "report.html").read_text(encoding="utf-8")
     check_html(text)
     assert "hand-made" in text and "5 observations" in out
+    assert document["unsure"] == [] and "not listed" not in text
+    # Above the defects' confidence (200 / 255): they are named, not listed.
+    assert main(["report", str(run_dir), "--set", "report.min_confidence=0.9"]) == 0
+    out = capsys.readouterr().out
+    document = json.loads((run_dir / "observations.json").read_text())
+    assert sorted(r["class"] for r in document["observations"]) == ["joint", "shaft"]
+    assert sorted(r["class"] for r in document["unsure"]) == ["crack", "residue", "root"]
+    assert document["min_confidence"] == 0.9
+    assert "3 more defects not listed" in out
+    text = (run_dir / "report.html").read_text(encoding="utf-8")
+    assert "not listed (confidence &lt; 0.9)" in text and "root at" in text
 
 
 def write_inspection(root, *, frames=3, diameter_mm=DIAMETER_MM):

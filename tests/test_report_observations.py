@@ -15,7 +15,7 @@ from sewer_jax.config import ReportConfig, load_config
 from sewer_jax.geometry import WallGrid
 from sewer_jax.report import extract_observations, occupied_arc, wrap_components
 from sewer_jax.report.codes import crack_orientation, in_lower_half
-from sewer_jax.report.observations import SPEC_COLUMNS, write_observations
+from sewer_jax.report.observations import SPEC_COLUMNS, unsure_observations, write_observations
 from sewer_jax.synth.wall.spec import (CONNECTION, CRACK, JOINT, OBSTACLE, RESIDUE, ROOT, SHAFT,
                                        SPALLING)
 
@@ -143,6 +143,24 @@ def test_confidence_is_the_mean_over_the_object(planted):
     labels, _, _ = planted
     without = extract_observations(labels, None, grid_of(labels.shape[0]))
     assert all(o.confidence is None for o in without)
+
+
+def test_unsure_defects_are_left_out_and_named(planted):
+    labels, confidence, observations = planted
+    grid = grid_of(labels.shape[0])
+    unsure_map = confidence.copy()
+    unsure_map[2500:2540, 880:920] = 0.3    # the root far from the joint
+    unsure_map[0:150, :] = 0.2              # the start shaft: a landmark, listed whatever
+    listed = extract_observations(labels, unsure_map, grid)
+    unsure = unsure_observations(labels, unsure_map, grid)
+    assert [o.class_name for o in unsure] == ["root"]
+    assert find(unsure, "root", z_edge(2500)).confidence == pytest.approx(0.3)
+    assert len(listed) == len(observations) - 1
+    assert find(listed, "shaft", z_edge(0)).confidence == pytest.approx(0.2)
+    off = ReportConfig(min_confidence=0.0)
+    assert len(extract_observations(labels, unsure_map, grid, config=off)) == len(observations)
+    assert unsure_observations(labels, unsure_map, grid, config=off) == []
+    assert unsure_observations(labels, None, grid) == []
 
 
 def test_config_thresholds_change_the_result(planted):

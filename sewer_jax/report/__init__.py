@@ -14,12 +14,13 @@ from sewer_jax.report.observations import (
     extract_observations,
     observations_csv,
     occupied_arc,
+    unsure_observations,
     wrap_components,
     write_observations,
 )
 
 __all__ = [
     "Codes", "Geometry", "Observation", "assign_codes", "crack_orientation",
-    "extract_observations", "observations_csv", "occupied_arc", "wrap_components",
-    "write_observations", "write_report",
+    "extract_observations", "observations_csv", "occupied_arc", "unsure_observations",
+    "wrap_components", "write_observations", "write_report",
 ]

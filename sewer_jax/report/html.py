@@ -326,6 +326,15 @@ def _observation_table(mosaic: np.ndarray, labels: np.ndarray, grid: WallGrid,
     return f"<table id=\"observations\">{header}{''.join(rows)}</table>"
 
 
+def _unsure_item(unsure: Sequence[Observation], cfg: ReportConfig) -> dict[str, str]:
+    """The summary row naming the defects not listed for their confidence (none: no row)."""
+    if not unsure:
+        return {}
+    named = ", ".join(f"{o.class_name} at {_metres(o.z_start_m)} ({o.confidence:.2f})"
+                      for o in unsure)
+    return {f"not listed (confidence < {cfg.min_confidence:g})": named}
+
+
 def _timing_items(timings: Mapping[str, float] | None) -> dict[str, str]:
     if not timings:
         return {}
@@ -338,8 +347,10 @@ def render_report(*, inspection_summary: Mapping[str, Any], mosaic_rgb: np.ndarr
                   labels: np.ndarray, grid: WallGrid, observations: Sequence[Observation],
                   path_png: bytes | None = None, timings: Mapping[str, float] | None = None,
                   model_info: Mapping[str, Any] | None = None,
-                  config: Config | ReportConfig | None = None) -> str:
-    """The report as one HTML string (see the module doc)."""
+                  config: Config | ReportConfig | None = None,
+                  unsure: Sequence[Observation] = ()) -> str:
+    """The report as one HTML string (see the module doc); ``unsure``: the defects left out
+    for their confidence, named in one summary row so that nothing vanishes unsaid."""
     cfg = report_config(config)
     mosaic_rgb, labels = np.asarray(mosaic_rgb), np.asarray(labels)
     for name, array in (("mosaic_rgb", mosaic_rgb), ("labels", labels)):
@@ -352,7 +363,8 @@ def render_report(*, inspection_summary: Mapping[str, Any], mosaic_rgb: np.ndarr
     summary = {**{str(k): v for k, v in inspection_summary.items()},
                "mosaic": f"{grid.rows} x {grid.cols} px, {grid.mm_per_px:.3f} mm/px, "
                          f"{_metres(z_first)} to {_metres(z_first + grid.rows * grid.m_per_px)}",
-               "observations": len(observations), **_timing_items(timings)}
+               "observations": len(observations), **_unsure_item(unsure, cfg),
+               **_timing_items(timings)}
     model = _key_value_table(model_info) if model_info else "<p>Not recorded.</p>"
     path = (f'<img alt="camera path" src="{_data_uri(path_png, "image/png")}" '
             'style="max-width:100%">' if path_png else
@@ -378,16 +390,18 @@ def write_report(out_dir: str | PathLike, *, inspection_summary: Mapping[str, An
                  observations: Sequence[Observation], path_png: str | PathLike | None = None,
                  timings: Mapping[str, float] | None = None,
                  model_info: Mapping[str, Any] | None = None,
-                 config: Config | ReportConfig | None = None) -> Path:
+                 config: Config | ReportConfig | None = None,
+                 unsure: Sequence[Observation] = ()) -> Path:
     """Write ``out_dir/report.html`` (atomically) and return its path.
 
     ``inspection_summary``: key → value rows shown first (e.g. pipe, length, frames);
     ``timings``: stage → seconds (their sum is the processing time); ``model_info``: key →
-    value rows about the segmentation model; ``path_png``: the camera path plot, embedded.
+    value rows about the segmentation model; ``path_png``: the camera path plot, embedded;
+    ``unsure``: the defects left out for their confidence.
     """
     path_bytes = None if path_png is None else read_bytes(Path(path_png))
     text = render_report(inspection_summary=inspection_summary, mosaic_rgb=mosaic_rgb,
                          labels=labels, grid=grid, observations=observations,
                          path_png=path_bytes, timings=timings, model_info=model_info,
-                         config=config)
+                         config=config, unsure=unsure)
     return atomic_write_text(Path(out_dir) / REPORT_NAME, text)

@@ -302,6 +302,20 @@ def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid
     return [Observation(id=k + 1, **d) for k, d in enumerate(drafts)]
 
 
+def unsure_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid, *,
+                        config: Config | ReportConfig | None = None) -> list[Observation]:
+    """The defects :func:`extract_observations` leaves out for their confidence (below
+    ``report.min_confidence``, of ``report.confidence_classes``), as it would list them
+    without the threshold: candidates an engineer may still want to look at."""
+    cfg = report_config(config)
+    if confidence is None or cfg.min_confidence <= 0:
+        return []
+    every = extract_observations(labels, confidence, grid,
+                                 config=dataclasses.replace(cfg, min_confidence=0.0))
+    return [o for o in every if o.class_name in cfg.confidence_classes
+            and o.confidence is not None and o.confidence < cfg.min_confidence]
+
+
 # ---------------------------------------------------------------------- writing
 def _csv_value(value: Any) -> str:
     if value is None:
@@ -324,12 +338,16 @@ def observations_csv(observations: Sequence[Observation]) -> str:
 
 
 def write_observations(out_dir: str | PathLike, observations: Sequence[Observation], *,
-                       grid: WallGrid | None = None) -> tuple[Path, Path]:
+                       grid: WallGrid | None = None,
+                       unsure: Sequence[Observation] | None = None,
+                       min_confidence: float | None = None) -> tuple[Path, Path]:
     """Write ``observations.csv`` and ``observations.json`` (atomically) to ``out_dir``.
 
-    The JSON holds ``{"format", "columns", "grid"?, "observations": [...]}`` with the same
-    records as the CSV (null for unknowns); ``grid`` (the label map's sidecar keys) is
-    recorded when given, so the pixel fields can be read back against the mosaic.
+    The JSON holds ``{"format", "columns", "grid"?, "observations": [...], "unsure"?,
+    "min_confidence"?}`` with the same records as the CSV (null for unknowns); ``grid`` (the
+    label map's sidecar keys) is recorded when given, so the pixel fields can be read back
+    against the mosaic; ``unsure`` (:func:`unsure_observations`, ids of their own) when
+    given, with the threshold that left them out.
     """
     out_dir = Path(out_dir)
     document: dict[str, Any] = {"format": OBSERVATIONS_FORMAT,
@@ -339,6 +357,9 @@ def write_observations(out_dir: str | PathLike, observations: Sequence[Observati
                             "theta0_deg": grid.theta0_deg, "rows": grid.rows,
                             "cols": grid.cols}
     document["observations"] = [obs.as_record() for obs in observations]
+    if unsure is not None:
+        document["unsure"] = [obs.as_record() for obs in unsure]
+        document["min_confidence"] = min_confidence
     csv_path = atomic_write_text(out_dir / "observations.csv", observations_csv(observations))
     json_path = atomic_write_json(out_dir / "observations.json", document)
     return csv_path, json_path

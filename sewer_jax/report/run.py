@@ -25,13 +25,14 @@ from sewer_jax.geometry import WallGrid
 from sewer_jax.io._common import read_json_object
 from sewer_jax.report.html import write_report
 from sewer_jax.report.observations import (NOT_ANNOTATED, Observation, extract_observations,
-                                            write_observations)
+                                            unsure_observations, write_observations)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 
 @dataclasses.dataclass(frozen=True)
 class ReportResult:
     observations: list[Observation]
+    unsure: list[Observation]  # defects left out for their confidence (report.min_confidence)
     observations_csv: Path
     observations_json: Path
     report_html: Path
@@ -165,7 +166,9 @@ def report_run(run_dir: str | PathLike, *, inspection_dir: str | PathLike | None
     labels = read_labels(run_dir, grid)
     confidence = read_confidence(run_dir, grid)
     observations = extract_observations(labels, confidence, grid, config=config)
-    csv_path, json_path = write_observations(run_dir, observations, grid=grid)
+    unsure = unsure_observations(labels, confidence, grid, config=config)
+    csv_path, json_path = write_observations(run_dir, observations, grid=grid, unsure=unsure,
+                                             min_confidence=config.report.min_confidence)
     observed = time.perf_counter()
     labels_meta = read_json_object(run_dir / "labels.json")
     timings = {**_recorded_timings(run_dir), "reading + observations": observed - started}
@@ -175,7 +178,7 @@ def report_run(run_dir: str | PathLike, *, inspection_dir: str | PathLike | None
                                              else Path(inspection_dir)),
         mosaic_rgb=mosaic, labels=labels, grid=grid, observations=observations,
         path_png=_path_plot(run_dir), timings=timings, model_info=_model_info(labels_meta),
-        config=config)
-    return ReportResult(observations=observations, observations_csv=csv_path,
+        config=config, unsure=unsure)
+    return ReportResult(observations=observations, unsure=unsure, observations_csv=csv_path,
                         observations_json=json_path, report_html=html_path,
                         seconds=time.perf_counter() - started)
