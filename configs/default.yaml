@@ -118,8 +118,8 @@ report:
   # objects of confidence_classes whose mean segmentation confidence is below this are not
   # listed (0 = every object; a label map without its confidence: every object)
   min_confidence: 0.5
-  # the classes min_confidence applies to: the defects; joints, connections and shafts are
-  # the landmarks the report places defects by, and a manhole is never dropped
+  # the classes min_confidence applies to (default: the defects; joints, connections and
+  # shafts are the landmarks the report places defects by)
   confidence_classes: [residue, crack, root, obstacle, spalling]
   # pixels of one class closer than this are one object (m; pieces of a connection cut by a root, strands of one root, a broken crack)
   group_distance_m: 0.02
@@ -156,8 +156,8 @@ segment:
   # evaluate-segmentation: a predicted object detects a true one when their IoU is at least this
   iou_threshold: 0.3
   # evaluate-segmentation's objects: as the report forms its observations (report.opening_px,
-  # closing_px, group_distance_m, min_area_cm2, min_confidence; the truth grouped and sized
-  # alike) or every 8-connected component
+  # closing_px, group_distance_m, shaft_group_distance_m, min_area_cm2, min_confidence,
+  # confidence_classes; the truth grouped and sized alike) or every 8-connected component
   objects: report
   # a region of absorb_classes whose border is at least this fraction one opening class
   # (connection, shaft) becomes that class: patches the network labels inside an opening

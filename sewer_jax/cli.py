@@ -229,11 +229,6 @@ def cmd_segment(args) -> int:
     return 0
 
 
-#: the report.* options that form evaluate-segmentation's objects (recorded with its scores)
-OBJECT_SETTINGS = ("opening_px", "closing_px", "group_distance_m", "shaft_group_distance_m",
-                   "min_area_cm2", "min_confidence", "confidence_classes")
-
-
 def cmd_evaluate_segmentation(args) -> int:
     import json
 
@@ -241,6 +236,7 @@ def cmd_evaluate_segmentation(args) -> int:
     from sewer_jax.segment.data import SegmentationDataset
     from sewer_jax.segment.infer import evaluate_dataset, load_segmenter
     from sewer_jax.segment.metrics import format_confusion_table, format_object_table
+    from sewer_jax.segment.objects import REPORT_OPTIONS
 
     config = _config(args)
     cfg = config.segment
@@ -279,7 +275,7 @@ def cmd_evaluate_segmentation(args) -> int:
                           "logit_offsets": meta.get("logit_offsets"),
                           "cleanup": cleanup.as_record(),
                           "object_settings": None if report is None else {
-                              key: getattr(report, key) for key in OBJECT_SETTINGS},
+                              key: getattr(report, key) for key in REPORT_OPTIONS},
                           **scores}))
     return 0
 

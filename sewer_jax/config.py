@@ -302,8 +302,8 @@ class ReportConfig(Section):
              "object)", ge=0, le=1)
     confidence_classes: tuple[ObjectClass, ...] = option(
         ("residue", "crack", "root", "obstacle", "spalling"),
-        "the classes min_confidence applies to: the defects; joints, connections and shafts "
-        "are the landmarks the report places defects by, and a manhole is never dropped")
+        "the classes min_confidence applies to (default: the defects; joints, connections "
+        "and shafts are the landmarks the report places defects by)")
     group_distance_m: float = option(0.02, "pixels of one class closer than this are one "
                                            "object (m; pieces of a connection cut by a root, "
                                            "strands of one root, a broken crack)", ge=0)
@@ -392,9 +392,9 @@ class SegmentConfig(Section):
                                        "true one when their IoU is at least this", gt=0, le=1)
     objects: Literal["report", "components"] = option(
         "report", "evaluate-segmentation's objects: as the report forms its observations "
-                  "(report.opening_px, closing_px, group_distance_m, min_area_cm2, "
-                  "min_confidence; the truth grouped and sized alike) or every 8-connected "
-                  "component")
+                  "(report.opening_px, closing_px, group_distance_m, shaft_group_distance_m, "
+                  "min_area_cm2, min_confidence, confidence_classes; the truth grouped and "
+                  "sized alike) or every 8-connected component")
     absorb_border_fraction: float = option(
         0.5, "a region of absorb_classes whose border is at least this fraction one opening "
              "class (connection, shaft) becomes that class (patches the network labels inside "

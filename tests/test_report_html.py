@@ -196,6 +196,12 @@ def test_cli_report_writes_observations_and_report(tmp_path, capsys):
     assert "3 more defects not listed" in out
     text = (run_dir / "report.html").read_text(encoding="utf-8")
     assert "not listed (confidence &lt; 0.9)" in text and "root at" in text
+    # Without a confidence map no threshold applies, and none is claimed.
+    for name in ("confidence.png", "confidence.json"):
+        (run_dir / name).unlink()
+    assert main(["report", str(run_dir), "--set", "report.min_confidence=0.9"]) == 0
+    document = json.loads((run_dir / "observations.json").read_text())
+    assert len(document["observations"]) == 5 and "unsure" not in document
 
 
 def write_inspection(root, *, frames=3, diameter_mm=DIAMETER_MM):

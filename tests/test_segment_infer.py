@@ -208,7 +208,7 @@ def test_cli_evaluate_segmentation_and_segment(tmp_path, tiny_checkpoint, capsys
     io.atomic_write_json(dataset / "dataset.json", {**manifest, "mm_per_px": None})
     assert main(["evaluate-segmentation", str(dataset), "--checkpoint",
                  str(tiny_checkpoint)]) == 2
-    assert "dataset.json: mm_per_px: expected the wall's scale" in capsys.readouterr().err
+    assert "dataset.json: mm_per_px: no wall scale for test/images" in capsys.readouterr().err
 
     run = tmp_path / "run"
     mosaic = textured_mosaic(200, cols=150, seed=9)

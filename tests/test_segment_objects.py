@@ -12,7 +12,7 @@ from sewer_jax import io
 from sewer_jax.config import ReportConfig
 from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
-from sewer_jax.report import extract_observations
+from sewer_jax.report import extract_observations, split_observations
 from sewer_jax.segment import data, metrics
 from sewer_jax.segment.objects import ObjectRule, class_objects, report_rules
 from sewer_jax.synth.wall.spec import CLASS_NAMES
@@ -106,6 +106,40 @@ def test_the_evaluation_counts_the_objects_the_report_lists(seed):
         assert scores.predicted[c] == listed
 
 
+def test_evaluate_applies_each_images_rules_across_batches():
+    """Rules per image index, batches smaller than the set: the counts of object_scores."""
+    truth, pred = strands(60, 80, broken=False), strands(60, 80, broken=True)
+    images = np.zeros((60, 80, 3), np.uint8)
+    cfg = ReportConfig(opening_px=1, group_distance_m=0.01, min_area_cm2=0.1)
+    by_image = [report_rules(cfg, 1.0), report_rules(cfg, 100.0), report_rules(cfg, 1.0)]
+    result = metrics.evaluate([(images, truth)] * 3, lambda batch: np.stack([pred] * len(batch)),
+                              batch=2, object_rules=by_image.__getitem__)
+    expected = sum((metrics.object_scores(pred, truth, rules=rules) for rules in by_image),
+                   metrics.ObjectScores.zeros())
+    assert result["objects"] == expected.summary() and result["object_rule"] == "report"
+    assert result["objects"]["root"]["truth_objects"] == 1 + 5 + 1  # 100 mm/px: no grouping
+    with pytest.raises(ValueError, match="always joined across the seam"):
+        metrics.object_scores(pred, truth, rules=by_image[0], wrap=False)
+
+
+def test_listed_and_unsure_share_every_object():
+    """Each object is in exactly one list, the one at the threshold listed."""
+    labels = np.zeros((200, 150), np.uint8)
+    confidence = np.zeros((200, 150), np.float32)
+    for k, sure in enumerate((0.3, 0.5, 0.7)):
+        labels[20 + 60 * k:50 + 60 * k, 10:60] = ROOT
+        confidence[20 + 60 * k:50 + 60 * k, 10:60] = sure
+    grid = WallGrid.for_pipe(300.0, rows=200, cols=150)
+    cfg = ReportConfig(min_confidence=0.5)
+    listed, unsure = split_observations(labels, confidence, grid, config=cfg)
+    assert [o.confidence for o in listed] == pytest.approx([0.5, 0.7])
+    assert [o.confidence for o in unsure] == pytest.approx([0.3])
+    assert [o.id for o in listed] == [1, 2] and [o.id for o in unsure] == [1]
+    every = metrics.object_scores(labels, labels, rules=report_rules(cfg, grid.mm_per_px),
+                                  confidence=confidence)
+    assert every.predicted[ROOT] == len(listed) and every.truth[ROOT] == 3
+
+
 def write_chunks(root, walls, top_level=None):
     for k in range(4):
         io.write_image(root / "val" / "images" / f"{k:06d}.png", np.zeros((8, 16, 3), np.uint8))
@@ -123,9 +157,10 @@ def test_each_chunk_has_its_walls_scale(tmp_path):
     one_scale = write_chunks(tmp_path / "b", [], top_level=math.pi / 4)
     assert one_scale.mm_per_px(2) == pytest.approx(math.pi / 4)
     unknown = write_chunks(tmp_path / "c", [{"mm_per_px": 0.5, "chunks": [0, 2]}])
-    with pytest.raises(InputError, match="mm per pixel") as err:
+    with pytest.raises(InputError, match="no wall scale for val/images/000003.png") as err:
         unknown.mm_per_px(3)
     assert err.value.key == "mm_per_px" and err.value.file.endswith("dataset.json")
+    assert "segment.objects=components" in str(err.value)
     broken = write_chunks(tmp_path / "d", [{"mm_per_px": -1, "chunks": [0, 4]}])
     with pytest.raises(InputError) as err:
         broken.mm_per_px(0)

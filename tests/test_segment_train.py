@@ -19,9 +19,10 @@ from sewer_jax.errors import InputError
 from sewer_jax.segment.checkpoint import load_model, save_model, shipped_checkpoint
 from sewer_jax.segment.frrn import FRRN
 from sewer_jax.segment.loss import cross_entropy
-from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, compiled_train_step,
-                                     init_state, make_predict, model_kwargs, optimizer,
-                                     recorded_start, start_from, train)
+from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, checkpoint_manager,
+                                     compiled_train_step, init_state, make_predict,
+                                     model_kwargs, optimizer, recorded_start, restore_latest,
+                                     save_checkpoint, start_from, train)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 TINY = dict(base_filters=4, residual_filters=2, frrus_per_level=1)
@@ -64,19 +65,44 @@ def tiny_config(dataset: Path, **changes) -> TrainConfig:
 
 
 def test_warmup_ramps_the_step_and_keeps_the_optimiser_state_alike():
-    """Adam's steps of a constant gradient are lr long; the ramp scales them by t / N."""
+    """Adam's steps of a constant gradient are lr long; the ramp scales step t by (t+1) / N."""
     params = {"w": jnp.zeros(3)}
     grads = {"w": jnp.array([2.0, -0.5, 1e-3])}
     states = {}
-    for warmup in (0, 4):
+    for warmup in (0, 1, 4):
         tx = optimizer(TrainConfig(learning_rate=1e-3, warmup_steps=warmup))
         state = states[warmup] = tx.init(params)
         for t in range(6):
             updates, state = tx.update(grads, state, params)
-            expected = 1e-3 * (min(t / warmup, 1.0) if warmup else 1.0)
+            expected = 1e-3 * (min((t + 1) / warmup, 1.0) if warmup else 1.0)
             np.testing.assert_allclose(np.abs(updates["w"]), expected, rtol=1e-4, atol=1e-12)
     # One structure with and without the ramp: a run resumes under a changed warm-up.
     assert jax.tree.structure(states[0]) == jax.tree.structure(states[4])
+    assert jax.tree.structure(states[0]) == jax.tree.structure(states[1])
+
+
+def test_a_checkpoint_of_adam_at_a_constant_rate_resumes(tmp_path):
+    """Checkpoints from before the rate was a schedule lack its step count; they resume."""
+    import optax
+
+    cfg = TrainConfig(**FAST)
+    graphdef, old = init_state(FRRN(**TINY, rngs=nnx.Rngs(0)), optax.adam(cfg.learning_rate))
+    seven = jnp.asarray(7, jnp.int32)
+    old = old._replace(step=seven, opt_state=(old.opt_state[0]._replace(count=seven),
+                                              old.opt_state[1]))
+    manager = checkpoint_manager(tmp_path / "old", cfg)
+    save_checkpoint(manager, old)
+    manager.wait_until_finished()
+    _, template = init_state(FRRN(**TINY, rngs=nnx.Rngs(1)), optimizer(cfg))
+    restored = restore_latest(checkpoint_manager(tmp_path / "old", cfg), template)
+    assert int(restored.step) == 7 and int(restored.opt_state[1].count) == 7
+    assert jax.tree.structure(restored) == jax.tree.structure(template)
+    for x, y in zip(jax.tree.leaves(restored.params), jax.tree.leaves(old.params)):
+        np.testing.assert_array_equal(x, y)
+    # A checkpoint of another network is a clear error, not orbax's traceback.
+    _, wider = init_state(FRRN(**{**TINY, "base_filters": 6}, rngs=nnx.Rngs(1)), optimizer(cfg))
+    with pytest.raises(InputError, match="does not fit this training configuration"):
+        restore_latest(checkpoint_manager(tmp_path / "old", cfg), wider)
 
 
 def test_tiny_model_overfits_a_planted_batch():

@@ -14,6 +14,7 @@ from sewer_jax.report.observations import (
     extract_observations,
     observations_csv,
     occupied_arc,
+    split_observations,
     unsure_observations,
     wrap_components,
     write_observations,
@@ -21,6 +22,6 @@ from sewer_jax.report.observations import (
 
 __all__ = [
     "Codes", "Geometry", "Observation", "assign_codes", "crack_orientation",
-    "extract_observations", "observations_csv", "occupied_arc", "unsure_observations",
-    "wrap_components", "write_observations", "write_report",
+    "extract_observations", "observations_csv", "occupied_arc", "split_observations",
+    "unsure_observations", "wrap_components", "write_observations", "write_report",
 ]

@@ -18,9 +18,9 @@ count with too:
    root, the strands of one root, the pieces of a crack; shaft pixels within
    ``report.shaft_group_distance_m`` (0.3 m), since a manhole is one node however the
    network breaks up the edge of its opening. Objects below
-   ``report.min_area_cm2`` go, and so do defects (``report.confidence_classes``) whose mean
+   ``report.min_area_cm2`` go. Defects (``report.confidence_classes``) whose mean
    confidence is below ``report.min_confidence`` (where the label map comes with its
-   confidence).
+   confidence) are not listed but kept apart as *unsure* (:func:`split_observations`).
    A long mosaic read with :func:`sewer_jax.io.read_mosaic` is one array, so an object across
    a section boundary is one object.
 3. **Measures**, with the grid of SPEC §2 (:class:`sewer_jax.geometry.WallGrid`): row ``i``
@@ -61,7 +61,8 @@ from sewer_jax.geometry import WallGrid, clock_hour
 from sewer_jax.io import atomic_write_json, atomic_write_text
 from sewer_jax.report.codes import Geometry, assign_codes
 from sewer_jax.segment.cleanup import row_bands
-from sewer_jax.segment.objects import THIN_CLASSES, ObjectRule, class_objects, connected_objects
+from sewer_jax.segment.objects import (THIN_CLASSES, ObjectRule, class_objects, connected_objects,
+                                      sure_enough)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 NOT_ANNOTATED = 255
@@ -161,6 +162,7 @@ class _Measured:
     confidence: float | None
     z_arc_correlation: float
     crack_width_mm: float | None
+    sure: bool = True  # reaches its class's minimum confidence (or it is not known)
 
 
 def _measure(class_name: str, rows: np.ndarray, cols_: np.ndarray, conf: np.ndarray | None,
@@ -189,10 +191,10 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
     name = CLASS_NAMES[class_index]
     mask = labels == class_index
     rule = ObjectRule.for_class(name, cfg, grid.mm_per_px)
+    every = dataclasses.replace(rule, min_confidence=0.0)  # the unsure are split off after
     measured = []
     for r0, r1 in row_bands(mask.any(axis=1), rule.reach_px):
-        ids, count = class_objects(mask[r0:r1], rule,
-                                   None if confidence is None else confidence[r0:r1])
+        ids, count = class_objects(mask[r0:r1], every)
         rows, cols_ = np.nonzero(ids)
         object_of = ids[rows, cols_]
         order = np.argsort(object_of, kind="stable")
@@ -201,8 +203,11 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
         conf = None if confidence is None else confidence[rows, cols_]
         for k in range(count):
             lo, hi = bounds[k], bounds[k + 1]
-            measured.append(_measure(name, rows[lo:hi], cols_[lo:hi],
-                                     None if conf is None else conf[lo:hi], grid))
+            object_conf = None if conf is None else conf[lo:hi]
+            sure = object_conf is None or bool(sure_enough(
+                np.sum(object_conf, dtype=np.float64), hi - lo, rule.min_confidence))
+            measured.append(dataclasses.replace(
+                _measure(name, rows[lo:hi], cols_[lo:hi], object_conf, grid), sure=sure))
     return measured
 
 
@@ -252,7 +257,8 @@ def _near_joint(z: np.ndarray, is_joint: np.ndarray, distance_m: float) -> np.nd
 
 def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid, *,
                          config: Config | ReportConfig | None = None) -> list[Observation]:
-    """Every object of every class in ``labels`` (SPEC §5 indices), sorted along the pipe.
+    """Every object of every class in ``labels`` (SPEC §5 indices), sorted along the pipe;
+    not the defects left out for their confidence (:func:`split_observations`).
 
     Args:
         labels: ``uint8 [rows, cols]`` class per pixel on ``grid`` (255 = not annotated).
@@ -262,6 +268,24 @@ def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid
 
     Ids run 1, 2, … in order of ``z_start_m`` (then clock position).
     """
+    return split_observations(labels, confidence, grid, config=config)[0]
+
+
+def unsure_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid, *,
+                        config: Config | ReportConfig | None = None) -> list[Observation]:
+    """The defects :func:`extract_observations` leaves out (mean confidence below
+    ``report.min_confidence``, of ``report.confidence_classes``): candidates an engineer may
+    still want to look at (:func:`split_observations`)."""
+    return split_observations(labels, confidence, grid, config=config)[1]
+
+
+def split_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid, *,
+                       config: Config | ReportConfig | None = None
+                       ) -> tuple[list[Observation], list[Observation]]:
+    """``(listed, unsure)``: every object measured once, then split by its class's minimum
+    confidence, so each object is in exactly one list; each list is numbered 1, 2, … along
+    the pipe. Without ``confidence`` nothing is unsure. Flags such as ``at_joint`` are read
+    against every object, the unsure ones included."""
     labels = np.asarray(labels)
     confidence = None if confidence is None else np.asarray(confidence, np.float32)
     _check_inputs(labels, confidence, grid)
@@ -269,7 +293,7 @@ def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid
     measured = [m for index in range(1, len(CLASS_NAMES))
                 for m in _objects_of_class(index, labels, confidence, grid, cfg)]
     if not measured:
-        return []
+        return [], []
     z, theta = _wall_positions(measured, grid)
     hours = clock_hours(theta)
     degrees = np.round(np.degrees(theta) % 360.0, 3)
@@ -298,22 +322,13 @@ def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid
             clock_to_deg=float(degrees[k, 1]), description=codes.description,
             crack_width_mm=m.crack_width_mm, row_start=m.row_start, row_end=m.row_end,
             col_start=m.col_start, col_span=m.col_span))
-    drafts.sort(key=lambda d: (d["z_start_m"], d["clock_from_deg"], d["class_name"]))
-    return [Observation(id=k + 1, **d) for k, d in enumerate(drafts)]
 
+    def numbered(chosen: list[dict]) -> list[Observation]:
+        chosen.sort(key=lambda d: (d["z_start_m"], d["clock_from_deg"], d["class_name"]))
+        return [Observation(id=k + 1, **d) for k, d in enumerate(chosen)]
 
-def unsure_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid, *,
-                        config: Config | ReportConfig | None = None) -> list[Observation]:
-    """The defects :func:`extract_observations` leaves out for their confidence (below
-    ``report.min_confidence``, of ``report.confidence_classes``), as it would list them
-    without the threshold: candidates an engineer may still want to look at."""
-    cfg = report_config(config)
-    if confidence is None or cfg.min_confidence <= 0:
-        return []
-    every = extract_observations(labels, confidence, grid,
-                                 config=dataclasses.replace(cfg, min_confidence=0.0))
-    return [o for o in every if o.class_name in cfg.confidence_classes
-            and o.confidence is not None and o.confidence < cfg.min_confidence]
+    return (numbered([d for d, m in zip(drafts, measured) if m.sure]),
+            numbered([d for d, m in zip(drafts, measured) if not m.sure]))
 
 
 # ---------------------------------------------------------------------- writing
@@ -346,7 +361,7 @@ def write_observations(out_dir: str | PathLike, observations: Sequence[Observati
     The JSON holds ``{"format", "columns", "grid"?, "observations": [...], "unsure"?,
     "min_confidence"?}`` with the same records as the CSV (null for unknowns); ``grid`` (the
     label map's sidecar keys) is recorded when given, so the pixel fields can be read back
-    against the mosaic; ``unsure`` (:func:`unsure_observations`, ids of their own) when
+    against the mosaic; ``unsure`` (:func:`split_observations`: numbered on their own) when
     given, with the threshold that left them out.
     """
     out_dir = Path(out_dir)

@@ -24,8 +24,8 @@ from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
 from sewer_jax.io._common import read_json_object
 from sewer_jax.report.html import write_report
-from sewer_jax.report.observations import (NOT_ANNOTATED, Observation, extract_observations,
-                                            unsure_observations, write_observations)
+from sewer_jax.report.observations import (NOT_ANNOTATED, Observation, split_observations,
+                                            write_observations)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 
@@ -165,10 +165,11 @@ def report_run(run_dir: str | PathLike, *, inspection_dir: str | PathLike | None
     mosaic, grid, meta = io.read_mosaic(run_dir)
     labels = read_labels(run_dir, grid)
     confidence = read_confidence(run_dir, grid)
-    observations = extract_observations(labels, confidence, grid, config=config)
-    unsure = unsure_observations(labels, confidence, grid, config=config)
-    csv_path, json_path = write_observations(run_dir, observations, grid=grid, unsure=unsure,
-                                             min_confidence=config.report.min_confidence)
+    observations, unsure = split_observations(labels, confidence, grid, config=config)
+    threshold = None if confidence is None else config.report.min_confidence
+    csv_path, json_path = write_observations(run_dir, observations, grid=grid,
+                                             unsure=None if confidence is None else unsure,
+                                             min_confidence=threshold)
     observed = time.perf_counter()
     labels_meta = read_json_object(run_dir / "labels.json")
     timings = {**_recorded_timings(run_dir), "reading + observations": observed - started}

@@ -245,7 +245,15 @@ class SegmentationDataset:
                     and all(isinstance(v, int) for v in chunks)
                     and chunks[0] <= position < chunks[1]):
                 return _positive(wall.get("mm_per_px"), manifest, f"walls.{split}[{k}].mm_per_px")
-        return _positive(self.meta.get("mm_per_px"), manifest, "mm_per_px")
+        value = self.meta.get("mm_per_px")
+        if value is None:
+            raise InputError(
+                f"no wall scale for {split}/images/{self.items[index][0].name}: no "
+                f"walls.{split}[k].chunks range holds its position {position} and the "
+                f"dataset's mm_per_px is null; give one (mm per pixel, SPEC §2), or count "
+                f"objects without it (--set segment.objects=components)",
+                file=manifest, key="mm_per_px")
+        return _positive(value, manifest, "mm_per_px")
 
     def __getitem__(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         image_path, label_path = self.items[index]

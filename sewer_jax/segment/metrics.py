@@ -211,14 +211,18 @@ def object_scores(pred, label, *, num_classes: int = NUM_CLASSES,
     :func:`~sewer_jax.segment.objects.report_rules`) forms the objects as the inspection
     report does: the prediction cleaned, grouped and sized by its class's rule, the truth
     grouped and sized alike but not cleaned (an annotation has no specks); always across the
-    seam; ``confidence [H, W]``, the prediction's, lets the rules drop unsure objects. Without
-    rules every 8-connected component is an object.
+    seam; ``confidence [H, W]``, the prediction's, lets the rules drop unsure objects (the mean
+    over the object's annotated pixels, as the network gave it; the report reads the
+    8-bit ``confidence.png``). Without rules every 8-connected component is an object.
     """
     pred = np.asarray(pred)
     label = np.asarray(label)
     if pred.shape != label.shape or pred.ndim != 2:
         raise ValueError(f"expected two label maps [H, W] of one shape, got {pred.shape} and "
                          f"{label.shape}")
+    if rules is not None and not wrap:
+        raise ValueError("objects formed by rules are always joined across the seam; "
+                         "wrap=False counts plain components (rules=None)")
     classes = tuple(range(1, num_classes)) if classes is None else tuple(classes)
     annotated = label != ignore_index
     truth, predicted, matched = (np.zeros(num_classes, np.int64) for _ in range(3))

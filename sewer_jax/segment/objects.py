@@ -73,6 +73,11 @@ class ObjectRule:
         return dataclasses.replace(self, opening_px=1, closing_px=1, min_confidence=0.0)
 
 
+#: the report.* options an ObjectRule is made of (evaluate-segmentation records them)
+REPORT_OPTIONS = ("opening_px", "closing_px", "group_distance_m", "shaft_group_distance_m",
+                  "min_area_cm2", "min_confidence", "confidence_classes")
+
+
 def report_rules(report_cfg, mm_per_px: float) -> tuple[ObjectRule, ...]:
     """:meth:`ObjectRule.for_class` of every SPEC §5 class, in class order."""
     return tuple(ObjectRule.for_class(name, report_cfg, mm_per_px) for name in CLASS_NAMES)
@@ -150,6 +155,12 @@ def connected_objects(mask: np.ndarray, *, wrap: bool = True) -> tuple[np.ndarra
     return compact[ids].astype(np.int32), int(compact.max())
 
 
+def sure_enough(total, area, minimum: float):
+    """Whether objects whose confidences sum to ``total`` over ``area`` pixels reach a mean
+    of ``minimum`` (arrays or numbers; the one test the report and the evaluation share)."""
+    return np.asarray(total) >= minimum * np.asarray(area)
+
+
 def class_objects(mask: np.ndarray, rule: ObjectRule, confidence: np.ndarray | None = None
                   ) -> tuple[np.ndarray, int]:
     """The objects of one class's bool map ``[R, C]`` under ``rule``: ``(ids int32 [R, C],
@@ -164,7 +175,7 @@ def class_objects(mask: np.ndarray, rule: ObjectRule, confidence: np.ndarray | N
     if confidence is not None and rule.min_confidence > 0:
         total = np.bincount(ids.ravel(), weights=np.asarray(confidence, np.float64).ravel(),
                             minlength=count + 1)
-        chosen &= total >= rule.min_confidence * area
+        chosen &= sure_enough(total, area, rule.min_confidence)
     renumber = np.zeros(count + 1, np.int32)
     renumber[chosen] = np.arange(1, int(chosen.sum()) + 1)
     return renumber[ids], int(chosen.sum())

@@ -104,8 +104,9 @@ def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
 
     Always a schedule (a constant one without warm-up), so the optimiser state has one
     structure whatever ``warmup_steps`` is and a run resumes under a changed ramp."""
-    if cfg.warmup_steps:
-        rate = optax.linear_schedule(0.0, cfg.learning_rate, cfg.warmup_steps)
+    if cfg.warmup_steps > 1:  # step t (from 0) at (t + 1) / N of the rate: none is wasted
+        rate = optax.linear_schedule(cfg.learning_rate / cfg.warmup_steps, cfg.learning_rate,
+                                     cfg.warmup_steps - 1)
     else:
         rate = optax.constant_schedule(cfg.learning_rate)
     return optax.adam(rate)
@@ -237,14 +238,34 @@ def checkpoint_manager(run_dir: Path, cfg: TrainConfig):
 
 
 def restore_latest(manager, template: TrainState) -> TrainState | None:
-    """The newest checkpoint restored into ``template``'s structure, or None if there is none."""
+    """The newest checkpoint restored into ``template``'s structure, or None if there is none.
+
+    A checkpoint from before the learning rate was always a schedule (Adam with a constant
+    rate: no step count beside Adam's) is restored in that structure and given the count.
+    One that fits neither is a clear error naming the checkpoint."""
     import orbax.checkpoint as ocp
 
     step = manager.latest_step()
     if step is None:
         return None
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-    return manager.restore(step, args=ocp.args.StandardRestore(abstract))
+
+    def restore(structure: TrainState) -> TrainState:
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, structure)
+        return manager.restore(step, args=ocp.args.StandardRestore(abstract))
+
+    try:
+        return restore(template)
+    except Exception as err:  # orbax reports a mismatched tree in several exception types
+        adam, schedule = template.opt_state
+        try:
+            old = restore(template._replace(opt_state=(adam, optax.EmptyState())))
+        except Exception:
+            raise InputError(f"the checkpoint at step {step} does not fit this training "
+                             f"configuration ({type(err).__name__}: {err}); start a new run "
+                             f"folder (train.out) or fine-tune from its model.frrn "
+                             f"(train.init_from)", file=manager.directory) from None
+        count = old.opt_state[0].count
+        return old._replace(opt_state=(old.opt_state[0], schedule._replace(count=count)))
 
 
 def save_checkpoint(manager, state: TrainState) -> None:
