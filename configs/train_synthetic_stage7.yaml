@@ -5,7 +5,8 @@
 # the ramp lost the rare classes in its first few hundred full-size steps. Another seed.
 #   git show 2f8cae0:sewer_jax/segment/models/frrn-synthetic.frrn > runs/stage5/model.frrn
 #   sewer-jax train configs/train_synthetic_stage7.yaml      (run again to resume)
-# A CPU budget (see benchmarks/RESULTS.md, "Stage 7"); on a GPU raise train.steps.
+# A CPU budget (see benchmarks/RESULTS.md, "Stage 7"): session 21 stopped it at its step-850
+# checkpoint and exported it with --set train.steps=850 (shipped); on a GPU raise train.steps.
 # The shipped model is the export with class priors fitted on both datasets' val splits:
 #   sewer-jax calibrate-segmentation data/synthetic data/synthetic-b \
 #       --checkpoint runs/stage7/model.frrn --out frrn-synthetic.frrn
