@@ -283,6 +283,8 @@ AbsorbableClass = Literal["residue", "crack", "root", "obstacle", "spalling", "j
 #: the classes that form objects (every class but background)
 ObjectClass = Literal["joint", "connection", "residue", "crack", "root", "obstacle", "spalling",
                       "shaft"]
+#: the defect classes (the rest of the object classes are structures: joint, connection, shaft)
+DEFECT_CLASSES = ("residue", "crack", "root", "obstacle", "spalling")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,9 +303,8 @@ class ReportConfig(Section):
              "are not listed (0 = every object; a label map without its confidence: every "
              "object)", ge=0, le=1)
     confidence_classes: tuple[ObjectClass, ...] = option(
-        ("residue", "crack", "root", "obstacle", "spalling"),
-        "the classes min_confidence applies to (default: the defects; joints, connections "
-        "and shafts are the landmarks the report places defects by)")
+        DEFECT_CLASSES, "the classes min_confidence applies to (default: the defects; joints, "
+                        "connections and shafts are the landmarks the report places defects by)")
     group_distance_m: float = option(0.02, "pixels of one class closer than this are one "
                                            "object (m; pieces of a connection cut by a root, "
                                            "strands of one root, a broken crack)", ge=0)
@@ -400,8 +401,7 @@ class SegmentConfig(Section):
              "class (connection, shaft) becomes that class (patches the network labels inside "
              "an opening; 0 = off)", ge=0, le=1)
     absorb_classes: tuple[AbsorbableClass, ...] = option(
-        ("residue", "crack", "root", "obstacle", "spalling"),
-        "the classes whose regions an opening may absorb")
+        DEFECT_CLASSES, "the classes whose regions an opening may absorb")
 
 
 @dataclasses.dataclass(frozen=True)
