@@ -93,16 +93,21 @@ def test_a_checkpoint_of_adam_at_a_constant_rate_resumes(tmp_path):
     manager = checkpoint_manager(tmp_path / "old", cfg)
     save_checkpoint(manager, old)
     manager.wait_until_finished()
+    manager.close()
     _, template = init_state(FRRN(**TINY, rngs=nnx.Rngs(1)), optimizer(cfg))
-    restored = restore_latest(checkpoint_manager(tmp_path / "old", cfg), template)
+    _, wider = init_state(FRRN(**{**TINY, "base_filters": 6}, rngs=nnx.Rngs(1)), optimizer(cfg))
+    manager = checkpoint_manager(tmp_path / "old", cfg)
+    try:
+        restored = restore_latest(manager, template)
+        # A checkpoint of another network is a clear error, not orbax's traceback.
+        with pytest.raises(InputError, match="does not fit this training configuration"):
+            restore_latest(manager, wider)
+    finally:
+        manager.close()
     assert int(restored.step) == 7 and int(restored.opt_state[1].count) == 7
     assert jax.tree.structure(restored) == jax.tree.structure(template)
     for x, y in zip(jax.tree.leaves(restored.params), jax.tree.leaves(old.params)):
         np.testing.assert_array_equal(x, y)
-    # A checkpoint of another network is a clear error, not orbax's traceback.
-    _, wider = init_state(FRRN(**{**TINY, "base_filters": 6}, rngs=nnx.Rngs(1)), optimizer(cfg))
-    with pytest.raises(InputError, match="does not fit this training configuration"):
-        restore_latest(checkpoint_manager(tmp_path / "old", cfg), wider)
 
 
 def test_tiny_model_overfits_a_planted_batch():
