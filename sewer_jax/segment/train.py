@@ -234,7 +234,15 @@ def checkpoint_manager(run_dir: Path, cfg: TrainConfig):
     import orbax.checkpoint as ocp
 
     options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep_checkpoints, create=True)
-    return ocp.CheckpointManager((run_dir / CHECKPOINT_DIR).absolute(), options=options)
+    # The handler named up front lets a fresh manager read a checkpoint's metadata.
+    return ocp.CheckpointManager((run_dir / CHECKPOINT_DIR).absolute(), options=options,
+                                 item_handlers=ocp.StandardCheckpointHandler())
+
+
+def _array_signature(tree) -> list[tuple[tuple[int, ...], str]]:
+    """The shapes and dtypes of a tree's arrays, sorted: orbax's metadata tree keeps the
+    arrays but not the containers (named tuples come back as dicts), so only these compare."""
+    return sorted((tuple(leaf.shape), str(leaf.dtype)) for leaf in jax.tree.leaves(tree))
 
 
 def restore_latest(manager, template: TrainState) -> TrainState | None:
@@ -242,30 +250,30 @@ def restore_latest(manager, template: TrainState) -> TrainState | None:
 
     A checkpoint from before the learning rate was always a schedule (Adam with a constant
     rate: no step count beside Adam's) is restored in that structure and given the count.
-    One that fits neither is a clear error naming the checkpoint."""
+    One that fits neither is a clear error naming the checkpoint. The structure is chosen
+    from the checkpoint's metadata before anything is read: a failed orbax restore leaves
+    its reads pending (unawaited coroutines that warn when the event loop is gone)."""
     import orbax.checkpoint as ocp
 
     step = manager.latest_step()
     if step is None:
         return None
-
-    def restore(structure: TrainState) -> TrainState:
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, structure)
-        return manager.restore(step, args=ocp.args.StandardRestore(abstract))
-
-    try:
-        return restore(template)
-    except Exception as err:  # orbax reports a mismatched tree in several exception types
-        adam, schedule = template.opt_state
-        try:
-            old = restore(template._replace(opt_state=(adam, optax.EmptyState())))
-        except Exception:
-            raise InputError(f"the checkpoint at step {step} does not fit this training "
-                             f"configuration ({type(err).__name__}: {err}); start a new run "
-                             f"folder (train.out) or fine-tune from its model.frrn "
-                             f"(train.init_from)", file=manager.directory) from None
-        count = old.opt_state[0].count
-        return old._replace(opt_state=(old.opt_state[0], schedule._replace(count=count)))
+    adam, schedule = template.opt_state
+    legacy = template._replace(opt_state=(adam, optax.EmptyState()))
+    stored = _array_signature(manager.item_metadata(step))
+    structure = next((s for s in (template, legacy) if _array_signature(s) == stored), None)
+    if structure is None:
+        raise InputError(f"the checkpoint at step {step} does not fit this training "
+                         f"configuration (its {len(stored)} arrays differ in number or shape "
+                         f"from the {len(_array_signature(template))} this network and "
+                         f"optimiser need); start a new run folder (train.out) or fine-tune "
+                         f"from its model.frrn (train.init_from)", file=manager.directory)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, structure)
+    restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    if structure is template:
+        return restored
+    count = restored.opt_state[0].count
+    return restored._replace(opt_state=(restored.opt_state[0], schedule._replace(count=count)))
 
 
 def save_checkpoint(manager, state: TrainState) -> None:
