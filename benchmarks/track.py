@@ -4,7 +4,8 @@ A synthetic 'paper' inspection is rendered once (or reused from ``--data``), the
 :func:`sewer_jax.tracking.estimate.estimate_poses` runs on it twice (the first run compiles);
 the second is timed stage by stage. The issue's goal is ≥ 5 frames/s on this CPU, the rate a
 scanning robot takes images at. Reported: seconds per stage, frames per second overall and
-per stage, and the pose errors of that run against the truth.
+per stage, the CPU time of all threads (over the wall time: how busy the cores were) and the
+pose errors of that run against the truth.
 
     python benchmarks/track.py [--frames N] [--size PX] [--data DIR] [--out FILE] [--json]
 """
@@ -49,21 +50,26 @@ def main(argv: list[str] | None = None) -> None:
     truth = io.read_poses_csv(ins.truth_dir / "poses.csv", ins.frame_count)
     frames = [ins.frames[k] for k in range(ins.frame_count)]  # decoded once: not tracking's cost
     estimate_poses(frames, ins.camera, ins.diameter_mm, ins.spacing_mm)  # compile
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     estimate = estimate_poses(frames, ins.camera, ins.diameter_mm, ins.spacing_mm)
     total = time.perf_counter() - start
+    # All threads' CPU time over the wall time says whether the cores were kept busy; it moves
+    # from run to run as much as the wall time does on this machine (its speed drifts).
+    cpu = time.process_time() - cpu_start
     count = ins.frame_count
     stages = {name: seconds for name, seconds in estimate.seconds.items()}
     result = {
         "frames": count, "size_px": args.size, "seconds": total, "frames_per_second": count / total,
-        "goal_frames_per_second": GOAL_FPS,
+        "goal_frames_per_second": GOAL_FPS, "cpu_seconds": cpu,
+        "cpu_ms_per_frame": 1000 * cpu / count,
         "stage_seconds": stages,
         "stage_frames_per_second": {name: count / max(s, 1e-9) for name, s in stages.items()},
         "errors": pose_errors(estimate.poses, truth).summary(),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
     print(f"{count} frames of {args.size} px: {total:.1f} s, {result['frames_per_second']:.2f} "
-          f"frames/s (goal {GOAL_FPS:g})")
+          f"frames/s (goal {GOAL_FPS:g}); CPU {cpu:.1f} s, {1000 * cpu / count:.0f} ms a frame "
+          f"(all threads)")
     for name, seconds in stages.items():
         print(f"  {name:9s} {seconds:7.2f} s  {1000 * seconds / count:7.0f} ms/frame")
     errors = result["errors"]
