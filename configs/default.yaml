@@ -182,6 +182,12 @@ train:
   # (fine-tuning: fresh Adam moments make every first step full-size, whatever the gradient's
   # scale; 0 = no ramp)
   warmup_steps: 0
+  # over a run's last steps the learning rate falls along a cosine to decay_to times itself (a
+  # final phase of small steps settles the weights the constant rate keeps moving; 0 =
+  # constant to the end)
+  decay_steps: 0
+  # the learning rate at a run's last step, as a fraction of learning_rate (with decay_steps)
+  decay_to: 0.1
   # bootstrapped: mean cross-entropy of each image's hardest pixels
   loss: bootstrapped
   # fraction of pixels per image the bootstrapped loss keeps (the paper's 10 %)

@@ -341,6 +341,12 @@ class TrainConfig(Section):
         0, "the learning rate ramps linearly from 0 to learning_rate over a run's first "
            "steps (fine-tuning: fresh Adam moments make every first step full-size, whatever "
            "the gradient's scale; 0 = no ramp)", ge=0)
+    decay_steps: int = option(
+        0, "over a run's last steps the learning rate falls along a cosine to decay_to times "
+           "itself (a final phase of small steps settles the weights the constant rate keeps "
+           "moving; 0 = constant to the end)", ge=0)
+    decay_to: float = option(0.1, "the learning rate at a run's last step, as a fraction of "
+                                  "learning_rate (with decay_steps)", ge=0, le=1)
     loss: Literal["bootstrapped", "cross_entropy"] = option(
         "bootstrapped", "bootstrapped: mean cross-entropy of each image's hardest pixels")
     bootstrap_fraction: float = option(0.10, "fraction of pixels per image the bootstrapped "

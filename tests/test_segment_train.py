@@ -20,7 +20,8 @@ from sewer_jax.segment.checkpoint import load_model, save_model, shipped_checkpo
 from sewer_jax.segment.frrn import FRRN
 from sewer_jax.segment.loss import cross_entropy
 from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, checkpoint_manager,
-                                     compiled_train_step, init_state, make_predict,
+                                     compiled_train_step, init_state, learning_rate_schedule,
+                                     make_predict,
                                      model_kwargs, optimizer, recorded_start, restore_latest,
                                      save_checkpoint, start_from, train)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
@@ -79,6 +80,31 @@ def test_warmup_ramps_the_step_and_keeps_the_optimiser_state_alike():
     # One structure with and without the ramp: a run resumes under a changed warm-up.
     assert jax.tree.structure(states[0]) == jax.tree.structure(states[4])
     assert jax.tree.structure(states[0]) == jax.tree.structure(states[1])
+
+
+def test_decay_ends_the_run_on_a_cosine_down_to_its_fraction():
+    """A ramp of 3, a constant middle and a cosine over the last 4 of 10 steps, as the
+    lengths of Adam's steps of a constant gradient; one state structure throughout."""
+    cfg = TrainConfig(learning_rate=1e-3, warmup_steps=3, steps=10, decay_steps=4,
+                      decay_to=0.2)
+    tx, params = optimizer(cfg), {"w": jnp.zeros(2)}
+    state = tx.init(params)
+    lengths = []
+    for _ in range(cfg.steps):
+        updates, state = tx.update({"w": jnp.array([1.0, -3.0])}, state, params)
+        lengths.append(float(np.abs(updates["w"]).mean()))
+    cosine = [0.2 + 0.8 * 0.5 * (1 + np.cos(np.pi * k / 3)) for k in range(4)]
+    expected = 1e-3 * np.array([1 / 3, 2 / 3, 1, 1, 1, 1, *cosine])
+    np.testing.assert_allclose(lengths, expected, rtol=1e-4)
+    np.testing.assert_allclose([learning_rate_schedule(cfg)(t) for t in range(10)], expected,
+                               rtol=1e-6)
+    plain = optimizer(TrainConfig(learning_rate=1e-3)).init(params)
+    assert jax.tree.structure(state) == jax.tree.structure(plain)
+
+
+def test_a_ramp_and_a_decay_longer_than_the_run_are_refused(dataset, tmp_path):
+    with pytest.raises(InputError, match="do not fit in the run's 4 steps"):
+        train(tiny_config(dataset, warmup_steps=3, decay_steps=2), tmp_path, progress=False)
 
 
 def test_a_checkpoint_of_adam_at_a_constant_rate_resumes(tmp_path):
@@ -146,6 +172,7 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     records = [json.loads(line) for line in
                (tmp_path / "resumed" / METRICS_FILE).read_text().splitlines()]
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4]
+    assert [r["learning_rate"] for r in records if "loss" in r] == pytest.approx([3e-3] * 4)
     assert records[-1]["split"] == "val" and 0.0 <= records[-1]["miou"] <= 1.0
     # TensorBoard: the same numbers; the resumed run's file purges steps past its start.
     events = tensorboard_events(tmp_path / "resumed" / "tensorboard")

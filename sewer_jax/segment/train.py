@@ -99,17 +99,30 @@ def loss_function(cfg: TrainConfig) -> Callable[[jax.Array, jax.Array], jax.Arra
     return cross_entropy
 
 
-def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """Adam on ``cfg``'s learning-rate schedule.
-
-    Always a schedule (a constant one without warm-up), so the optimiser state has one
-    structure whatever ``warmup_steps`` is and a run resumes under a changed ramp."""
+def learning_rate_schedule(cfg: TrainConfig) -> optax.Schedule:
+    """The learning rate of each step (the optimiser's count, from 0): a linear ramp over
+    ``warmup_steps``, ``learning_rate``, then a cosine over the last ``decay_steps`` to
+    ``decay_to`` of it at step ``steps - 1``."""
+    rate = cfg.learning_rate
+    pieces, boundaries = [], []
     if cfg.warmup_steps > 1:  # step t (from 0) at (t + 1) / N of the rate: none is wasted
-        rate = optax.linear_schedule(cfg.learning_rate / cfg.warmup_steps, cfg.learning_rate,
-                                     cfg.warmup_steps - 1)
-    else:
-        rate = optax.constant_schedule(cfg.learning_rate)
-    return optax.adam(rate)
+        pieces.append(optax.linear_schedule(rate / cfg.warmup_steps, rate,
+                                            cfg.warmup_steps - 1))
+        boundaries.append(cfg.warmup_steps)
+    pieces.append(optax.constant_schedule(rate))
+    if cfg.decay_steps > 0:
+        boundaries.append(cfg.steps - cfg.decay_steps)
+        pieces.append(optax.cosine_decay_schedule(rate, cfg.decay_steps - 1, cfg.decay_to)
+                      if cfg.decay_steps > 1 else optax.constant_schedule(rate * cfg.decay_to))
+    return pieces[0] if len(pieces) == 1 else optax.join_schedules(pieces, boundaries)
+
+
+def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """Adam on ``cfg``'s learning-rate schedule (:func:`learning_rate_schedule`).
+
+    Always a schedule (a constant one without warm-up or decay), so the optimiser state has
+    one structure whatever the schedule is and a run resumes under a changed one."""
+    return optax.adam(learning_rate_schedule(cfg))
 
 
 def init_state(model: FRRN, tx: optax.GradientTransformation) -> tuple[nnx.GraphDef, TrainState]:
@@ -145,15 +158,17 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
 def compiled_train_step(graphdef: nnx.GraphDef, cfg: TrainConfig):
     """:func:`make_train_step` for ``cfg``, one per model structure and optimisation setting
     in a process, so chunks of a run and repeated runs reuse the compiled step."""
-    return _cached_train_step(graphdef, cfg.learning_rate, cfg.warmup_steps, cfg.loss,
+    schedule = {"learning_rate": cfg.learning_rate, "warmup_steps": cfg.warmup_steps}
+    if cfg.decay_steps:  # the run's length only matters to a decay
+        schedule.update(steps=cfg.steps, decay_steps=cfg.decay_steps, decay_to=cfg.decay_to)
+    return _cached_train_step(graphdef, tuple(sorted(schedule.items())), cfg.loss,
                               cfg.bootstrap_fraction)
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_train_step(graphdef: nnx.GraphDef, learning_rate: float, warmup_steps: int,
-                       loss: str, bootstrap_fraction: float):
-    cfg = TrainConfig(learning_rate=learning_rate, warmup_steps=warmup_steps, loss=loss,
-                      bootstrap_fraction=bootstrap_fraction)
+def _cached_train_step(graphdef: nnx.GraphDef, schedule: tuple, loss: str,
+                       bootstrap_fraction: float):
+    cfg = TrainConfig(**dict(schedule), loss=loss, bootstrap_fraction=bootstrap_fraction)
     return make_train_step(graphdef, optimizer(cfg), loss_function(cfg))
 
 
@@ -334,7 +349,8 @@ class TensorBoardLog:
                             zip(seg_metrics.CLASS_NAMES, record["iou"]) if value is not None})
         else:
             scalars = {"train/loss": record["loss"], "train/miou": record["train_miou"],
-                       "train/seconds_per_step": record["seconds_per_step"]}
+                       "train/seconds_per_step": record["seconds_per_step"],
+                       "train/learning_rate": record.get("learning_rate")}
         for tag, value in scalars.items():
             if value is not None and math.isfinite(value):
                 self.writer.add_scalar(tag, value, step)
@@ -396,6 +412,10 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     run_dir = Path(run_dir)
     if not cfg.dataset:
         raise InputError("no dataset given (train.dataset)", key="train.dataset")
+    if cfg.warmup_steps + cfg.decay_steps > cfg.steps:
+        raise InputError(f"the ramp ({cfg.warmup_steps} steps) and the decay "
+                         f"({cfg.decay_steps}) do not fit in the run's {cfg.steps} steps",
+                         key="train.decay_steps")
     if any(n % FRRN.total_stride for n in cfg.size):
         raise InputError(f"network input {list(cfg.size)} must be multiples of "
                          f"{FRRN.total_stride} (the FRRN's total stride)", key="train.size")
@@ -424,6 +444,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     bar = Progress(cfg.steps, progress)
     weights, factors = sampling_weights(train_set, cfg)
     train_step = compiled_train_step(graphdef, cfg)
+    rate = learning_rate_schedule(cfg)
     confusion = np.zeros((seg_metrics.NUM_CLASSES,) * 2, np.int64)
     losses: list[float] = []
     window_start = time.perf_counter()
@@ -444,7 +465,8 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         if step % cfg.log_every == 0 or step == last:
             seconds = (time.perf_counter() - window_start) / len(losses)
             record = {"step": step, "loss": float(np.mean(losses)),
-                      "train_miou": mean_iou(confusion), "seconds_per_step": seconds}
+                      "train_miou": mean_iou(confusion), "seconds_per_step": seconds,
+                      "learning_rate": float(rate(step - 1))}
             log.add(record)
             log.flush()
             bar.show(step, record["loss"], record["train_miou"], seconds)
@@ -527,7 +549,8 @@ def training_meta(cfg: TrainConfig, step: int, val: dict | None,
                               "resize_from": list(seg_data.CHUNK_SIZE)},
             "training": {"steps": step, "batch_size": cfg.batch_size,
                          "learning_rate": cfg.learning_rate,
-                         "warmup_steps": cfg.warmup_steps, "loss": cfg.loss,
+                         "warmup_steps": cfg.warmup_steps, "decay_steps": cfg.decay_steps,
+                         "decay_to": cfg.decay_to, "loss": cfg.loss,
                          "bootstrap_fraction": cfg.bootstrap_fraction, "seed": cfg.seed,
                          "dataset": str(cfg.dataset), "backend": jax.default_backend(),
                          "repeat_threshold": cfg.repeat_threshold,
