@@ -1,5 +1,7 @@
-# Two commands: `make demo` (a synthetic 3 m inspection through the whole pipeline) and `make test`.
-# project into it (again whenever pyproject.toml changes).
+# Two commands: `make demo` (a synthetic 3 m inspection through the whole pipeline) and
+# `make test`. Each creates .venv if missing and installs the project into it (again
+# whenever pyproject.toml changes). `make bench` runs the unroll benchmark, `make clean`
+# removes .venv and the demo's output.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin

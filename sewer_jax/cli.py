@@ -564,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
         "calibrate-segmentation", help="fit the FRRN's class priors on labelled chunks",
         description="Fit one logit offset per class (the class priors; background's stays 0) "
                     "that maximises the mean IoU on one split of DATASET(s), and write the "
-                    "model with them as OUT (its meta.logit_offsets, used by segment, report "
+                    "model with them as OUT (its meta.logit_offsets, used by segment, run "
                     "and evaluate-segmentation). Fit on val; score on test.")
     calibrate.add_argument("datasets", metavar="DATASET", type=Path, nargs="+",
                            help="segmentation dataset folder(s) (SPEC §7), pooled")
