@@ -126,7 +126,7 @@ report:
   # shaft pixels closer than this are one object (m): a manhole is one start or end node
   # however the network breaks up the edge of its opening
   shaft_group_distance_m: 0.3
-  # an object longer than this along the pipe is a continuous defect (m; German practice: 0.30)
+  # a defect longer than this along the pipe is a continuous defect (m; German practice: 0.30)
   continuous_m: 0.3
   # an observation this close to a joint along the pipe is flagged at_joint (m)
   joint_distance_m: 0.05

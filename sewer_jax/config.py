@@ -311,7 +311,7 @@ class ReportConfig(Section):
     shaft_group_distance_m: float = option(
         0.30, "shaft pixels closer than this are one object (m): a manhole is one start or "
               "end node however the network breaks up the edge of its opening", ge=0)
-    continuous_m: float = option(0.30, "an object longer than this along the pipe is a "
+    continuous_m: float = option(0.30, "a defect longer than this along the pipe is a "
                                        "continuous defect (m; German practice: 0.30)", gt=0)
     joint_distance_m: float = option(0.05, "an observation this close to a joint along the "
                                            "pipe is flagged at_joint (m)", ge=0)

@@ -299,6 +299,28 @@ def test_clock_positions_follow_theta0():
     assert (spalling.clock_from, spalling.clock_to) == (2, 3)
 
 
+def test_half_hours_round_clockwise_and_distances_stay_exact_far_down_the_pipe():
+    z0 = 250.0  # float32 holds 250 m to 15 µm only
+    grid = WallGrid.for_pipe(DIAMETER_MM, rows=200, z0_m=z0, cols=COLS)
+    labels = np.zeros((200, COLS), np.uint8)
+    for row, half_hour_col in zip((20, 80, 140), (50, 650, 1150)):  # 0:30, 6:30, 11:30
+        labels[row:row + 20, half_hour_col:half_hour_col + 10] = OBSTACLE
+    observations = sorted(extract_observations(labels, None, grid), key=lambda o: o.z_start_m)
+    assert [o.clock_from for o in observations] == [1, 7, 12]
+    assert [o.z_start_m for o in observations] == pytest.approx(
+        [z0 + (row - 0.5) / 1000 for row in (20, 80, 140)], abs=1e-9, rel=0)
+    assert [o.length_m for o in observations] == pytest.approx([0.020] * 3, abs=1e-9, rel=0)
+
+
+def test_only_defects_are_continuous():
+    labels = np.zeros((1000, COLS), np.uint8)
+    labels[0:410, :] = SHAFT                          # a 0.41 m opening: the start node
+    labels[500:900, 300:302] = CRACK                  # a 0.4 m crack
+    observations = {o.class_name: o for o in extract_observations(labels, None, grid_of(1000))}
+    assert observations["shaft"].length_m > 0.3 and not observations["shaft"].continuous
+    assert observations["crack"].continuous
+
+
 def test_codes_from_geometry_alone():
     from sewer_jax.report.codes import Geometry, assign_codes
 

@@ -32,7 +32,8 @@ count with too:
    exact), and ``clock_from``/``clock_to`` are those rounded to the **nearest whole hour**
    (1–12, 12 for 0), as engineers record them; 11:40 is 12. An object all around (a joint)
    reads 12 → 12. ``area_cm2`` is the pixel count times the square pixel's area (the wall is
-   unrolled without distortion). ``continuous`` is ``length_m > report.continuous_m``;
+   unrolled without distortion). ``continuous`` marks a defect (not a joint, connection or
+   shaft: those are landmarks) with ``length_m > report.continuous_m``;
    ``at_joint`` marks an observation whose z-range comes within ``report.joint_distance_m``
    of a joint's; ``confidence`` is the mean segmentation confidence over the object.
 4. **Codes** from the class and the geometry: :mod:`sewer_jax.report.codes`.
@@ -54,9 +55,10 @@ from os import PathLike
 from pathlib import Path
 from typing import Any, Sequence
 
+import jax
 import numpy as np
 
-from sewer_jax.config import Config, ReportConfig
+from sewer_jax.config import DEFECT_CLASSES, Config, ReportConfig
 from sewer_jax.geometry import WallGrid, clock_hour
 from sewer_jax.io import atomic_write_json, atomic_write_text
 from sewer_jax.report.codes import Geometry, assign_codes
@@ -235,14 +237,23 @@ def _wall_positions(measured: Sequence[_Measured], grid: WallGrid
                     ) -> tuple[np.ndarray, np.ndarray]:
     """``z [n, 2]`` (outer edges of the first and last rows, m) and ``theta [n, 2]`` (clock
     angles of the first and last columns, rad; 0 for a full ring) of every object, from the
-    grid in one vectorised call each."""
+    grid in one vectorised call each, in float64: float32 is off by micrometres 100 m down the
+    pipe and puts a column at an exact half hour a hair anticlockwise of it."""
     rows = np.array([(m.row_start - 0.5, m.row_end + 0.5) for m in measured], np.float64)
     cols = np.array([(m.col_start, m.col_start + m.col_span - 1) for m in measured], np.float64)
-    _, z = grid.coords_of(rows, np.zeros_like(rows))
-    theta, _ = grid.coords_of(np.zeros_like(cols), cols)
+    with jax.enable_x64(True):
+        _, z = grid.coords_of(rows, np.zeros_like(rows))
+        theta, _ = grid.coords_of(np.zeros_like(cols), cols)
+        z, theta = np.asarray(z, np.float64), np.asarray(theta, np.float64)
     full_ring = np.array([m.col_span == grid.cols for m in measured])
-    theta = np.where(full_ring[:, None], 0.0, np.asarray(theta, np.float64))
-    return np.asarray(z, np.float64).reshape(-1, 2), theta.reshape(-1, 2)
+    theta = np.where(full_ring[:, None], 0.0, theta)
+    return z.reshape(-1, 2), theta.reshape(-1, 2)
+
+
+def is_continuous_defect(class_name: str, length_m: float, cfg: ReportConfig) -> bool:
+    """SPEC §6: a defect longer than ``cfg.continuous_m`` along the pipe is continuous; a long
+    landmark (a manhole's opening, a connection met at a slant) is still one landmark."""
+    return class_name in DEFECT_CLASSES and length_m > cfg.continuous_m
 
 
 def _near_joint(z: np.ndarray, is_joint: np.ndarray, distance_m: float) -> np.ndarray:
@@ -317,7 +328,8 @@ def split_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: 
             class_name=m.class_name, code_en13508=codes.en13508, code_pacp=codes.pacp,
             z_start_m=z_start, z_end_m=z_end, length_m=z_end - z_start,
             clock_from=int(hours[k, 0]), clock_to=int(hours[k, 1]), area_cm2=area_cm2,
-            continuous=(z_end - z_start) > cfg.continuous_m, confidence=m.confidence,
+            continuous=is_continuous_defect(m.class_name, z_end - z_start, cfg),
+            confidence=m.confidence,
             at_joint=bool(at_joint[k]), clock_from_deg=float(degrees[k, 0]),
             clock_to_deg=float(degrees[k, 1]), description=codes.description,
             crack_width_mm=m.crack_width_mm, row_start=m.row_start, row_end=m.row_end,
