@@ -174,6 +174,9 @@ def cmd_evaluate_poses(args) -> int:
     estimate = io.read_poses_csv(args.estimate, expected_count=len(truth))
     if len(truth) < 2:
         raise InputError("need at least two frames to compare paths", file=args.truth)
+    sections_file = args.truth.parent / "sections.json"
+    # A synthetic truth: its pipe sections may be displaced. Read before anything is printed.
+    sections = io.read_truth_sections(sections_file) if sections_file.is_file() else None
     summary = pose_errors(estimate, truth).summary()
     print(f"{summary['frames']} frames over {summary['distance_m']:.2f} m (gauge-aligned)")
     print(f"{'':10s} {'median':>10s} {'max':>10s}")
@@ -181,9 +184,7 @@ def cmd_evaluate_poses(args) -> int:
                              ("rotation", "rotation_deg", "deg")):
         print(f"{label:10s} {summary[key + '_median']:10.3f} {summary[key + '_max']:10.3f} {unit}")
     print(f"axial error at most {summary['axial_percent_of_distance_max']:.3f} % of the distance")
-    sections_file = args.truth.parent / "sections.json"
-    if sections_file.is_file():  # a synthetic truth: its pipe sections may be displaced
-        sections = io.read_truth_sections(sections_file)
+    if sections is not None:
         local = pose_errors(estimate, local_axis_truth(truth, sections)).summary()
         print(f"relative to the local pipe axis ({sections_file.name}): lateral median "
               f"{local['lateral_mm_median']:.3f} mm, max {local['lateral_mm_max']:.3f} mm")
@@ -391,7 +392,12 @@ def cmd_model_info(args) -> int:
 def cmd_info(args) -> int:
     from sewer_jax import io
 
+    _config(args)  # a bad --config or --set is found now, not an hour into a run
     inspection = io.load_inspection(args.inspection)
+    # Decoding every frame would take as long as reading the run; the first and the last
+    # find a folder of the wrong camera, a wrong pattern or a truncated copy.
+    for index in sorted({0, inspection.frame_count - 1}):
+        inspection.frames.read(index)
     camera = inspection.camera
     print(f"inspection  {inspection.root}")
     print(f"camera      {camera.model}, {camera.width}x{camera.height} px, circle "
@@ -622,7 +628,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_options(model_info)
     model_info.set_defaults(run=cmd_model_info)
 
-    info = commands.add_parser("info", help="validate an inspection folder and summarise it")
+    info = commands.add_parser(
+        "info", help="validate an inspection folder and summarise it",
+        description="Check INSPECTION's inspection.json, that every frame is there, that the "
+                    "first and last decode at the camera's size, and the configuration given; "
+                    "print a summary.")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)
     _add_config_options(info)
     info.set_defaults(run=cmd_info)

@@ -146,6 +146,16 @@ def test_bad_inspection_folders_give_one_clear_line(inspection, tmp_path, capsys
     one_line_error(code, err, "does-not-exist")
 
 
+def test_info_decodes_the_ends_and_checks_the_config(inspection, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(inspection, broken)
+    (broken / "frames" / "00005.jpg").write_bytes(b"\xff\xd8 this is not a JPEG at all")
+    code, _, err = run(capsys, "info", broken)
+    one_line_error(code, err, "00005.jpg", "decode")
+    code, _, err = run(capsys, "info", inspection, "--set", "unroll.colz=600")
+    one_line_error(code, err, "unroll.colz")
+
+
 def test_bad_poses_and_config_give_one_clear_line(inspection, tmp_path, capsys):
     short = tmp_path / "short.csv"
     lines = (inspection / "truth" / "poses.csv").read_text().splitlines()

@@ -85,9 +85,13 @@ def test_truth_relative_to_displaced_pipe_sections(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["lateral_mm_max"] == pytest.approx(5.0, abs=0.01)
     assert report["local_axis"]["lateral_mm_max"] < 1e-6
-    (tmp_path / "sections.json").write_text(json.dumps({"sections": []}))
-    assert main(["evaluate-poses", str(tmp_path / "est.csv"), str(tmp_path / "poses.csv")]) == 2
-    assert "sections.json" in capsys.readouterr().err
+    for broken, key in (([], "sections"), ([{"axis_offset_mm": [1.0, 0.0]}], "sections[0]"),
+                        ([{"z0_m": 1.0, "z1_m": 0.5, "axis_offset_mm": [0, 0]}], "sections[0]")):
+        (tmp_path / "sections.json").write_text(json.dumps({"sections": broken}))
+        assert main(["evaluate-poses", str(tmp_path / "est.csv"), str(tmp_path / "poses.csv")]) == 2
+        out, err = capsys.readouterr()
+        assert f"sections.json: {key}: " in err and "Traceback" not in err
+        assert out == ""  # nothing printed before the inputs were all read
 
 
 def test_section_axes_follow_the_painted_offsets():

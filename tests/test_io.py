@@ -713,7 +713,7 @@ class TestPoses:
         poses, _ = random_poses(39)
         path = sio.write_poses_csv(tmp_path / "poses.csv", poses)
         raises_input(lambda: sio.read_poses_csv(path, expected_count=40), str(path),
-                     "poses.csv has 39 rows, the inspection has 40 frames")
+                     "39 rows, expected 40: one per frame")
         assert len(sio.read_poses_csv(path, expected_count=39)) == 39
 
 

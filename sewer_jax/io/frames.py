@@ -130,7 +130,7 @@ class PatternFrames(FrameSource):
             path = self.path(index)
             try:
                 stat = os.stat(path)
-            except OSError:
+            except (OSError, ValueError):  # ValueError: a NUL byte in the pattern
                 raise InputError(f"frame {index} of {self.count} is missing", file=path,
                                  key="frames.pattern") from None
             if not os.path.isfile(path) or stat.st_size == 0:

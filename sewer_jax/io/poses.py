@@ -113,8 +113,8 @@ def read_poses_csv(path: str | PathLike, expected_count: int | None = None) -> P
     values = np.array([_parse_row(cells, k, file=file) for k, cells in enumerate(rows)],
                       np.float64)
     if expected_count is not None and len(values) != expected_count:
-        raise InputError(f"{file.name} has {len(values)} rows, the inspection has "
-                         f"{expected_count} frames", file=file)
+        raise InputError(f"{len(values)} rows, expected {expected_count}: one per frame",
+                         file=file)
     with jax.enable_x64(True):
         R = np.asarray(quaternion_to_matrix(jnp.asarray(values[:, 3:])))
     return Pose(R=R, t=values[:, :3].copy())
@@ -130,10 +130,14 @@ def read_truth_sections(path: str | PathLike) -> list[dict]:
         raise InputError("expected a non-empty list of sections", file=path, key="sections")
     for index, section in enumerate(sections):
         offset = section.get("axis_offset_mm") if isinstance(section, dict) else None
+        ends = [section.get(k, "missing") if isinstance(section, dict) else "missing"
+                for k in ("z0_m", "z1_m")]
         if not (isinstance(offset, list) and len(offset) == 2
                 and all(isinstance(v, (int, float)) for v in offset)
-                and all(section.get(k) is None or isinstance(section.get(k), (int, float))
-                        for k in ("z0_m", "z1_m"))):
-            raise InputError("expected {z0_m, z1_m, axis_offset_mm: [x, y]}", file=path,
+                and all(end is None or isinstance(end, (int, float)) for end in ends)):
+            raise InputError("expected {z0_m, z1_m, axis_offset_mm: [x, y]} (z0_m/z1_m null "
+                             "at an open end)", file=path, key=f"sections[{index}]")
+        if None not in ends and not ends[0] < ends[1]:
+            raise InputError(f"z0_m {ends[0]} is not before z1_m {ends[1]}", file=path,
                              key=f"sections[{index}]")
     return sections
