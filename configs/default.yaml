@@ -192,7 +192,7 @@ train:
   loss: bootstrapped
   # fraction of pixels per image the bootstrapped loss keeps (the paper's 10 %)
   bootstrap_fraction: 0.1
-  # network input rows, cols (multiples of 16; chunks are resized to this)
+  # network input rows, cols (multiples of 16, rows = cols / 2 like the 600 × 1200 chunks, which are resized to this)
   size: [256, 512]
   # circular padding around the pipe in every convolution
   wrap: true

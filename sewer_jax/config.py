@@ -351,8 +351,9 @@ class TrainConfig(Section):
         "bootstrapped", "bootstrapped: mean cross-entropy of each image's hardest pixels")
     bootstrap_fraction: float = option(0.10, "fraction of pixels per image the bootstrapped "
                                              "loss keeps (the paper's 10 %)", gt=0, le=1)
-    size: tuple[int, int] = option((256, 512), "network input rows, cols (multiples of 16; "
-                                               "chunks are resized to this)", gt=0)
+    size: tuple[int, int] = option((256, 512), "network input rows, cols (multiples of 16, "
+                                               "rows = cols / 2 like the 600 × 1200 chunks, "
+                                               "which are resized to this)", gt=0)
     wrap: bool = option(True, "circular padding around the pipe in every convolution")
     per_image_statistics: bool = option(
         True, "batch norm normalises each image by its own statistics, in training and "

@@ -149,6 +149,25 @@ def test_segment_run_follows_the_mosaic_sections(tmp_path, segmenter):
     assert "value / 255" in meta["confidence"]
 
 
+def test_a_run_cut_short_leaves_no_outputs_of_the_last_one(tmp_path, segmenter, monkeypatch):
+    mosaic = textured_mosaic(200, seed=6)
+    io.write_mosaic(tmp_path, mosaic, WallGrid.for_pipe(300.0, rows=200), 300.0)
+    infer.segment_run(tmp_path, model=segmenter, batch=2)
+    assert all((tmp_path / f"{stem}.json").is_file() for stem in infer.OUTPUT_STEMS)
+    write_mosaic = io.write_mosaic
+
+    def stopped_at_the_overlay(out_dir, array, *args, stem="mosaic", **kwargs):
+        if stem == "overlay":
+            raise KeyboardInterrupt
+        return write_mosaic(out_dir, array, *args, stem=stem, **kwargs)
+
+    monkeypatch.setattr(io, "write_mosaic", stopped_at_the_overlay)
+    with pytest.raises(KeyboardInterrupt):
+        infer.segment_run(tmp_path, model=segmenter, batch=2)
+    assert (tmp_path / "labels.json").is_file()
+    assert not (tmp_path / "overlay.json").exists() and not (tmp_path / "confidence.json").exists()
+
+
 # ---------------------------------------------------------------------- the command line
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):

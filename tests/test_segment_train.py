@@ -328,5 +328,6 @@ def test_cli_train_reports_a_missing_dataset(tmp_path, capsys):
     assert main(["train", str(config)]) == 2
     assert "dataset folder not found" in capsys.readouterr().err
     assert MODEL_FILE not in [p.name for p in tmp_path.rglob("*")]
-    assert main(["train", str(config), "--set", "train.size=[250, 500]"]) == 2
-    assert "train.size" in capsys.readouterr().err
+    for stretched_or_unaligned in ("[250, 500]", "[256, 256]", "[128, 512]"):
+        assert main(["train", str(config), "--set", f"train.size={stretched_or_unaligned}"]) == 2
+        assert "train.size" in capsys.readouterr().err

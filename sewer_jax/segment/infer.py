@@ -380,6 +380,9 @@ def _section_rows(meta: dict) -> int | None:
     return int(sections[0]["rows"]) if sections else None
 
 
+OUTPUT_STEMS = ("labels", "overlay", "confidence")  # what segment_run writes
+
+
 def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = None, *,
                 model=None, tile_rows: int = DEFAULT_TILE_ROWS,
                 overlap_rows: int = DEFAULT_OVERLAP_ROWS, batch: int = DEFAULT_BATCH,
@@ -417,6 +420,10 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
         return io.write_mosaic(run_dir, array, grid, diameter_mm, stem=stem,
                                section_rows=section_rows, extra={**about, **extra})
 
+    # The three are one result: a run cut short between them must not leave the new labels
+    # beside the last run's confidence, so every old index goes before the first new file.
+    for stem in OUTPUT_STEMS:
+        (run_dir / f"{stem}.json").unlink(missing_ok=True)
     files = write("labels", labels)
     files += write("overlay", overlay(mosaic, labels, overlay_alpha), overlay_alpha=overlay_alpha)
     files += write("confidence", np.round(confidence * 255).astype(np.uint8),

@@ -419,6 +419,13 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     if any(n % FRRN.total_stride for n in cfg.size):
         raise InputError(f"network input {list(cfg.size)} must be multiples of "
                          f"{FRRN.total_stride} (the FRRN's total stride)", key="train.size")
+    chunk_rows, chunk_cols = seg_data.CHUNK_SIZE
+    if abs(cfg.size[0] - cfg.size[1] * chunk_rows / chunk_cols) >= FRRN.total_stride:
+        # Inference scales a mosaic's rows like its columns (its pixels are square on the
+        # wall), so a network trained on stretched chunks would see other shapes there.
+        raise InputError(f"network input {list(cfg.size)} must keep the chunks' {chunk_rows} "
+                         f"× {chunk_cols} shape (rows = cols × {chunk_rows / chunk_cols:g}, "
+                         f"e.g. [256, 512])", key="train.size")
     train_set = seg_data.SegmentationDataset(cfg.dataset, "train")
     val_set = seg_data.SegmentationDataset(cfg.dataset, "val")  # checked before training
     run_dir.mkdir(parents=True, exist_ok=True)
