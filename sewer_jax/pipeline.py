@@ -31,6 +31,9 @@ class UnrollResult:
     seen_fraction: float
 
 
+ESTIMATE_RECORDS = ("path.png", "tracking.json")  # what estimating poses writes beside them
+
+
 def resolve_poses(inspection: io.Inspection, poses: str | Path, config: Config | None = None,
                   out_dir: str | Path | None = None, progress: Progress | None = None
                   ) -> tuple[Pose, str]:
@@ -38,12 +41,16 @@ def resolve_poses(inspection: io.Inspection, poses: str | Path, config: Config |
     poses.csv path → ``(poses, description)``.
 
     Estimating also writes ``path.png`` (the path against the axis assumption, and the truth
-    for a synthetic inspection) and ``tracking.json`` (per-frame quality) to ``out_dir``.
+    for a synthetic inspection) and ``tracking.json`` (per-frame quality) to ``out_dir``;
+    another source removes an earlier estimate's from it.
     """
-    if str(poses) == "axis":
-        return axis_poses(inspection.frame_count, inspection.spacing_mm / 1000.0), "axis"
     if str(poses) == "estimated":
         return estimate_and_report(inspection, config or Config(), out_dir, progress), "estimated"
+    if out_dir is not None:  # an earlier estimate's records would describe other poses
+        for record in ESTIMATE_RECORDS:
+            (Path(out_dir) / record).unlink(missing_ok=True)
+    if str(poses) == "axis":
+        return axis_poses(inspection.frame_count, inspection.spacing_mm / 1000.0), "axis"
     path = Path(poses)
     loaded = io.read_poses_csv(path, expected_count=inspection.frame_count)
     check_poses_inside_pipe(loaded, inspection, str(path))

@@ -5,24 +5,28 @@ atomically (SPEC §4). ``run.json`` in the folder records which stages finished,
 took and what they ran on (the inspection and the configuration). Running again on the same
 folder reuses every finished stage and continues with the first unfinished one, so an
 interrupted run (a crash, Ctrl-C, a lost session) resumes where it stopped; a different
-inspection, configuration, pose source or model starts the run afresh.
+inspection (``inspection.json``, the frame files' sizes and times), configuration, pose
+source, poses file or model file (by their bytes, not their names) starts the run afresh.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from os import PathLike
 from pathlib import Path
 from typing import Callable
 
 from sewer_jax import __version__, io
+from sewer_jax.io.atomic import remove_interrupted_writes
 from sewer_jax.config import Config, config_to_dict
 from sewer_jax.errors import InputError
-from sewer_jax.io._common import read_json_object
+from sewer_jax.io._common import read_bytes, read_json_object
 from sewer_jax.pipeline import resolve_poses, run_unroll
 
 RUN_JSON = "run.json"
+POSE_SOURCES = ("estimated", "axis")  # the sources that are not a file
 ProgressFactory = Callable[[str, str], Callable[[int, int], None]]
 
 
@@ -36,12 +40,35 @@ class RunResult:
     reused: tuple[str, ...]     # stages finished by an earlier run
 
 
+def _content(path: Path, what: str) -> dict:
+    """A file named by its place and its bytes: the same path may hold another file later."""
+    digest = hashlib.sha256(read_bytes(path, what=what)).hexdigest()
+    return {"file": str(path.resolve()), "sha256": digest}
+
+
+def _frames_stamp(frames: io.FrameSource) -> str:
+    """The frame files' names, sizes and modification times, hashed: reading every frame's
+    bytes would cost as much as a stage, and a copied-over or re-rendered frame changes its
+    time."""
+    digest = hashlib.sha256()
+    for path in frames.files():
+        stat = path.stat()
+        digest.update(f"{path.name}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+    return digest.hexdigest()
+
+
 def _identity(inspection: io.Inspection, config: Config, poses: str,
               checkpoint: str | PathLike | None) -> dict:
     """What the stages' outputs depend on: a run folder made from anything else is stale."""
-    return {"inspection": str(inspection.root.resolve()), "poses": str(poses),
-            "checkpoint": None if checkpoint is None else str(Path(checkpoint).resolve()),
-            "config": config_to_dict(config)}
+    from sewer_jax.segment.checkpoint import shipped_checkpoint
+
+    model = Path(checkpoint) if checkpoint is not None else shipped_checkpoint()
+    return {"inspection": str(inspection.root.resolve()),
+            "inspection_json": _content(inspection.json_path, "inspection")["sha256"],
+            "frames": _frames_stamp(inspection.frames),
+            "poses": (str(poses) if str(poses) in POSE_SOURCES
+                      else _content(Path(poses), "poses file")),
+            "checkpoint": _content(model, "model file"), "config": config_to_dict(config)}
 
 
 def _load_state(path: Path, identity: dict) -> dict:
@@ -75,6 +102,10 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     state = _load_state(state_file, _identity(inspection, config, poses, checkpoint))
     done = state["stages"]
     reporter = progress or (lambda stage, unit: None)
+    remove_interrupted_writes(out)
+
+    def record():
+        io.atomic_write_json(state_file, {**state, "sewer_jax_version": __version__})
 
     def estimate():
         resolved, _ = resolve_poses(inspection, poses, config, out,
@@ -106,14 +137,17 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
             reused.append(stage)
             log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")
             continue
-        # Everything after a stage that runs again depends on it: forget those.
+        # Everything after a stage that runs again depends on it: forget those, on disk too
+        # before the stage overwrites anything, so a run cut short in it (or a new identity's
+        # first stage) never leaves a record of outputs that are no longer there.
         for later in list(stages)[list(stages).index(stage):]:
             done.pop(later, None)
+        record()
         started = time.perf_counter()
         step()
         seconds[stage] = time.perf_counter() - started
         done[stage] = {"seconds": seconds[stage], "output": output}
-        io.atomic_write_json(state_file, {**state, "sewer_jax_version": __version__})
+        record()
         log(f"{stage}: {seconds[stage]:.1f} s")
     return RunResult(out_dir=out, report_html=out / "report.html", seconds=seconds,
                      reused=tuple(reused))

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 
 import pytest
 from flax import nnx
 
+from sewer_jax import io
 from sewer_jax.cli import main
+from sewer_jax.geometry import Pose
 from sewer_jax.segment import checkpoint, frrn
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 
@@ -78,3 +82,65 @@ def test_run_rejects_a_broken_inspection(tmp_path, capsys):
     (tmp_path / "pipe" / "inspection.json").write_text('{"format": "sewer-jax/inspection@1"}')
     assert main(["run", str(tmp_path / "pipe"), "--out", str(tmp_path / "out")]) == 2
     assert "inspection.json" in capsys.readouterr().err
+
+
+def test_a_stage_that_runs_again_is_forgotten_before_it_writes(inspection, tiny_model, tmp_path,
+                                                                monkeypatch, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    # An earlier estimate's records, and a write that a SIGKILL cut off before its rename.
+    for leftover in ("path.png", "tracking.json", ".report.html.k3j4h5g6.tmp"):
+        (out / leftover).write_bytes(b"old")
+    poses = tmp_path / "poses.csv"
+    poses.write_bytes((inspection / "truth" / "poses.csv").read_bytes())
+    args = ["run", str(inspection), "--out", str(out), "--poses", str(poses),
+            "--checkpoint", str(tiny_model), *FAST]
+    assert main(args) == 0
+    assert not (out / "tracking.json").exists() and not (out / ".report.html.k3j4h5g6.tmp").exists()
+    assert (out / "path.png").read_bytes() != b"old"  # the report draws these poses instead
+
+    import sewer_jax.segment.infer as infer
+
+    def cut_short(run_dir, *_, **__):
+        (run_dir / "labels.json").write_text("{}")  # part of the outputs, then Ctrl-C
+        raise KeyboardInterrupt
+    (out / "labels.json").unlink()  # the way to have a run segment again
+    with monkeypatch.context() as patch:
+        patch.setattr(infer, "segment_run", cut_short)
+        assert main(args) == 130
+    assert set(json.loads((out / "run.json").read_text())["stages"]) == {"poses", "mosaic"}
+    capsys.readouterr()
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "mosaic: reused" in err and "labels: reused" not in err and "report: reused" not in err
+
+    # The same path holding other poses is another run.
+    moved = io.read_poses_csv(poses)
+    io.write_poses_csv(poses, Pose(moved.R, moved.t + [0.001, 0.0, 0.0]))
+    assert main(args) == 0
+    assert "reused" not in capsys.readouterr().err
+
+
+def test_the_identity_follows_the_files_not_their_names(inspection, tiny_model, tmp_path):
+    from sewer_jax.config import Config
+    from sewer_jax.run import _identity
+
+    copy = tmp_path / "pipe"
+    shutil.copytree(inspection, copy)
+    model = tmp_path / "model.frrn"
+    shutil.copyfile(tiny_model, model)
+
+    def identity():
+        return _identity(io.load_inspection(copy), Config(), "estimated", model)
+
+    first = identity()
+    assert identity() == first
+    frame = copy / "frames" / "00002.jpg"
+    os.utime(frame, ns=(frame.stat().st_atime_ns, frame.stat().st_mtime_ns + 10**9))
+    assert identity()["frames"] != first["frames"]
+    meta = json.loads((copy / "inspection.json").read_text())
+    meta["pipe"]["diameter_mm"] += 50
+    (copy / "inspection.json").write_text(json.dumps(meta))
+    assert identity()["inspection_json"] != first["inspection_json"]
+    model.write_bytes(model.read_bytes() + b"\0")
+    assert identity()["checkpoint"] != first["checkpoint"]

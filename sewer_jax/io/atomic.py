@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import tempfile
 from os import PathLike
 from pathlib import Path
@@ -57,6 +58,22 @@ def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
         raise
     _fsync_folder(path.parent)
     return path
+
+
+_TEMPORARY_NAME = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")  # atomic_write_bytes' own names
+
+
+def remove_interrupted_writes(folder: str | PathLike) -> list[Path]:
+    """Remove the temporary files that writes into ``folder`` killed before their rename left
+    behind (a SIGKILL or a power cut runs no clean-up); returns them. Call it only where no
+    other process is writing into ``folder``."""
+    removed = []
+    for path in Path(folder).glob(".*.tmp"):
+        if _TEMPORARY_NAME.fullmatch(path.name) and path.is_file():
+            with contextlib.suppress(OSError):
+                path.unlink()
+                removed.append(path)
+    return removed
 
 
 def atomic_write_text(path: str | PathLike, text: str) -> Path:

@@ -41,6 +41,10 @@ class FrameSource(abc.ABC):
     def name(self, index: int) -> str:
         """How error messages refer to frame ``index`` (a path, or ``video.mp4#17``)."""
 
+    @abc.abstractmethod
+    def files(self) -> list[Path]:
+        """The files the frames are read from (for telling whether they changed)."""
+
     # -------------------------------------------------------------- sequence protocol
     def __len__(self) -> int:
         return self.count
@@ -124,6 +128,9 @@ class PatternFrames(FrameSource):
     def name(self, index: int) -> str:
         return str(self.path(index))
 
+    def files(self) -> list[Path]:
+        return [self.path(index) for index in range(self.count)]
+
     def check(self) -> None:
         """Every frame file exists and is non-empty (decoding is left to :meth:`read`)."""
         for index in range(self.count):
@@ -176,6 +183,9 @@ class VideoFrames(FrameSource):
 
     def name(self, index: int) -> str:
         return f"{self.path}#{index}"
+
+    def files(self) -> list[Path]:
+        return [self.path]
 
     def close(self) -> None:
         if self._capture is not None:
