@@ -5,8 +5,11 @@ atomically (SPEC §4). ``run.json`` in the folder records which stages finished,
 took and what they ran on (the inspection and the configuration). Running again on the same
 folder reuses every finished stage and continues with the first unfinished one, so an
 interrupted run (a crash, Ctrl-C, a lost session) resumes where it stopped; a different
-inspection (``inspection.json``, the frame files' sizes and times), configuration, pose
-source, poses file or model file (by their bytes, not their names) starts the run afresh.
+input redoes the stages that read it and every stage after them: the inspection
+(``inspection.json``, the frame files' sizes and times), the pose source or poses file and the
+``tracking`` settings for the poses; ``unroll`` and ``stitch`` for the mosaic; the model file
+and ``segment`` for the labels; ``report`` for the report. Files are told by their bytes (or,
+for frames, size and time), not their names.
 """
 
 from __future__ import annotations
@@ -57,29 +60,52 @@ def _frames_stamp(frames: io.FrameSource) -> str:
     return digest.hexdigest()
 
 
-def _identity(inspection: io.Inspection, config: Config, poses: str,
-              checkpoint: str | PathLike | None) -> dict:
-    """What the stages' outputs depend on: a run folder made from anything else is stale."""
+def _inputs(inspection: io.Inspection, config: Config, poses: str,
+            checkpoint: str | PathLike | None) -> dict:
+    """Everything a stage's outputs may depend on, by name (see ``STAGE_INPUTS``)."""
     from sewer_jax.segment.checkpoint import shipped_checkpoint
 
     model = Path(checkpoint) if checkpoint is not None else shipped_checkpoint()
-    return {"inspection": str(inspection.root.resolve()),
-            "inspection_json": _content(inspection.json_path, "inspection")["sha256"],
-            "frames": _frames_stamp(inspection.frames),
+    sections = config_to_dict(config)
+    return {"inspection": {"folder": str(inspection.root.resolve()),
+                           "inspection_json": _content(inspection.json_path,
+                                                       "inspection")["sha256"],
+                           "frames": _frames_stamp(inspection.frames)},
             "poses": (str(poses) if str(poses) in POSE_SOURCES
                       else _content(Path(poses), "poses file")),
-            "checkpoint": _content(model, "model file"), "config": config_to_dict(config)}
+            "checkpoint": _content(model, "model file"),
+            # poses read from a file owe nothing to the tracking settings
+            "config.tracking": sections["tracking"] if str(poses) == "estimated" else None,
+            **{f"config.{name}": sections[name] for name in ("unroll", "stitch", "segment",
+                                                             "report")}}
 
 
-def _load_state(path: Path, identity: dict) -> dict:
-    if path.is_file():
-        try:
-            state = read_json_object(path)
-        except InputError:  # a damaged record only costs a fresh run
-            state = {}
-        if state.get("identity") == identity:
-            return state
-    return {"identity": identity, "stages": {}}
+# What each stage reads besides the outputs of the stages before it (whose own inputs it
+# therefore shares): changing a report threshold redoes the report, not the poses.
+STAGE_INPUTS = {"poses": ("inspection", "poses", "config.tracking"),
+                "mosaic": ("config.unroll", "config.stitch"),
+                "labels": ("checkpoint", "config.segment"),
+                "report": ("config.report",)}
+
+
+def _stage_inputs(inputs: dict) -> dict[str, dict]:
+    """Each stage's inputs with those of the stages before it."""
+    cumulative, names = {}, []
+    for stage, own in STAGE_INPUTS.items():
+        names += own
+        cumulative[stage] = {name: inputs[name] for name in names}
+    return cumulative
+
+
+def _load_stages(path: Path) -> dict:
+    """The finished stages recorded in ``run.json`` (none for a missing or damaged one)."""
+    if not path.is_file():
+        return {}
+    try:
+        stages = read_json_object(path).get("stages")
+    except InputError:  # a damaged record only costs a fresh run
+        return {}
+    return stages if isinstance(stages, dict) else {}
 
 
 def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: Config, *,
@@ -99,13 +125,13 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     state_file = out / RUN_JSON
-    state = _load_state(state_file, _identity(inspection, config, poses, checkpoint))
-    done = state["stages"]
+    needs = _stage_inputs(_inputs(inspection, config, poses, checkpoint))
+    done = _load_stages(state_file)
     reporter = progress or (lambda stage, unit: None)
     remove_interrupted_writes(out)
 
-    def record():
-        io.atomic_write_json(state_file, {**state, "sewer_jax_version": __version__})
+    def save_state():
+        io.atomic_write_json(state_file, {"stages": done, "sewer_jax_version": __version__})
 
     def estimate():
         resolved, _ = resolve_poses(inspection, poses, config, out,
@@ -131,23 +157,24 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
               "labels": ("labels.json", labels), "report": ("report.html", report)}
     seconds, reused = {}, []
     for stage, (output, step) in stages.items():
-        finished = stage in done and (out / output).is_file()
-        if finished:
-            seconds[stage] = float(done[stage]["seconds"])
+        record = done.get(stage)
+        if (isinstance(record, dict) and record.get("inputs") == needs[stage]
+                and isinstance(record.get("seconds"), (int, float)) and (out / output).is_file()):
+            seconds[stage] = float(record["seconds"])
             reused.append(stage)
             log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")
             continue
         # Everything after a stage that runs again depends on it: forget those, on disk too
-        # before the stage overwrites anything, so a run cut short in it (or a new identity's
-        # first stage) never leaves a record of outputs that are no longer there.
+        # before the stage overwrites anything, so a run cut short in it never leaves a record
+        # of outputs that are no longer there.
         for later in list(stages)[list(stages).index(stage):]:
             done.pop(later, None)
-        record()
+        save_state()
         started = time.perf_counter()
         step()
         seconds[stage] = time.perf_counter() - started
-        done[stage] = {"seconds": seconds[stage], "output": output}
-        record()
+        done[stage] = {"seconds": seconds[stage], "output": output, "inputs": needs[stage]}
+        save_state()
         log(f"{stage}: {seconds[stage]:.1f} s")
     return RunResult(out_dir=out, report_html=out / "report.html", seconds=seconds,
                      reused=tuple(reused))

@@ -71,10 +71,14 @@ def test_run_writes_every_output_and_resumes_after_an_interruption(inspection, t
     seconds = re.search(r"processing time</th><td>([\d.]+) s", html)
     assert seconds and float(seconds.group(1)) >= stages["mosaic"]["seconds"] - 0.05
 
-    # A changed configuration is a different run: nothing is reused.
+    # A changed setting redoes the stage that reads it and those after it, no more.
     capsys.readouterr()
     assert main(args + ["--set", "report.continuous_m=0.5"]) == 0
-    assert "reused" not in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "labels: reused" in err and "report: reused" not in err
+    assert main([a.replace("unroll.cols=300", "unroll.cols=240") for a in args]) == 0
+    err = capsys.readouterr().err
+    assert "poses: reused" in err and "mosaic: reused" not in err and "labels: reused" not in err
 
 
 def test_run_rejects_a_broken_inspection(tmp_path, capsys):
@@ -123,24 +127,24 @@ def test_a_stage_that_runs_again_is_forgotten_before_it_writes(inspection, tiny_
 
 def test_the_identity_follows_the_files_not_their_names(inspection, tiny_model, tmp_path):
     from sewer_jax.config import Config
-    from sewer_jax.run import _identity
+    from sewer_jax.run import _inputs
 
     copy = tmp_path / "pipe"
     shutil.copytree(inspection, copy)
     model = tmp_path / "model.frrn"
     shutil.copyfile(tiny_model, model)
 
-    def identity():
-        return _identity(io.load_inspection(copy), Config(), "estimated", model)
+    def inputs():
+        return _inputs(io.load_inspection(copy), Config(), "estimated", model)
 
-    first = identity()
-    assert identity() == first
+    first = inputs()
+    assert inputs() == first
     frame = copy / "frames" / "00002.jpg"
     os.utime(frame, ns=(frame.stat().st_atime_ns, frame.stat().st_mtime_ns + 10**9))
-    assert identity()["frames"] != first["frames"]
+    assert inputs()["inspection"]["frames"] != first["inspection"]["frames"]
     meta = json.loads((copy / "inspection.json").read_text())
     meta["pipe"]["diameter_mm"] += 50
     (copy / "inspection.json").write_text(json.dumps(meta))
-    assert identity()["inspection_json"] != first["inspection_json"]
+    assert inputs()["inspection"]["inspection_json"] != first["inspection"]["inspection_json"]
     model.write_bytes(model.read_bytes() + b"\0")
-    assert identity()["checkpoint"] != first["checkpoint"]
+    assert inputs()["checkpoint"] != first["checkpoint"]
