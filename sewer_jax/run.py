@@ -120,7 +120,7 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     """
     from sewer_jax.report.run import report_run
     from sewer_jax.segment.cleanup import OpeningCleanup
-    from sewer_jax.segment.infer import segment_run
+    from sewer_jax.segment.infer import OUTPUT_STEMS, segment_run
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -152,14 +152,24 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     def report():
         report_run(out, inspection_dir=inspection.root, config=config)
 
-    # Each stage, in order, with the file whose presence shows it finished.
-    stages = {"poses": ("poses.csv", estimate), "mosaic": ("mosaic.json", mosaic),
-              "labels": ("labels.json", labels), "report": ("report.html", report)}
+    def files_present(*names: str) -> Callable[[], bool]:
+        return lambda: all((out / name).is_file() for name in names)
+
+    def mosaics_whole(*stems: str) -> Callable[[], bool]:
+        return lambda: all(io.mosaic_is_whole(out, stem) for stem in stems)
+
+    # Each stage, in order, with its main output and a check that all its outputs are there
+    # (a user may have deleted one to have it made again).
+    stages = {"poses": ("poses.csv", files_present("poses.csv"), estimate),
+              "mosaic": ("mosaic.json", mosaics_whole("mosaic"), mosaic),
+              "labels": ("labels.json", mosaics_whole(*OUTPUT_STEMS), labels),
+              "report": ("report.html", files_present("report.html", "observations.csv",
+                                                      "observations.json"), report)}
     seconds, reused = {}, []
-    for stage, (output, step) in stages.items():
+    for stage, (output, outputs_present, step) in stages.items():
         record = done.get(stage)
         if (isinstance(record, dict) and record.get("inputs") == needs[stage]
-                and isinstance(record.get("seconds"), (int, float)) and (out / output).is_file()):
+                and isinstance(record.get("seconds"), (int, float)) and outputs_present()):
             seconds[stage] = float(record["seconds"])
             reused.append(stage)
             log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")

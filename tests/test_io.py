@@ -227,6 +227,20 @@ class TestMosaic:
         np.testing.assert_array_equal(back, image)
         assert back_grid == grid and meta == index
 
+    def test_a_mosaic_is_whole_while_every_file_its_index_names_is_there(self, tmp_path):
+        image = random_frame(14, (25, 12, 3))
+        assert not sio.mosaic_is_whole(tmp_path)
+        sio.write_mosaic(tmp_path, image, make_grid(25), 300.0, section_rows=10)
+        assert sio.mosaic_is_whole(tmp_path) and not sio.mosaic_is_whole(tmp_path, "labels")
+        (tmp_path / "mosaic-001.json").unlink()
+        assert not sio.mosaic_is_whole(tmp_path)
+        sio.write_mosaic(tmp_path, image, make_grid(25), 300.0)
+        assert sio.mosaic_is_whole(tmp_path)
+        (tmp_path / "mosaic.png").unlink()
+        assert not sio.mosaic_is_whole(tmp_path)
+        (tmp_path / "mosaic.json").write_text("{not json")
+        assert not sio.mosaic_is_whole(tmp_path)
+
     def test_stale_files_of_other_layout_are_removed(self, tmp_path):
         image = random_frame(13, (25, 12, 3))
         sio.write_mosaic(tmp_path, image, make_grid(25), 300.0, section_rows=10)

@@ -117,6 +117,10 @@ def test_a_stage_that_runs_again_is_forgotten_before_it_writes(inspection, tiny_
     assert main(args) == 0
     err = capsys.readouterr().err
     assert "mosaic: reused" in err and "labels: reused" not in err and "report: reused" not in err
+    (out / "confidence.png").unlink()  # any output gone: its stage is made again
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "mosaic: reused" in err and "labels: reused" not in err
 
     # The same path holding other poses is another run.
     moved = io.read_poses_csv(poses)

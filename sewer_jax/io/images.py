@@ -246,6 +246,27 @@ def _read_sections(index_file: Path, meta: Mapping[str, Any], grid: WallGrid, *,
     return np.concatenate(parts, axis=0)
 
 
+def mosaic_is_whole(out_dir: str | PathLike, stem: str = "mosaic") -> bool:
+    """Whether ``stem``'s index in ``out_dir`` reads and every image it names is there with its
+    sidecar (cheap: nothing is decoded) — a finished mosaic that nobody has deleted from."""
+    index_file = Path(out_dir) / f"{stem}.json"
+    try:
+        sections = read_json_object(index_file).get("sections")
+    except InputError:
+        return False
+    if sections is None:
+        return index_file.with_suffix(".png").is_file()
+    if not isinstance(sections, list) or not sections:
+        return False
+    for entry in sections:
+        if not isinstance(entry, Mapping) or not isinstance(entry.get("file"), str):
+            return False
+        image = index_file.parent / entry["file"]
+        if not (image.is_file() and sidecar_path(image).is_file()):
+            return False
+    return True
+
+
 def read_mosaic(path_or_dir: str | PathLike, stem: str = "mosaic", *, unchanged: bool = False
                 ) -> tuple[np.ndarray, WallGrid, dict[str, Any]]:
     """Read a mosaic written by :func:`write_mosaic` (either layout) → ``(array, grid, meta)``.
