@@ -394,10 +394,12 @@ def cmd_info(args) -> int:
 
     _config(args)  # a bad --config or --set is found now, not an hour into a run
     inspection = io.load_inspection(args.inspection)
-    # Decoding every frame would take as long as reading the run; the first and the last
-    # find a folder of the wrong camera, a wrong pattern or a truncated copy.
-    for index in sorted({0, inspection.frame_count - 1}):
-        inspection.frames.read(index)
+    # Decoding every frame would take as long as reading the run; the first and (unless it
+    # is the end of a long video) the last find a folder of the wrong camera, a wrong pattern
+    # or a truncated copy.
+    frames = inspection.frames
+    for index in sorted({0, inspection.frame_count - 1 if frames.cheap_random_access else 0}):
+        frames.read(index)
     camera = inspection.camera
     print(f"inspection  {inspection.root}")
     print(f"camera      {camera.model}, {camera.width}x{camera.height} px, circle "

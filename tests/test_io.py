@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 from pathlib import Path
 from typing import Any, Callable
 
@@ -561,41 +562,54 @@ def video_frames(count: int = 5, shape=(48, 64)) -> list[np.ndarray]:
 
 
 class _CountingCapture:
-    """Wraps a cv2.VideoCapture and counts seeks."""
+    """Wraps a cv2.VideoCapture and counts seeks and decodes."""
 
     def __init__(self, capture):
-        self.capture, self.seeks = capture, 0
+        self.capture, self.seeks, self.decodes = capture, 0, 0
 
     def set(self, *args):
         self.seeks += 1
         return self.capture.set(*args)
+
+    def grab(self):
+        self.decodes += 1
+        return self.capture.grab()
+
+    def read(self):
+        self.decodes += 1
+        return self.capture.read()
 
     def __getattr__(self, name):
         return getattr(self.capture, name)
 
 
 class TestVideoFrames:
-    def test_reads_in_and_out_of_order(self, tmp_path):
-        expected = video_frames()
+    def test_reads_in_and_out_of_order_by_decoding_forward(self, tmp_path):
+        expected = video_frames(6)
         path = write_video(tmp_path / "v.avi", expected)
-        with sio.VideoFrames(path, 5, (48, 64)) as frames:
+
+        def assert_frame(got, k):
+            assert got.shape == (48, 64, 3) and got.dtype == np.uint8
+            np.testing.assert_allclose(got.mean(axis=(0, 1)), expected[k][0, 0], atol=6)
+
+        with sio.VideoFrames(path, 6, (48, 64)) as frames:
             frames.check()
             counting = _CountingCapture(frames._capture)
             frames._capture = counting
-            for k in range(5):
-                got = frames.read(k)
-                assert got.shape == (48, 64, 3) and got.dtype == np.uint8
-                np.testing.assert_allclose(got.mean(axis=(0, 1)), expected[k][0, 0], atol=6)
-            assert counting.seeks == 0  # sequential reading never seeks
-            np.testing.assert_allclose(frames.read(1).mean(axis=(0, 1)), expected[1][0, 0],
-                                       atol=6)
-            np.testing.assert_allclose(frames.read(4).mean(axis=(0, 1)), expected[4][0, 0],
-                                       atol=6)
-            np.testing.assert_allclose(frames[2].mean(axis=(0, 1)), expected[2][0, 0], atol=6)
-            assert counting.seeks == 3
+            for k in range(3):
+                assert_frame(frames.read(k), k)
+            assert counting.decodes == 3
+            assert_frame(frames.read(2), 2)  # the frame just read: kept, not decoded again
+            assert_frame(frames.read(5), 5)  # a skip grabs the two between
+            assert counting.decodes == 6 and counting.seeks == 0
+            assert_frame(frames[1], 1)  # backwards: reopened and decoded from the start
+            assert frames._capture is not counting
             assert frames.name(3) == f"{path}#3"
+            copy = pickle.loads(pickle.dumps(frames))
+            assert_frame(copy.read(4), 4)
+            copy.close()
         assert frames._capture is None
-        assert frames.read(0).shape == (48, 64, 3)  # reopens after close
+        assert_frame(frames.read(0), 0)  # reopens after close
         frames.close()
 
     def test_fewer_frames_than_count(self, tmp_path):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 import os
+import threading
 from os import PathLike
 from pathlib import Path
 from typing import Iterator
@@ -25,6 +26,10 @@ _FORMAT_ERRORS = (KeyError, ValueError, IndexError, AttributeError, TypeError)
 
 class FrameSource(abc.ABC):
     """``count`` frames of size ``expected_size = (height, width)``, read on demand."""
+
+    #: Whether reading frames out of order costs no more than in order (files: yes; a video
+    #: decodes every frame between, from its start to go back).
+    cheap_random_access = True
 
     def __init__(self, count: int, expected_size: tuple[int, int]):
         if isinstance(count, bool) or not isinstance(count, int) or count <= 0:
@@ -159,16 +164,24 @@ class PatternFrames(FrameSource):
 class VideoFrames(FrameSource):
     """The first ``count`` frames of a video file, decoded with OpenCV.
 
-    The capture stays open between reads, so reading in order decodes each frame once; an
-    out-of-order read seeks (``CAP_PROP_POS_FRAMES``). Use it as a context manager or call
-    :meth:`close`.
+    The capture stays open between reads, so reading in order decodes each frame once.
+    Frames are only ever reached by decoding forward: a skip grabs the frames between, a read
+    backwards reopens the file and grabs from its start. OpenCV's seek
+    (``CAP_PROP_POS_FRAMES``) is not used: for MPEG-2 transport streams and raw MJPEG it
+    reports success and lands on another frame. The last frame read is kept, so reading it
+    again costs nothing. Reads are serialised by a lock (one decoder). Use it as a context
+    manager or call :meth:`close`.
     """
+
+    cheap_random_access = False
 
     def __init__(self, path: str | PathLike, count: int, expected_size: tuple[int, int]):
         super().__init__(count, expected_size)
         self.path = check_file(path, key="frames.video", what="video")
         self._capture: cv2.VideoCapture | None = None
         self._next = 0  # index of the frame the open capture returns next
+        self._last: tuple[int, np.ndarray] | None = None  # (index, RGB frame) last decoded
+        self._lock = threading.Lock()
         self._open()
 
     def _open(self) -> cv2.VideoCapture:
@@ -191,6 +204,7 @@ class VideoFrames(FrameSource):
         if self._capture is not None:
             self._capture.release()
             self._capture = None
+        self._next = 0
 
     def __del__(self) -> None:
         if getattr(self, "_capture", None) is not None:
@@ -198,7 +212,13 @@ class VideoFrames(FrameSource):
 
     def __getstate__(self) -> dict:
         # An OpenCV capture cannot be pickled; a copy reopens the file when it first reads.
-        return {**self.__dict__, "_capture": None, "_next": 0}
+        state = {**self.__dict__, "_capture": None, "_next": 0, "_last": None}
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
 
     def count_frames(self) -> int:
         """Frames actually decodable, counted by grabbing them all (slow: error paths only)."""
@@ -228,21 +248,28 @@ class VideoFrames(FrameSource):
                 raise self._too_short(available)
 
     def _read(self, index: int) -> np.ndarray:
-        capture = self._open()
-        if index != self._next:
-            capture.set(cv2.CAP_PROP_POS_FRAMES, index)
-        ok, frame = capture.read()
-        if not ok or frame is None:
-            self.close()  # the capture's position is unknown now
-            available = self.count_frames()
-            if available <= index:
-                raise self._too_short(available)
-            raise InputError("cannot decode this video frame", file=self.name(index),
-                             key="frames.video")
-        self._next = index + 1
-        if frame.ndim == 2:
-            return cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB)
-        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+        with self._lock:
+            if self._last is not None and self._last[0] == index:
+                return self._last[1].copy()
+            if index < self._next:
+                self.close()  # back to the start: the only exact way backwards
+            capture = self._open()
+            ok = True
+            while ok and self._next < index:
+                ok = capture.grab()
+                self._next += 1
+            frame = capture.read()[1] if ok else None
+            if frame is None:
+                self.close()  # the capture's position is unknown now
+                available = self.count_frames()
+                if available <= index:
+                    raise self._too_short(available)
+                raise InputError("cannot decode this video frame", file=self.name(index),
+                                 key="frames.video")
+            self._next = index + 1
+            code = cv2.COLOR_GRAY2RGB if frame.ndim == 2 else cv2.COLOR_BGR2RGB
+            self._last = (index, cv2.cvtColor(frame, code))
+            return self._last[1].copy()
 
     def __repr__(self) -> str:
         return f"VideoFrames({str(self.path)!r}, count={self.count})"
