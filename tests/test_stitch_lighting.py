@@ -90,6 +90,19 @@ def test_masked_lowpass_keeps_a_ramp_and_wraps_around_the_pipe():
     np.testing.assert_allclose(smooth[:, 3], smooth[:, -3], rtol=1e-4)  # symmetric across the wrap
 
 
+def test_masked_lowpass_next_to_unseen_end_rows():
+    flat = np.full((ROWS, COLS), 100.0, np.float32)
+    valid = np.ones((ROWS, COLS), bool)
+    valid[0, :] = False  # an end row unseen: no pivot for the odd reflection there
+    valid[:10, 100:] = False
+    flat[~valid] = np.nan  # what an unseen pixel holds must not matter
+    smooth = np.asarray(masked_lowpass(jnp.asarray(flat), jnp.asarray(valid), 8.0))
+    np.testing.assert_allclose(smooth[valid], 100.0, atol=1e-3)
+    corrected = np.asarray(correct_lighting(jnp.asarray(np.nan_to_num(flat)[..., None]
+                                                        .repeat(3, -1)), jnp.asarray(valid)))
+    np.testing.assert_allclose(corrected[valid], 100.0, atol=0.05)  # no false ramp
+
+
 def test_batch_matches_single_frames(planted):
     _, lit = planted
     frames = np.stack([lit, lit[::-1].copy()])

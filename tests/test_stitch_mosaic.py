@@ -199,3 +199,19 @@ def test_evaluate_mosaic_names_a_mosaic_without_hand_over_rows(inspection, truth
     assert main(["evaluate-mosaic", str(tmp_path), str(inspection.root)]) == 2
     err = capsys.readouterr().err
     assert "mosaic.json: frame_rows:" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_pixel_one_frame_missed_takes_the_others_value():
+    from sewer_jax.stitch.mosaic import _hand_over
+
+    overlap, cols = 6, 64
+    wall = np.full((2 * overlap, cols, 3), 100.0, np.float32)
+    wall[:, :, 1] += np.linspace(0, 30, cols)[None, :]  # some texture around the pipe
+    seen = np.ones((2 * overlap, cols), bool)
+    current_seen = seen.copy()
+    current_seen[:, 20:30] = False  # e.g. outside the current frame's image circle
+    current = np.where(current_seen[..., None], wall, 0.0)  # unseen pixels hold 0
+    blended, mosaic_seen, _ = _hand_over(wall, seen, current, current_seen, 0, overlap,
+                                         StitchConfig())
+    assert np.asarray(mosaic_seen).all()  # the previous frame saw those columns
+    np.testing.assert_allclose(np.asarray(blended, np.float32), np.round(wall), atol=1.0)

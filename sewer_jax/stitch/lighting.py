@@ -48,8 +48,9 @@ def masked_lowpass(values: jax.Array, valid: jax.Array, sigma: float) -> jax.Arr
 
     Periodic around the circumference (column ``cols − 1`` neighbours column 0, done in the
     Fourier domain). Along the pipe the image is extended past its ends by odd reflection
-    (``x[−k] = 2 x[0] − x[k]``), which continues a linear ramp exactly, so the falloff the fit
-    is after is not flattened near the ends. Unseen pixels neither contribute nor darken their
+    (``x[−k] = 2 x[0] − x[k]``, the weights evenly), which continues a linear ramp exactly, so
+    the falloff the fit is after is not flattened near the ends; a column whose end row is
+    unseen is extended evenly at that end. Unseen pixels neither contribute nor darken their
     neighbours (normalised convolution: ``blur(values · valid) / blur(valid)``).
     """
     rows, cols = values.shape
@@ -65,11 +66,21 @@ def masked_lowpass(values: jax.Array, valid: jax.Array, sigma: float) -> jax.Arr
     frequency = jnp.fft.rfftfreq(cols).astype(jnp.float32)
     transfer = jnp.exp(-2.0 * (jnp.pi * sigma * frequency) ** 2)
 
-    def blur(x, reflect_type):
-        x = row_blur @ jnp.pad(x, ((pad, pad), (0, 0)), mode="reflect", reflect_type=reflect_type)
+    def extend(x, reflect_type):
+        return jnp.pad(x, ((pad, pad), (0, 0)), mode="reflect", reflect_type=reflect_type)
+
+    def blur(x):
+        x = row_blur @ x
         return jnp.fft.irfft(jnp.fft.rfft(x, axis=1) * transfer, n=cols, axis=1)
 
-    blurred, norm = blur(values * weight, "odd"), blur(weight, "even")
+    values = jnp.where(weight > 0, values, 0.0)  # an unseen pixel may hold anything, NaN too
+    # The odd reflection pivots on the end row's value, so it needs that row seen; a column
+    # whose end row is not is extended evenly there (no pivot, no ramp continued).
+    row = jnp.arange(rows + 2 * pad)[:, None]
+    pivot_seen = jnp.where(row < pad, weight[:1], jnp.where(row >= rows + pad, weight[-1:], 1.0))
+    extended = jnp.where(pivot_seen > 0, extend(values, "odd"), extend(values, "even"))
+    extended_weight = extend(weight, "even")
+    blurred, norm = blur(extended * extended_weight), blur(extended_weight)
     return jnp.where(norm > 1e-6, blurred / jnp.maximum(norm, 1e-6), 0.0)
 
 

@@ -113,6 +113,10 @@ def _hand_over(previous, previous_valid, current, current_valid, offset, overlap
     prev = jax.lax.dynamic_slice(previous, start, (rows,) + previous.shape[1:])
     prev_valid = jax.lax.dynamic_slice(previous_valid, start[:2], (rows, previous.shape[1]))
     cur, cur_valid = current[:rows], current_valid[:rows]
+    # A pixel one frame did not see takes the other's value, so neither the cut nor the
+    # blend's gradients take an unseen pixel's zero for the wall.
+    prev, cur = (jnp.where(prev_valid[..., None], prev, cur),
+                 jnp.where(cur_valid[..., None], cur, prev))
     if settings.seam:
         seam = optimal_seam(seam_difference(prev, cur, prev_valid, cur_valid),
                             settings.seam_alpha, settings.seam_beta)
@@ -124,7 +128,7 @@ def _hand_over(previous, previous_valid, current, current_valid, offset, overlap
         blended = jnp.where((prev_valid & cur_valid)[..., None], blended, cut(prev, cur, seam))
     else:
         blended = cut(prev, cur, seam)
-    return _to_uint8(blended), cut(prev_valid, cur_valid, seam), seam
+    return _to_uint8(blended), prev_valid | cur_valid, seam
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "margin_px"))
