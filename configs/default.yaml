@@ -104,7 +104,7 @@ stitch:
   seam_beta: 0.5
   # rows on each side of the seam solved by Poisson blending
   poisson_band_px: 4
-  # conjugate-gradient iterations of the Poisson solve (25: within 0.05 grey levels of converged)
+  # conjugate-gradient iterations of the Poisson solve (25: within 0.05 grey levels of converged for a 30-level step along a smooth seam; a jagged seam or a larger step needs more)
   poisson_iterations: 25
 
 # Observations (objects in the label map) and the HTML inspection report (SPEC §6).

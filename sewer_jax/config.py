@@ -185,7 +185,9 @@ class StitchConfig(Section):
     poisson_band_px: int = option(4, "rows on each side of the seam solved by Poisson blending",
                                   gt=0)
     poisson_iterations: int = option(25, "conjugate-gradient iterations of the Poisson solve "
-                                            "(25: within 0.05 grey levels of converged)",
+                                            "(25: within 0.05 grey levels of converged for "
+                                            "a 30-level step along a smooth seam; a jagged "
+                                            "seam or a larger step needs more)",
                                      gt=0)
 
 

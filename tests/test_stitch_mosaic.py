@@ -64,6 +64,10 @@ def test_plan_keeps_advancing_frames_and_skips_stops():
     np.testing.assert_array_equal(plan.frames, [0, 1, 4, 5])
     assert np.all(np.diff(plan.bounds) >= 2 * 12)
     assert plan.grid.rows == plan.bounds[-1] and plan.grid.z0_m == pytest.approx(0.05)
+    for broken in (np.array([np.nan, 0.05]), np.array([0.0, np.inf]), np.zeros(0)):
+        with pytest.raises(ValueError, match="finite z"):
+            plan_mosaic(broken, 300.0, cols=1200, lookahead_m=0.05, last_band_m=0.05,
+                        overlap_px=12)
 
 
 def test_the_true_wall_is_read_at_the_mosaics_own_rows():

@@ -79,6 +79,10 @@ def plan_mosaic(camera_z: np.ndarray, diameter_mm: float, *, cols: int, lookahea
                 last_band_m: float, overlap_px: int, theta0_deg: float = 0.0) -> MosaicPlan:
     """The frames, bands and grid of a stitched mosaic for cameras at ``camera_z``."""
     camera_z = np.asarray(camera_z, np.float64)
+    if camera_z.ndim != 1 or not len(camera_z) or not np.isfinite(camera_z).all():
+        raise ValueError(f"expected the cameras' finite z positions [K ≥ 1], got "
+                         f"{camera_z.shape} with {np.count_nonzero(~np.isfinite(camera_z))} "
+                         "not finite")
     m_per_px = math.pi * diameter_mm / cols / 1000.0
     shortest = (2 * overlap_px + 1) * m_per_px
     frames = select_frames(camera_z, shortest)
