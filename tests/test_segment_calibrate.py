@@ -68,6 +68,33 @@ def test_a_class_without_true_pixels_keeps_its_offset():
         calibrate.fit_offsets(logits, labels[:10])
 
 
+def test_refitting_a_calibrated_model_never_scores_below_its_start():
+    # A class missing from the fitting data keeps its offset relative to background, which
+    # moves it when background moves: those steps must be scored as they are taken.
+    worse = []
+    for seed in range(12):
+        frequencies = np.array([60.0, 10, 10, 0, 20])
+        logits, labels = shifted_logits(seed, 3000, np.zeros(5), frequencies)
+        logits[:40, 3] += 3.0  # the absent class wins a few pixels
+        start = np.array([0.0, 0.0, 0.0, 1.5, 0.0])
+        result = calibrate.fit_offsets(logits, labels, start=start)
+        worse += [seed] if result.mean_iou_after < result.mean_iou_before - 1e-12 else []
+    assert worse == []
+
+
+def test_a_start_beyond_the_limit_is_clipped_into_it():
+    frequencies = np.array([60.0, 20, 20, 0])
+    logits, labels = shifted_logits(3, 4000, np.array([0.0, 0.5, 0.5, 0.0]), frequencies)
+    result = calibrate.fit_offsets(logits, labels, start=np.array([0.0, 0.0, 0.0, 5.0]),
+                                   limit=2.0)
+    assert result.offsets[3] == 2.0 and np.all(np.abs(result.offsets) <= 2.0)
+    np.testing.assert_allclose(result.iou_after, iou_from_confusion(
+        calibrate.confusion_of(logits, labels, result.offsets)))
+    with pytest.raises(ValueError, match="evenly spaced"):
+        calibrate.candidate_confusions(logits, labels, result.offsets, 0,
+                                       np.array([0.0, 1.0, 1.05, 1.1]))
+
+
 def constant_model(x):
     """Background wins every pixel by 1; class 3 comes second."""
     import jax.numpy as jnp

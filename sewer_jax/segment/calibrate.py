@@ -72,12 +72,14 @@ def candidate_confusions(logits: np.ndarray, labels: np.ndarray, offsets: np.nda
     """``int64 [G, C, C]``: the confusion with ``offsets[cls]`` set to each value of ``grid``
     (ascending, evenly spaced), every other offset as given; exact (module docstring)."""
     classes = logits.shape[-1]
+    step = grid[1] - grid[0]
+    if not np.allclose(np.diff(grid), step):
+        raise ValueError("the candidate offsets must be evenly spaced")
     adjusted = logits + np.asarray(offsets, logits.dtype)
     adjusted[:, cls] = -np.inf
     others = np.argmax(adjusted, axis=-1)
     # Class cls wins at grid[j] exactly when grid[j] > u, i.e. for j >= first[pixel].
     u = np.take_along_axis(adjusted, others[:, None], axis=-1)[:, 0] - logits[:, cls]
-    step = grid[1] - grid[0]
     first = np.clip(np.floor((u - grid[0]) / step).astype(np.int64) + 1, 0, len(grid))
     counts = np.bincount((first * classes + labels.astype(np.int64)) * classes + others,
                          minlength=(len(grid) + 1) * classes * classes)
@@ -95,8 +97,10 @@ def fit_offsets(logits: np.ndarray, labels: np.ndarray, *, start: np.ndarray | N
     logits and their ``[P]`` labels; class 0's offset is 0, the others within ``±limit`` of
     it, on a grid of ``step``.
 
-    Pixels labelled 255 (not annotated) are left out. ``start`` (default zeros) is where the
-    ascent begins and what an unfitted class keeps; a round that changes nothing ends it.
+    Pixels labelled 255 (not annotated) are left out. ``start`` (default zeros; clipped into
+    ``±limit`` of background) is where the ascent begins and what an unfitted class keeps; a
+    round that changes nothing ends it. Every step taken raises the mean IoU, so the result
+    never scores below the start.
     """
     logits = np.asarray(logits, np.float32)
     labels = np.asarray(labels)
@@ -108,6 +112,8 @@ def fit_offsets(logits: np.ndarray, labels: np.ndarray, *, start: np.ndarray | N
     classes = logits.shape[1]
     offsets = np.zeros(classes) if start is None else np.array(start, float)
     offsets -= offsets[0]
+    # Within ±limit of background, background's candidates form one even grid around 0.
+    offsets[1:] = np.clip(offsets[1:], -limit, limit)
     steps = np.arange(-round(limit / step), round(limit / step) + 1)
     before = iou_from_confusion(confusion_of(logits, labels, offsets))
     current = _mean(before)  # the score of the offsets as they stand
@@ -131,12 +137,15 @@ def fit_offsets(logits: np.ndarray, labels: np.ndarray, *, start: np.ndarray | N
             ties = np.flatnonzero(scores >= best - 1e-12)
             choice = grid[ties[np.argmin(np.abs(grid[ties] - offsets[cls]))]]
             if best > current + 1e-9 and choice != offsets[cls]:
-                offsets[cls] = choice
-                current = best
+                proposal = offsets.copy()
+                proposal[cls] = choice
+                score = best
                 if cls == 0 and absent:  # they keep their offset relative to background
-                    offsets[absent] += choice
-                    current = _mean(iou_from_confusion(confusion_of(logits, labels, offsets)))
-                changed = True
+                    # ... which the candidates' scores did not include: score it as it is.
+                    proposal[absent] += choice
+                    score = _mean(iou_from_confusion(confusion_of(logits, labels, proposal)))
+                if score > current + 1e-9:
+                    offsets, current, changed = proposal, score, True
         offsets -= offsets[0]
         if not changed:
             break
