@@ -62,7 +62,8 @@ def bilinear_sample(image: jax.Array, uv: jax.Array) -> jax.Array:
     u0 = jnp.minimum(jnp.floor(u), width - 2.0)
     v0 = jnp.minimum(jnp.floor(v), height - 2.0)
     du, dv = (u - u0)[..., None], (v - v0)[..., None]
-    top_left = (v0 * width + u0).astype(jnp.int32)
+    # In integers: float32 holds flat indices exactly only up to 2^24 pixels (16.8 MP).
+    top_left = v0.astype(jnp.int32) * width + u0.astype(jnp.int32)
     p00, p01, p10, p11 = (flat[top_left + offset].astype(jnp.float32)
                           for offset in (0, 1, width, width + 1))
     top = p00 + du * (p01 - p00)

@@ -420,3 +420,13 @@ def test_roll_yaw_pitch_inverts_the_drive_parameterisation():
     angles = rng.uniform(-0.3, 0.3, (50, 3))
     R = rot_z(jnp.asarray(angles[:, 0])) @ rot_y(jnp.asarray(angles[:, 1])) @ rot_x(jnp.asarray(angles[:, 2]))
     np.testing.assert_allclose(roll_yaw_pitch(R), angles, atol=1e-12)
+
+
+def test_angles_a_hair_left_of_the_crown_stay_below_a_full_turn():
+    from sewer_jax.geometry.cylinder import wall_coords
+
+    grid = WallGrid.for_pipe(300.0, rows=4)
+    col = float(grid.pixel_of(jnp.float32(-1e-7), 0.0)[1])
+    assert 0.0 <= col < grid.cols
+    theta = float(wall_coords(jnp.array([-1e-9, -0.15, 0.0], jnp.float32))[0])
+    assert 0.0 <= theta < 2 * math.pi

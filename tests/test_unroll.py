@@ -151,3 +151,12 @@ def test_plain_mosaic_far_down_the_pipe_keeps_float32_precision(wavy_frames):
     far, _, grid = plain_mosaic(list(frames), CAMERA, shifted, DIAMETER, cols=400, batch_frames=4)
     assert grid.z0_m == pytest.approx(float(poses.t[0, 2]) + 500.05)
     assert np.abs(near.astype(int) - far.astype(int)).max() <= 1
+
+
+def test_bilinear_sample_picks_the_right_pixel_in_a_frame_past_16_megapixels():
+    height, width = 4200, 4100  # 17.2 MP: flat indices beyond float32's exact integers
+    image = np.zeros((height, width, 1), np.uint8)
+    image[height - 2, width - 3] = 7
+    uv = jnp.array([[width - 3.0, height - 2.0], [width - 2.5, height - 2.0]])
+    np.testing.assert_allclose(np.asarray(bilinear_sample(jnp.asarray(image), uv))[:, 0],
+                               [7.0, 3.5])

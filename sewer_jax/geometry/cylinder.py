@@ -67,7 +67,14 @@ def wall_point(theta: jax.Array, z: jax.Array, radius) -> jax.Array:
 def wall_coords(p_world: jax.Array) -> tuple[jax.Array, jax.Array]:
     """World point ``[..., 3]`` → ``(theta in [0, 2π), z)``: clock angle and axial position."""
     theta = atan2(p_world[..., 0], -p_world[..., 1])
-    return jnp.mod(theta, TWO_PI), p_world[..., 2]
+    return wrap_below(theta, TWO_PI), p_world[..., 2]
+
+
+def wrap_below(x: jax.Array, period) -> jax.Array:
+    """``x`` wrapped into ``[0, period)``: ``jnp.mod`` alone rounds a hair below 0 up to
+    ``period`` itself in float32."""
+    wrapped = jnp.mod(x, period)
+    return jnp.where(wrapped >= period, wrapped - period, wrapped)
 
 
 def clock_hour(theta: jax.Array) -> jax.Array:
@@ -122,8 +129,8 @@ class WallGrid:
     def pixel_of(self, theta: jax.Array, z: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Wall coordinates → fractional ``(row, col)``; ``col`` wrapped into ``[0, cols)``."""
         row = (jnp.asarray(z) - self.z0_m) / self.m_per_px
-        col = jnp.mod((jnp.asarray(theta) - math.radians(self.theta0_deg)) * (self.cols / TWO_PI),
-                      self.cols)
+        col = wrap_below((jnp.asarray(theta) - math.radians(self.theta0_deg))
+                         * (self.cols / TWO_PI), self.cols)
         return row, col
 
     def coords_of(self, row: jax.Array, col: jax.Array) -> tuple[jax.Array, jax.Array]:
