@@ -489,3 +489,18 @@ def test_motion_prior_needs_the_closed_form_route():
     assert ChainConfig().smoothed and not PLAIN.smoothed
     np.testing.assert_allclose(dataclasses.replace(PLAIN, smooth_tilt_deg=0.5).smooth_scale(),
                                [0, 0, 2, 2, 0])
+
+
+def test_a_chain_of_failed_pairs_from_an_axis_start_stays_finite():
+    # Every pair failed: the start is the odometer's line (R = I exactly), and nearly every
+    # slot is padding; padded rays must meet the wall from such a camera too.
+    count, slots = 3, 6
+    initial = Pose(np.broadcast_to(np.eye(3), (count, 3, 3)).copy(),
+                   np.array([[0.0, 0.0, 0.05 * k] for k in range(count)]))
+    rays = np.broadcast_to([0.6, 0.0, 0.8], (count - 1, slots, 3)).copy()
+    mask = np.zeros((count - 1, slots), bool)
+    mask[:, :2] = True  # a rejected pair's few matches
+    result = solve_chain(initial, rays, rays, mask, RADIUS)
+    assert np.isfinite(np.asarray(result.poses.t)).all()
+    assert np.isfinite(result.sigma).all() and np.isfinite(result.cost)
+    assert result.weak.all()

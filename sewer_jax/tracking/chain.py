@@ -79,7 +79,8 @@ import optimistix as optx
 from sewer_jax.geometry import Pose, ray_cylinder_xy, small_angle_rotation
 from sewer_jax.tracking.residuals import FREE, GAUGED, apply_delta, gauge_delta, to_spec_gauge
 
-_SAFE_RAY = (0.0, 0.0, 1.0)  # stands in for padded rays so that padding never makes inf/NaN
+_SAFE_RAY = (1.0, 0.0, 0.0)  # padded rays: sideways meets the wall from anywhere inside (one
+#                            along the axis never does from a camera with R = I: inf, NaN)
 _COLOURS = 2                 # frames k mod 2: neighbours differ, so one JVP per colour suffices
 
 
