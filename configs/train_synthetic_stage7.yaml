@@ -7,6 +7,8 @@
 #   sewer-jax train configs/train_synthetic_stage7.yaml      (run again to resume)
 # A CPU budget (see benchmarks/RESULTS.md, "Stage 7"): session 21 stopped it at its step-850
 # checkpoint and exported it with --set train.steps=850 (shipped); on a GPU raise train.steps.
+# Session 23 ran it to 1100 (--set train.steps=1100 --set train.decay_steps=100): better on
+# val, worse on both test splits, not shipped (RESULTS, "Stage 7 continued").
 # The shipped model is the export with class priors fitted on both datasets' val splits:
 #   sewer-jax calibrate-segmentation data/synthetic data/synthetic-b \
 #       --checkpoint runs/stage7/model.frrn --out frrn-synthetic.frrn
