@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Callable
 
 from sewer_jax import __version__, io
-from sewer_jax.io.atomic import remove_interrupted_writes
 from sewer_jax.config import Config, config_to_dict
 from sewer_jax.errors import InputError
 from sewer_jax.io._common import read_bytes, read_json_object
+from sewer_jax.io.atomic import remove_interrupted_writes
 from sewer_jax.pipeline import resolve_poses, run_unroll
 
 RUN_JSON = "run.json"

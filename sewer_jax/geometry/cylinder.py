@@ -136,7 +136,7 @@ class WallGrid:
     def coords_of(self, row: jax.Array, col: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Fractional ``(row, col)`` → wall coordinates ``(theta, z)``."""
         theta = math.radians(self.theta0_deg) + jnp.asarray(col) * (TWO_PI / self.cols)
-        return jnp.mod(theta, TWO_PI), self.z0_m + jnp.asarray(row) * self.m_per_px
+        return wrap_below(theta, TWO_PI), self.z0_m + jnp.asarray(row) * self.m_per_px
 
     def to_sidecar(self, diameter_mm: float, **extra: Any) -> dict[str, Any]:
         """The JSON sidecar of SPEC §2 (plus ``extra`` keys)."""

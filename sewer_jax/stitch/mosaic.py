@@ -210,9 +210,10 @@ def stream_mosaic(frames: Sequence[np.ndarray], camera: FisheyeCamera, poses: Po
         slots = np.minimum(np.arange(first, first + batch_frames), count - 1)  # pad: static shape
         real = min(batch_frames, count - first)
         index = used[slots]
+        # The padding repeats the last frame read, not reads it again: a video would decode
+        # from its start to go back a frame.
         read = [np.asarray(frames[int(k)]) for k in index[:real]]
-        images = np.stack(read + read[-1:] * (batch_frames - real))  # not read again: a video
-        # would have to decode from its start to go back a frame
+        images = np.stack(read + read[-1:] * (batch_frames - real))
         # Relative to the batch's first camera, so float32 keeps sub-micrometre precision
         # however far down the pipe the robot is.
         reference_z = t[index[0], 2]
