@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from sewer_jax.geometry import Pose
+from sewer_jax.geometry.cylinder import ray_cylinder, wall_coords, wall_point
 from sewer_jax.tracking.chain import (
     BlockTridiagonalNormalCholesky,
     ChainConfig,
@@ -136,6 +137,28 @@ def test_noisy_chain_reaches_its_information_limit(noisy, noisy_result):
     _, rays_a, rays_b, mask, _ = noisy
     again = solve_chain(truth, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     np.testing.assert_allclose(again.poses.t, noisy_result.poses.t, atol=1e-8)
+
+
+def test_sigma0_is_the_noise_of_one_component_along_the_wall():
+    """Matches whose second wall point is moved along the wall by white noise of 0.3 mm in
+    each of its two directions (around and along the pipe): σ̂ is 0.3 mm and a frame's RMS
+    match distance is about √2 · 0.3 mm (a residual has two components, not three)."""
+    noise_m = 0.3e-3
+    truth, rays_a, rays_b, mask = synthetic_chain(K, M, seed=11, pixel_noise_px=0.0)
+    rng = np.random.default_rng(12)
+    with jax.enable_x64(True):
+        R, t = jnp.asarray(truth.R[1:, None]), jnp.asarray(truth.t[1:, None])
+        directions = jnp.einsum("kmij,kmj->kmi", R, jnp.asarray(rays_b))
+        hits = t + ray_cylinder(t, directions, RADIUS)[..., None] * directions
+        theta, z = wall_coords(hits)
+        moved = wall_point(theta + rng.standard_normal(theta.shape) * noise_m / RADIUS,
+                           z + rng.standard_normal(z.shape) * noise_m, RADIUS)
+        seen = jnp.einsum("kmji,kmj->kmi", R, moved - t)
+        noisy_rays_b = np.asarray(seen / jnp.linalg.norm(seen, axis=-1, keepdims=True))
+    result = solve_chain(perturb(truth, seed=13), rays_a, noisy_rays_b, mask, RADIUS,
+                         config=PLAIN)
+    assert abs(result.sigma0_mm / 0.3 - 1.0) < 0.1
+    np.testing.assert_allclose(result.rms_mm, np.sqrt(2.0) * 0.3, rtol=0.2)
 
 
 def test_jacobian_blocks_equal_jacfwd(linearised):

@@ -235,12 +235,14 @@ class ChainResult:
         poses: camera-to-world poses ``[K]`` in the SPEC §1 gauge.
         inliers: inlier matches touching each frame ``[K]`` (both its pairs).
         pair_inliers: inlier matches of each pair ``[K−1]``.
-        rms_mm: residual RMS of the inliers touching each frame ``[K]``, mm (NaN: none).
+        rms_mm: RMS distance between the wall points of the inliers touching each frame
+            ``[K]``, mm (NaN: none), like :attr:`PairResult.rms_mm`.
         covariance: marginal covariance ``[K, 6, 6]`` of each frame's delta
             ``(αx, αy, αz, Δtx, Δty, Δtz)`` (rad, m) in the SPEC gauge: the diagonal blocks of
             ``σ̂² (JᵀJ)⁻¹``; frame 0's ``αz``, ``Δtz`` rows are 0 (fixed by the gauge).
         sigma: ``sqrt`` of the covariance diagonal ``[K, 6]`` (rad, m).
-        sigma0_mm: the estimated residual standard deviation σ̂ of an inlier component, mm.
+        sigma0_mm: the estimated standard deviation σ̂ of a residual component along the
+            wall (two a match), mm.
         noise_inflation: the variance inflation ``λ`` of the matches (1 when
             ``calibrate_noise`` is off or too few frames have two good pairs); the
             covariance is ``λ σ̂²`` times the normal equations' inverse.
@@ -848,6 +850,9 @@ class ChainGaussNewton(optx.AbstractGaussNewton):
 _PAIR_FIRST = (0, 1, 3, 4)    # the first camera's parameters a pair solves: αx, αy, Δtx, Δty
 _CHI2_4_MEDIAN = 3.356694     # the median of a χ² with 4 degrees of freedom
 _MIN_CALIBRATION_FRAMES = 5   # fewer inner frames with two good pairs: no inflation
+# A match's residual joins two points of the same cylinder: it has two components along the
+# wall (the radial one is second order in them, and the Jacobian's is zero), so σ̂ counts 2.
+_MATCH_COMPONENTS = 2.0
 
 
 def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array) -> jax.Array:
@@ -910,7 +915,8 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
     step = config.step_prior_weight + config.weak_prior_weight * (inliers < config.min_inliers)
     step = jnp.where(problem.still > 0, config.still_prior_weight, step)
     problem = problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
-    noise_mm = jnp.sqrt(jnp.sum(weight * norm ** 2) / jnp.maximum(3.0 * jnp.sum(weight), 1.0))
+    noise_mm = jnp.sqrt(jnp.sum(weight * norm ** 2)
+                        / jnp.maximum(_MATCH_COMPONENTS * jnp.sum(weight), 1.0))
     inflation = jnp.ones((), y.dtype)
     if config.calibrate_noise and y.shape[0] >= 3:
         good = inliers >= config.min_inliers
@@ -977,7 +983,7 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     pair_sq = jnp.sum(inlier * norm ** 2, axis=-1)
     touching = lambda v: jnp.zeros(count, v.dtype).at[:-1].add(v).at[1:].add(v)  # noqa: E731
     inliers = touching(pair_inliers)
-    rms = jnp.sqrt(touching(pair_sq) / (3.0 * jnp.maximum(inliers, 1.0)))
+    rms = jnp.sqrt(touching(pair_sq) / jnp.maximum(inliers, 1.0))
     # A still pair has no matches but is held by its own prior: not weak (not bridged).
     weak_pair = ((pair_inliers < config.min_inliers) & (problem.still <= 0)).astype(y.dtype)
     weak = touching(weak_pair) > 0
@@ -985,7 +991,7 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     residuals = chain_residuals(y, problem)
     factor = factor_chain(*closed_form_normal(y, problem, residuals)[:3])
     weight = problem.sqrt_weight ** 2
-    dof = jnp.maximum(3.0 * jnp.sum(weight) - (FREE * count - 2), 1.0)
+    dof = jnp.maximum(_MATCH_COMPONENTS * jnp.sum(weight) - (FREE * count - 2), 1.0)
     sigma0_sq = jnp.sum(weight * norm ** 2) / dof  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
     effective_sq = sigma0_sq * problem.noise_inflation
     free = free_mask(count, y.dtype)
