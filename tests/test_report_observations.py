@@ -87,7 +87,7 @@ def test_object_across_the_crown_is_one_object_reading_11_to_1(planted):
     assert residue.clock_from == 11 and residue.clock_to == 1
     assert residue.clock_from_deg == pytest.approx(330.0) and residue.clock_to_deg == pytest.approx(30.0)
     assert residue.col_start == col_of_deg(330) and residue.col_span == 201
-    assert residue.code_en13508 == "BBB" and residue.code_pacp == "DAE"  # on the wall: attached
+    assert residue.code_en13508 == "BBB" and residue.code_pacp == "DAZ"  # on the wall: attached
     assert residue.area_cm2 == pytest.approx(400 * 201 / 100.0)
 
 
@@ -130,7 +130,7 @@ def test_residue_shaft_joint_and_root_codes(planted):
     near = find(observations, "root", z_edge(1060))
     far = find(observations, "root", z_edge(2520))
     assert near.at_joint and not far.at_joint
-    assert (near.code_en13508, near.code_pacp) == ("BBAA", "RFJ")
+    assert (near.code_en13508, near.code_pacp) == ("BBAB", "RFJ")
     assert far.code_pacp == "RFB"
     assert find(observations, "connection", z_edge(215)).code_en13508 == "BCA"
     assert find(observations, "obstacle", z_edge(2615)).code_en13508 == "BBE"

@@ -16,15 +16,16 @@ joint       none (a structural element; it sets the      none
 connection  ``BCA``                                      ``TF`` (tap, factory made: the default,
                                                          break-in ``TB`` needs a view of the hole)
 residue     ``BBC`` settled when the object lies         settled ``DSZ`` (settled, other),
-            entirely in the lower half (3 → 9 o'clock    attached ``DAE`` (encrustation); material
-            through 6), else ``BBB`` attached            is not in the label map
+            entirely in the lower half (3 → 9 o'clock    attached ``DAZ`` (attached, other): the
+            through 6), else ``BBB`` attached            material is not in the label map
 crack       ``BAB`` + width class (``A`` surface,        orientation: ``CL`` longitudinal,
             < 1 mm; ``B`` crack, 1–5 mm; ``C`` open,     ``CC`` circumferential, ``CM`` multiple
             > 5 mm) + orientation (``A`` longitudinal,   (complex), ``CS`` spiral
             ``B`` circumferential, ``C`` complex, ``D``
             helical), e.g. ``BABBA``
-root        ``BBA`` + ``A`` fine (< 100 cm²) or ``C``    ``RF`` fine / ``RM`` medium (mass), then
-            mass                                         ``J`` at a joint or ``B`` barrel: ``RFJ``
+root        ``BBA`` + ``B`` fine roots (< 100 cm²) or    ``RF`` fine / ``RM`` medium (mass), then
+            ``C`` complex mass (``A``, a tap root, is    ``J`` at a joint or ``B`` barrel: ``RFJ``
+            not told apart)
 obstacle    ``BBE``                                      ``OBZ`` (obstacle, other)
 spalling    ``BAF``                                      ``SSS`` (surface spalling)
 shaft       ``BCD`` (start node) when the object lies    ``AMH`` (manhole)
@@ -125,7 +126,7 @@ def assign_codes(class_name: str, geometry: Geometry) -> Codes:
     if class_name == "residue":
         if in_lower_half(geometry.arc_from_deg, geometry.arc_to_deg, geometry.full_ring):
             return Codes("BBC", "DSZ", "settled deposits")
-        return Codes("BBB", "DAE", "attached deposits")
+        return Codes("BBB", "DAZ", "attached deposits")
     if class_name == "crack":
         orientation = crack_orientation(geometry.length_m, geometry.arc_m,
                                         geometry.z_arc_correlation)
@@ -136,7 +137,7 @@ def assign_codes(class_name: str, geometry: Geometry) -> Codes:
     if class_name == "root":
         mass = geometry.area_cm2 >= ROOT_MASS_CM2
         place = "J" if geometry.at_joint else "B"
-        return Codes("BBA" + ("C" if mass else "A"), ("RM" if mass else "RF") + place,
+        return Codes("BBA" + ("C" if mass else "B"), ("RM" if mass else "RF") + place,
                      ("mass of roots" if mass else "fine roots")
                      + (" at a joint" if geometry.at_joint else ""))
     if class_name == "obstacle":
