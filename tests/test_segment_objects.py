@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -14,7 +15,7 @@ from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
 from sewer_jax.report import extract_observations, split_observations
 from sewer_jax.segment import data, metrics
-from sewer_jax.segment.objects import ObjectRule, class_objects, report_rules
+from sewer_jax.segment.objects import ObjectRule, class_objects, clean_mask, report_rules
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 ROOT, CRACK = CLASS_NAMES.index("root"), CLASS_NAMES.index("crack")
@@ -58,6 +59,25 @@ def test_class_objects_clean_group_and_size():
     assert count == 1 and ids[24, 0] != 0 and (ids[5:15] == 0).all()
     assert class_objects(mask, dataclasses.replace(rule, min_confidence=0.5), confidence)[1] == 2
     assert class_objects(mask, unsure)[1] == 2    # unknown confidence: nothing is unsure
+
+
+@pytest.mark.parametrize("opening, closing", [(3, 3), (5, 3), (1, 5), (4, 4)])
+def test_clean_up_wraps_around_the_pipe(opening, closing):
+    """The clean-up equals the same opening and closing of the wall repeated around the pipe
+    (three turns, the middle one kept): the seam is no border. Small dense random masks are
+    where a too narrow wrap shows (a handful of 2 000 at 3 / 3)."""
+    def reference(mask):
+        turns = np.pad(np.tile(mask, 3).astype(np.uint8), ((20, 20), (0, 0)))
+        for operation, size in ((cv2.MORPH_OPEN, opening), (cv2.MORPH_CLOSE, closing)):
+            if size > 1:
+                turns = cv2.morphologyEx(turns, operation, np.ones((size, size), np.uint8))
+        return turns[20:-20, mask.shape[1]:2 * mask.shape[1]].astype(bool)
+
+    rng = np.random.default_rng(opening * 10 + closing)
+    for _ in range(2000):
+        mask = rng.random((6, 12)) < 0.6
+        np.testing.assert_array_equal(
+            clean_mask(mask, opening_px=opening, closing_px=closing), reference(mask))
 
 
 def strands(rows: int, cols: int, broken: bool) -> np.ndarray:

@@ -108,7 +108,9 @@ def clean_mask(mask: np.ndarray, *, opening_px: int, closing_px: int) -> np.ndar
             image = cv2.morphologyEx(image, cv2.MORPH_CLOSE, _square(closing_px))
         return image
 
-    return _wrap_padded(mask, max(opening_px, closing_px), open_close)
+    # Each of the four erosions and dilations looks (size − 1) / 2 columns further: the
+    # opening and closing together see (opening_px − 1) + (closing_px − 1) across the seam.
+    return _wrap_padded(mask, opening_px + closing_px, open_close)
 
 
 def grouping_mask(mask: np.ndarray, group_px: int) -> np.ndarray:
