@@ -43,14 +43,29 @@ def require_object(block: Mapping[str, Any], key: str, *, file, prefix: str | No
     return value
 
 
+def _finite(value: int | float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int beyond any float
+        return False
+
+
 def require_number(block: Mapping[str, Any], key: str, *, file, prefix: str | None = None,
-                   positive: bool = True) -> float:
-    """``block[key]`` as a finite float (``> 0`` unless ``positive=False``); bools rejected."""
+                   positive: bool = True, within: tuple[float, float] | None = None) -> float:
+    """``block[key]`` as a finite float (``> 0`` unless ``positive=False``; inside the closed
+    interval ``within`` if given); bools rejected."""
     value = _get(block, key, file=file, prefix=prefix)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(f"expected a number, got {value!r}", file=file, key=dotted(prefix, key))
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
+        shown = repr(value)
+        if len(shown) > 40:
+            shown = f"{shown[:20]}... ({len(shown)} characters)"
+        raise InputError(f"expected a finite number, got {shown}", file=file,
+                         key=dotted(prefix, key))
     if positive and value <= 0:
         raise InputError(f"must be positive, got {value!r}", file=file, key=dotted(prefix, key))
+    if within is not None and not within[0] <= value <= within[1]:
+        raise InputError(f"expected {within[0]:g} to {within[1]:g}, got {value!r}", file=file,
+                         key=dotted(prefix, key))
     return float(value)
 
 

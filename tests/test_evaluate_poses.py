@@ -86,7 +86,12 @@ def test_truth_relative_to_displaced_pipe_sections(tmp_path, capsys):
     assert report["lateral_mm_max"] == pytest.approx(5.0, abs=0.01)
     assert report["local_axis"]["lateral_mm_max"] < 1e-6
     for broken, key in (([], "sections"), ([{"axis_offset_mm": [1.0, 0.0]}], "sections[0]"),
-                        ([{"z0_m": 1.0, "z1_m": 0.5, "axis_offset_mm": [0, 0]}], "sections[0]")):
+                        ([{"z0_m": 1.0, "z1_m": 0.5, "axis_offset_mm": [0, 0]}], "sections[0]"),
+                        ([{"z0_m": None, "z1_m": 1.0, "axis_offset_mm": [float("nan"), True]}],
+                         "sections[0]"),
+                        (sections[::-1], "sections[1].z0_m"),  # open ends in the middle
+                        ([sections[0], {**sections[1], "z0_m": joint - 0.5}],
+                         "sections[1].z0_m")):
         (tmp_path / "sections.json").write_text(json.dumps({"sections": broken}))
         assert main(["evaluate-poses", str(tmp_path / "est.csv"), str(tmp_path / "poses.csv")]) == 2
         out, err = capsys.readouterr()

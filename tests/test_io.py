@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import pickle
 from pathlib import Path
@@ -301,8 +302,15 @@ class TestMosaic:
     @pytest.mark.parametrize("key, value", [("rows", 11), ("cols", 13)])
     def test_shape_mismatch(self, tmp_path, key, value):
         sio.write_mosaic(tmp_path, random_frame(16, (10, 12, 3)), make_grid(10), 300.0)
-        self._edit_json(tmp_path / "mosaic.json", lambda m: m.update({key: value}))
+        square = {"mm_per_px": math.pi * 300.0 / value} if key == "cols" else {}
+        self._edit_json(tmp_path / "mosaic.json", lambda m: m.update({key: value, **square}))
         raises_input(lambda: sio.read_mosaic(tmp_path), "mosaic.png", f": {key}:", "mosaic.json")
+
+    def test_sidecar_pixels_must_be_square(self, tmp_path):
+        sio.write_mosaic(tmp_path, random_frame(16, (10, 12, 3)), make_grid(10), 300.0)
+        self._edit_json(tmp_path / "mosaic.json", lambda m: m.update(diameter_mm=600.0))
+        raises_input(lambda: sio.read_mosaic(tmp_path), "mosaic.json", "mm_per_px",
+                     "square pixels", "DN600")
 
     def test_sidecar_key_errors(self, tmp_path):
         sio.write_mosaic(tmp_path, random_frame(17, (10, 12, 3)), make_grid(10), 300.0)
@@ -474,6 +482,23 @@ class TestInspection:
         err = raises_input(lambda: sio.load_inspection(inspection_dir), str(path),
                            f": {key}: ", message)
         assert err.file == str(path) and err.key == key
+
+    @pytest.mark.parametrize("text, key, message", [
+        ('"diameter_mm": 1' + "0" * 400, "pipe.diameter_mm", "expected a finite number, got 1000"),
+        ('"diameter_mm": 1e308', "pipe.diameter_mm", "expected 50 to 6000, got 1e+308"),
+        ('"diameter_mm": 3e-7', "pipe.diameter_mm", "expected 50 to 6000"),
+        ('"diameter_mm": ' + "[" * 100000 + "]" * 100000, None, "nested too deeply"),
+        ('"diameter_mm": 300, "diameter_mm": 600', "diameter_mm", "appears twice"),
+    ])
+    def test_hostile_numbers_and_objects(self, inspection_dir, text, key, message):
+        path = inspection_dir / "inspection.json"
+        raw = json.loads(path.read_text())
+        pipe = json.dumps(raw.pop("pipe"))
+        body = json.dumps(raw)[:-1] + ', "pipe": {' + text + "}}"
+        assert '"diameter_mm"' in pipe
+        path.write_text(body)
+        err = raises_input(lambda: sio.load_inspection(inspection_dir), str(path), message)
+        assert err.key == key
 
     def test_missing_frame(self, inspection_dir):
         (inspection_dir / "frames" / "00001.jpg").unlink()
@@ -694,6 +719,10 @@ class TestPoses:
         assert path.read_text().splitlines()[1] == "0,0.0,0.0,0.0,1.0,0.0,0.0,0.0"
         with pytest.raises(ValueError, match="batched"):
             sio.write_poses_csv(tmp_path / "x.csv", Pose.identity())
+        broken = Pose(poses.R, np.array([[0.0, 0.0, 0.0], [np.nan, 0.0, 0.05]]))
+        with pytest.raises(ValueError, match="frame 1 is not finite"):  # it would not read back
+            sio.write_poses_csv(tmp_path / "nan.csv", broken)
+        assert not (tmp_path / "nan.csv").exists()
 
     def test_lenient_formatting(self, tmp_path):
         """BOM, CRLF, spaces around cells, blank lines, qw < 0 and tiny norm errors are fine."""
@@ -734,6 +763,11 @@ class TestPoses:
         assert err.key == key
         if key:
             assert f": {key}: " in str(err)
+
+    def test_a_field_beyond_the_csv_limit(self, tmp_path):
+        path = tmp_path / "poses.csv"
+        path.write_text(poses_text("0," + "1" * 200_000 + ",0,0,1,0,0,0"))
+        raises_input(lambda: sio.read_poses_csv(path), str(path), "not a readable CSV file")
 
     def test_missing_file_and_count_mismatch(self, tmp_path):
         raises_input(lambda: sio.read_poses_csv(tmp_path / "poses.csv"), "poses.csv",

@@ -153,6 +153,12 @@ class WallGrid:
                       cols=require_int(meta, "cols", file=file))
         if values["rows"] < 0:
             raise InputError(f"must not be negative, got {values['rows']}", file=file, key="rows")
+        diameter_mm = require_number(meta, "diameter_mm", file=file)
+        square = math.pi * diameter_mm / values["cols"]  # SPEC §2: square pixels
+        if not math.isclose(values["mm_per_px"], square, rel_tol=1e-6):
+            raise InputError(f"{values['mm_per_px']!r} does not give square pixels: a DN"
+                             f"{diameter_mm:g} pipe in {values['cols']} columns has "
+                             f"{square!r} mm per pixel", file=file, key="mm_per_px")
         return cls(**values)
 
 

@@ -39,12 +39,29 @@ def read_bytes(path: str | PathLike, *, key: str | None = None, what: str = "fil
         raise InputError(f"cannot read {what}: {err.strerror}", file=path, key=key) from None
 
 
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object that names a key twice is refused: which of the two was meant?"""
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen = set()
+        raise _DuplicateKey(next(k for k, _ in pairs if k in seen or seen.add(k)))
+    return obj
+
+
 def read_json_object(path: str | PathLike) -> dict[str, Any]:
     """Parse a JSON file whose top level must be an object; errors give line and column."""
     path = Path(path)
     data = read_bytes(path)
     try:
-        obj = json.loads(data.decode("utf-8-sig"))
+        obj = json.loads(data.decode("utf-8-sig"), object_pairs_hook=_unique_keys)
+    except _DuplicateKey as err:
+        raise InputError("the key appears twice in one object", file=path, key=str(err)) from None
+    except RecursionError:
+        raise InputError("JSON nested too deeply", file=path) from None
     except UnicodeDecodeError as err:
         raise InputError(f"not UTF-8 text ({err.reason} at byte {err.start})", file=path) from None
     except json.JSONDecodeError as err:

@@ -21,6 +21,10 @@ from sewer_jax.validate import optional_str, require_int, require_number, requir
 
 FORMAT = "sewer-jax/inspection@1"
 INSPECTION_JSON = "inspection.json"
+#: what a sewer pipe's nominal diameter and an inspection's frame spacing can be, mm: beyond
+#: them a typing slip (metres for mm, a lost digit) would only fail far downstream
+DIAMETER_RANGE_MM = (50.0, 6000.0)
+SPACING_RANGE_MM = (0.1, 5000.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,11 +133,13 @@ def load_inspection(path: str | PathLike) -> Inspection:
             raise InputError("missing required key", key="camera")
         camera = FisheyeCamera.from_dict(raw["camera"], prefix="camera")
     pipe = require_object(raw, "pipe", file=file)
-    diameter_mm = require_number(pipe, "diameter_mm", file=file, prefix="pipe")
+    diameter_mm = require_number(pipe, "diameter_mm", file=file, prefix="pipe",
+                                 within=DIAMETER_RANGE_MM)
     material = optional_str(pipe, "material", file=file, prefix="pipe")
     frames = require_object(raw, "frames", file=file)
     count = require_int(frames, "count", file=file, prefix="frames")
-    spacing_mm = require_number(frames, "spacing_mm", file=file, prefix="frames")
+    spacing_mm = require_number(frames, "spacing_mm", file=file, prefix="frames",
+                                within=SPACING_RANGE_MM)
     source = _frame_source(root, frames, count, camera, file)
     return Inspection(root=root, camera=camera, diameter_mm=diameter_mm, material=material,
                       frame_count=count, spacing_mm=spacing_mm, frames=source, raw=raw)

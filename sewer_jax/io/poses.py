@@ -42,6 +42,10 @@ def write_poses_csv(path: str | PathLike, poses: Pose) -> Path:
         raise ValueError(f"expected a Pose batched over frames [K], got batch shape "
                          f"{poses.batch_shape}")
     q, t = _as_float64(poses)
+    bad = np.flatnonzero(~(np.isfinite(t).all(axis=1) & np.isfinite(q).all(axis=1)))
+    if bad.size:
+        raise ValueError(f"pose of frame {bad[0]} is not finite ({bad.size} frames in all): "
+                         "poses.csv would not read back")
     lines = [POSES_HEADER]
     for k in range(len(t)):
         lines.append(",".join([str(k), *(repr(float(v)) for v in (*t[k], *q[k]))]))
@@ -84,7 +88,10 @@ def _parse_row(cells: list[str], expected_frame: int, *, file: Path) -> list[flo
 
 def _data_rows(text: str, file: Path) -> list[list[str]]:
     """Check the header; return the cells of each non-blank data row."""
-    rows = [cells for cells in csv.reader(io.StringIO(text)) if any(c.strip() for c in cells)]
+    try:
+        rows = [cells for cells in csv.reader(io.StringIO(text)) if any(c.strip() for c in cells)]
+    except csv.Error as err:
+        raise InputError(f"not a readable CSV file: {err}", file=file) from None
     if not rows:
         raise InputError(f"no header; expected {POSES_HEADER!r}", file=file, key="header")
     header = ",".join(c.strip() for c in rows[0])
@@ -132,12 +139,23 @@ def read_truth_sections(path: str | PathLike) -> list[dict]:
         offset = section.get("axis_offset_mm") if isinstance(section, dict) else None
         ends = [section.get(k, "missing") if isinstance(section, dict) else "missing"
                 for k in ("z0_m", "z1_m")]
-        if not (isinstance(offset, list) and len(offset) == 2
-                and all(isinstance(v, (int, float)) for v in offset)
-                and all(end is None or isinstance(end, (int, float)) for end in ends)):
+        if not (isinstance(offset, list) and len(offset) == 2 and all(map(_is_number, offset))
+                and all(end is None or _is_number(end) for end in ends)):
             raise InputError("expected {z0_m, z1_m, axis_offset_mm: [x, y]} (z0_m/z1_m null "
                              "at an open end)", file=path, key=f"sections[{index}]")
         if None not in ends and not ends[0] < ends[1]:
             raise InputError(f"z0_m {ends[0]} is not before z1_m {ends[1]}", file=path,
                              key=f"sections[{index}]")
+        previous_end = sections[index - 1]["z1_m"] if index else None
+        if index and (previous_end is None or ends[0] is None or ends[0] < previous_end):
+            raise InputError(f"starts at z0_m {ends[0]}, before the section ahead of it ends "
+                             f"({previous_end}): sections go in order along the pipe, open "
+                             "(null) only at the pipe's two ends", file=path,
+                             key=f"sections[{index}].z0_m")
     return sections
+
+
+def _is_number(value) -> bool:
+    """A finite JSON number (a boolean is not one)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) \
+        and math.isfinite(value)
