@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx
+from flax import nnx, serialization
 
 from sewer_jax import io
 from sewer_jax.cli import main
@@ -285,6 +285,22 @@ def test_bad_checkpoints_are_input_errors(tmp_path):
         load_model(wrong)
     with pytest.raises(InputError, match="not found|missing"):
         load_model(tmp_path / "absent.frrn")
+    payload = serialization.msgpack_restore(wrong.read_bytes())
+    state = jax.tree.map(np.asarray, payload["state"])
+    for name, edit, message in (
+            ("nometa", lambda p: p.pop("meta"), "meta: expected the metadata"),
+            ("notjson", lambda p: p.update(meta="{model: 1"), "meta: expected the metadata"),
+            ("list", lambda p: p.update(meta="[1]"), "meta: expected the metadata"),
+            ("half", lambda p: p.update(meta=json.dumps({"model": TINY}), state=jax.tree.map(
+                lambda x: x.astype(np.float16) if x.dtype == np.float32 else x, state)), "dtypes"),
+            ("nan", lambda p: p.update(meta=json.dumps({"model": TINY}), state=jax.tree.map(
+                lambda x: np.full_like(x, np.nan) if x.dtype == np.float32 else x, state)),
+             "not finite")):
+        broken = dict(payload)
+        edit(broken)
+        (tmp_path / f"{name}.frrn").write_bytes(serialization.msgpack_serialize(broken))
+        with pytest.raises(InputError, match=f"{name}.frrn: .*{message}"):
+            load_model(tmp_path / f"{name}.frrn")
 
 
 def test_shipped_checkpoint_loads_and_names_its_budget():

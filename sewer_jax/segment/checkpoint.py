@@ -37,6 +37,11 @@ def save_model(path: str | PathLike, model: FRRN, meta: dict) -> Path:
     return atomic_write_bytes(path, serialization.msgpack_serialize(payload))
 
 
+def _layout(tree):
+    """Every array's shape and dtype, in the tree's structure."""
+    return jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), tree)
+
+
 def load_model(path: str | PathLike) -> tuple[FRRN, dict]:
     """The model saved at ``path`` (in eval mode) and its metadata."""
     path = Path(path)
@@ -49,7 +54,13 @@ def load_model(path: str | PathLike) -> tuple[FRRN, dict]:
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise InputError(f"expected format {FORMAT!r}, got {found!r}", file=path, key="format")
-    meta = json.loads(payload["meta"])
+    try:
+        meta = json.loads(payload["meta"])
+    except (KeyError, TypeError, ValueError):
+        meta = None
+    if not isinstance(meta, dict):
+        raise InputError("expected the metadata as JSON text of an object", file=path,
+                         key="meta")
     kwargs = meta.get("model")
     if not isinstance(kwargs, dict):
         raise InputError("the checkpoint does not record the model's arguments", file=path,
@@ -58,9 +69,10 @@ def load_model(path: str | PathLike) -> tuple[FRRN, dict]:
         model = FRRN(**kwargs, rngs=nnx.Rngs(0))  # eager: fast (host initialisers)
         state = nnx.state(model)
         weights = jax.tree.map(np.asarray, payload["state"])
-        expected = jax.tree.map(lambda x: tuple(x.shape), nnx.to_pure_dict(state))
-        if jax.tree.map(lambda x: tuple(x.shape), weights) != expected:
-            raise ValueError("the stored arrays' names or shapes differ")
+        if _layout(weights) != _layout(nnx.to_pure_dict(state)):
+            raise ValueError("the stored arrays' names, shapes or dtypes differ")
+        if not all(np.isfinite(x).all() for x in jax.tree.leaves(weights)):
+            raise ValueError("some stored values are not finite")
         nnx.replace_by_pure_dict(state, weights)
         nnx.update(model, state)
     except (TypeError, ValueError, KeyError) as err:
