@@ -12,7 +12,9 @@ import pytest
 from sewer_jax import io
 from sewer_jax.cli import main
 from sewer_jax.synth.dataset import DatasetSpec, split_walls, write_dataset
+from sewer_jax.synth.analytic import write_analytic_inspection
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
+from sewer_jax.synth.trajectory import TrajectorySpec
 
 TINY = SynthSpec(frames=6, seed=3, size_px=160, batch_frames=4)
 
@@ -67,10 +69,23 @@ def test_presets_and_overrides_resolve():
 @pytest.mark.parametrize("bad, message", [
     (dict(preset="medium"), "unknown preset"), (dict(diameter_mm=100), "diameter_mm"),
     (dict(material="pvc"), "material"), (dict(jpeg_quality=0), "jpeg_quality"),
-    (dict(frames=1), "frames")])
+    (dict(frames=1), "frames"), (dict(batch_frames=0), "batch_frames"),
+    (dict(batch_frames=-1), "batch_frames"), (dict(seed=-1), "seed")])
 def test_bad_synth_specs(bad, message):
     with pytest.raises(ValueError, match=message):
         SynthSpec(**bad).resolved()
+
+
+def test_bad_arguments_fail_before_anything_is_written(tmp_path):
+    with pytest.raises(ValueError, match="section_m"):
+        write_synthetic_inspection(tmp_path / "s", SynthSpec(frames=2, size_px=64), section_m=0.0)
+    with pytest.raises(ValueError, match="frame"):
+        write_analytic_inspection(tmp_path / "a", frames=0, size=64)
+    assert list(tmp_path.iterdir()) == []
+    for change in (dict(tilt_deg=-50.0), dict(roll_deg=-1.0), dict(seed=-3),
+                   dict(smoothness_frames=-5.0)):
+        with pytest.raises(ValueError, match=next(iter(change))):
+            TrajectorySpec(count=4, **change).validate()
 
 
 def test_cli_synth_and_its_argument_errors(tmp_path, capsys):
@@ -122,6 +137,14 @@ def test_dataset_argument_errors(tmp_path, capsys):
     code = main(["synth-dataset", str(tmp_path / "x"), "--walls", "3", "--seed", "0",
                  "--length-m", "0.1"])
     assert code == 2 and "length_m" in capsys.readouterr().err
+    for length in ("1.0", "nan"):  # one chunk, but no pipe between the shafts; not a number
+        code = main(["synth-dataset", str(tmp_path / "x"), "--walls", "3", "--seed", "0",
+                     "--length-m", length])
+        err = capsys.readouterr().err
+        assert code == 2 and "length_m must be at least" in err and "Traceback" not in err
+    for change in (dict(cols=0), dict(cols=-1200), dict(chunk_rows=16.5)):
+        with pytest.raises(ValueError, match=next(iter(change))):
+            DatasetSpec(walls=3, **change).validate()
     with pytest.raises(ValueError, match="walls"):
         DatasetSpec(walls=1).validate()
     with pytest.raises(ValueError, match="diameter_mm"):

@@ -112,6 +112,11 @@ def write_analytic_inspection(out: str | Path, *, frames: int = 40, size: int = 
     """
     from sewer_jax import io
 
+    if frames < 1 or size < 64:
+        raise ValueError(f"need at least 1 frame of at least 64 px, got {frames} of {size} px")
+    if not (diameter_mm > 0 and spacing_mm > 0):
+        raise ValueError(f"diameter_mm and spacing_mm must be positive, got {diameter_mm}, "
+                         f"{spacing_mm}")
     out = Path(out)
     camera = default_camera(size)
     radius_m = diameter_mm / 2000.0

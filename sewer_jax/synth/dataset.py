@@ -37,13 +37,18 @@ class DatasetSpec:
     def validate(self) -> None:
         if self.walls < 3:
             raise ValueError(f"walls must be at least 3 (one per split), got {self.walls}")
-        if self.chunk_rows < 16:
-            raise ValueError(f"chunk_rows must be at least 16, got {self.chunk_rows}")
+        for name, least in (("chunk_rows", 16), ("cols", 64)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"{name} must be an integer of at least {least}, got {value!r}")
         if self.diameter_mm is not None and not 200 <= self.diameter_mm <= 500:
             raise ValueError(f"diameter_mm must be within 200..500, got {self.diameter_mm:g}")
-        min_length = self.chunk_rows * np.pi * 500 / self.cols / 1000
-        if self.length_m < min_length:
-            raise ValueError(f"length_m must be at least {min_length:.2f} m for one chunk")
+        # One chunk at the widest pipe, and pipe left between the two end shafts.
+        min_length = max(self.chunk_rows * np.pi * 500 / self.cols / 1000,
+                         2 * WallSpec.shaft_m + 0.1)
+        if not self.length_m >= min_length:  # NaN too
+            raise ValueError(f"length_m must be at least {min_length:.2f} m for one chunk "
+                             f"between the end shafts, got {self.length_m:g}")
 
 
 def split_walls(count: int, rng: np.random.Generator) -> list[str]:

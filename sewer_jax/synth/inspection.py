@@ -108,6 +108,11 @@ class SynthSpec:
             raise ValueError(f"size_px must be at least 64, got {spec.size_px}")
         if not spec.spacing_mm > 0:
             raise ValueError(f"spacing_mm must be positive, got {spec.spacing_mm:g}")
+        if isinstance(spec.batch_frames, bool) or not isinstance(spec.batch_frames, int) \
+                or spec.batch_frames < 1:
+            raise ValueError(f"batch_frames must be a positive integer, got {spec.batch_frames!r}")
+        if spec.seed < 0:
+            raise ValueError(f"seed must not be negative, got {spec.seed}")
         return spec
 
 
@@ -207,6 +212,8 @@ def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: f
     (SPEC §4, like mosaics).
     """
     spec = spec.resolved()
+    if not section_m > 0:  # checked before minutes of rendering, not after
+        raise ValueError(f"section_m must be positive, got {section_m}")
     preset = PRESETS[spec.preset]
     out = Path(out)
     camera = default_camera(spec.size_px)

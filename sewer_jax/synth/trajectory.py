@@ -46,9 +46,12 @@ class TrajectorySpec:
         if abs(self.offset_below_axis_m) + self.wander_m > _MAX_LATERAL_M + 1e-12:
             raise ValueError(f"offset_below_axis_m + wander_m must stay within "
                              f"{_MAX_LATERAL_M * 1000:.0f} mm")
-        if max(self.tilt_deg, self.roll_deg) > _MAX_TILT_DEG:
-            raise ValueError(f"tilt_deg and roll_deg must be at most {_MAX_TILT_DEG}")
-        for name in ("odometry_noise", "slip_probability", "jerk_probability", "wander_m"):
+        if not (0 <= self.tilt_deg <= _MAX_TILT_DEG and 0 <= self.roll_deg <= _MAX_TILT_DEG):
+            raise ValueError(f"tilt_deg and roll_deg must be within 0..{_MAX_TILT_DEG}")
+        if self.seed < 0:
+            raise ValueError(f"seed must not be negative, got {self.seed}")
+        for name in ("odometry_noise", "slip_probability", "jerk_probability", "wander_m",
+                     "smoothness_frames"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative")
 
