@@ -153,6 +153,11 @@ def test_sees_and_in_image_stop_at_the_fov_edge():
     rays = jnp.asarray(np.stack([np.zeros(2), np.sin(alpha), np.cos(alpha)], -1))
     assert list(np.asarray(cam.sees(rays))) == [True, False]
     assert list(np.asarray(cam.in_image(cam.project(rays)))) == [True, False]
+    # Straight behind the lens, a hair beside it, and the centre itself: none is seen, and
+    # each lands outside the circle (not on the principal point).
+    unseen = jnp.asarray([[0.0, 0.0, -1.0], [1e-9, 0.0, -1.0], [0.0, 0.0, 0.0]])
+    assert not np.asarray(cam.sees(unseen)).any()
+    assert not np.asarray(cam.in_image(cam.project(unseen))).any()
 
 
 def test_camera_is_a_pytree_under_jit_and_vmap():

@@ -181,7 +181,12 @@ class FisheyeCamera:
         k1 = jnp.asarray(self.k[0], p_cam.dtype)
         scale_axis = (1.0 - t2 / 3.0 + k1 * t2) / z_safe
         scale = jnp.where(near_axis, scale_axis, scale_far)
-        return jnp.stack([self.cx + self.fx * scale * x, self.cy + self.fy * scale * y], axis=-1)
+        # Straight behind (or the centre itself) has no direction: put it at θ = π, on the
+        # +u side, so that it lands outside the circle like every other unseen point.
+        behind = (r2 == 0) & (z <= 0)
+        u_behind = jnp.where(behind, self.fx * self.distort(jnp.asarray(math.pi, p_cam.dtype)), 0.0)
+        return jnp.stack([self.cx + self.fx * scale * x + u_behind, self.cy + self.fy * scale * y],
+                         axis=-1)
 
     @jax.jit
     def unproject(self, uv: jax.Array) -> jax.Array:
@@ -210,7 +215,8 @@ class FisheyeCamera:
         r = jnp.hypot(p_cam[..., 0], p_cam[..., 1])
         # θ = atan2(r, z) ≤ θmax  ⟺  sin(θmax − θ) ≥ 0  ⟺  z sin θmax ≥ r cos θmax (θ, θmax ∈ [0, π])
         limit = self.max_incidence
-        return p_cam[..., 2] * jnp.sin(limit) >= r * jnp.cos(limit)
+        seen = p_cam[..., 2] * jnp.sin(limit) >= r * jnp.cos(limit)
+        return seen & ((r > 0) | (p_cam[..., 2] > 0))  # the centre itself has no direction
 
     @functools.partial(jax.jit, static_argnames=("margin",))
     def in_image(self, uv: jax.Array, margin: float = 0.0) -> jax.Array:
