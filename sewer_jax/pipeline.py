@@ -133,7 +133,8 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
         extra={"kind": "stitched" if (steps.lighting or steps.seam or steps.poisson)
                else "plain",
                "poses": poses_source, "frames": inspection.frame_count,
-               "frames_used": int(plan.frames.size), "inspection": str(inspection.root),
+               "frames_used": int(plan.frames.size),
+               "inspection": str(inspection.root.resolve()),
                "lookahead_m": cfg.lookahead_m, "stitch": config_to_dict(config)["stitch"],
                "frame_rows": plan.bounds[1:-1].tolist(), "sewer_jax_version": __version__})
     return UnrollResult(out_dir=out_dir, poses_csv=poses_csv, mosaic_files=files,

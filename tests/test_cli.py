@@ -68,9 +68,10 @@ def test_unroll_with_true_poses_writes_poses_and_mosaic(inspection, tmp_path, ca
     assert "mosaic.png" in stdout
 
 
-def test_unroll_axis_poses_and_sections(inspection, tmp_path, capsys):
+def test_unroll_axis_poses_and_sections(inspection, tmp_path, capsys, monkeypatch):
     out = tmp_path / "axis"
-    code, _, _ = run(capsys, "unroll", inspection, "--out", out, "--poses", "axis", *SMALL,
+    monkeypatch.chdir(inspection.parent)  # a relative INSPECTION is recorded absolute
+    code, _, _ = run(capsys, "unroll", inspection.name, "--out", out, "--poses", "axis", *SMALL,
                      "--set", "stitch.section_m=0.1")
     assert code == 0
     poses = io.read_poses_csv(out / "poses.csv")
@@ -78,6 +79,7 @@ def test_unroll_axis_poses_and_sections(inspection, tmp_path, capsys):
     np.testing.assert_allclose(np.diff(poses.t[:, 2]), 0.05)
     index = json.loads((out / "mosaic.json").read_text())
     assert len(index["sections"]) >= 2 and not (out / "mosaic.png").exists()
+    assert index["inspection"] == str(inspection.resolve())
     assert (out / "mosaic-000.png").is_file()
     whole, grid, _ = io.read_mosaic(out)
     assert whole.shape[0] == grid.rows == sum(s["rows"] for s in index["sections"])

@@ -91,7 +91,7 @@ def _summary(run_dir: Path, grid: WallGrid, meta: Mapping[str, Any],
         inspection = io.load_inspection(inspection_dir)
         summary["pipe"] = f"DN{inspection.diameter_mm:g}" + (
             f" {inspection.material}" if inspection.material else "")
-        summary["inspection"] = str(inspection.root)
+        summary["inspection"] = str(inspection.root.resolve())
         frames = inspection.frame_count
         summary["frame spacing"] = f"{inspection.spacing_mm:g} mm"
     else:
