@@ -73,6 +73,9 @@ def test_preprocess_floors_the_deviation_of_flat_regions():
     flat[4, 3] = 121  # one grey level: noise, not a feature
     out = np.asarray(data.preprocess(flat, window=5, min_std=0.04))
     assert np.abs(out).max() < (1 / 255) / 0.04 + 1e-6
+    for window in (0, 4):  # a 4-px window would have been a 5-px box
+        with pytest.raises(ValueError, match="odd"):
+            data.preprocess(flat, window=window)
 
 
 def test_labels_resize_to_the_class_under_each_network_pixel_centre():

@@ -136,8 +136,8 @@ def preprocess(rgb, window: int = DEFAULT_WINDOW, min_std: float = DEFAULT_MIN_S
     rgb = jnp.asarray(rgb)
     if rgb.ndim < 3 or rgb.shape[-1] != 3:
         raise ValueError(f"expected RGB images [..., H, W, 3], got shape {rgb.shape}")
-    if window < 1:
-        raise ValueError(f"window must be at least 1 pixel, got {window}")
+    if window < 1 or window % 2 == 0:  # a box centred on its pixel
+        raise ValueError(f"window must be an odd number of pixels, got {window}")
     if not min_std > 0:
         raise ValueError(f"min_std must be positive, got {min_std}")
     return _preprocess(rgb, window=int(window), min_std=float(min_std))

@@ -1,9 +1,9 @@
 """Pixel-wise losses for segmentation: plain and bootstrapped cross-entropy.
 
 Bootstrapping (Wu et al. 2016, used by Pohlen's FRRN and the sewer paper): per image, only the
-``fraction`` (10 %) of annotated pixels with the highest cross-entropy contribute, so the huge
-easy background does not drown the rare thin defects (cracks, joints). The hardest pixels are
-found with ``lax.top_k`` over a static count ``K = ceil(fraction * H * W)``; pixels labelled
+``K = ceil(fraction * H * W)`` annotated pixels with the highest cross-entropy contribute (K is
+``fraction``, 10 %, of the image's pixels, a static count), so the huge easy background does
+not drown the rare thin defects (cracks, joints). They are found with ``lax.top_k``; pixels labelled
 ``ignore_index`` (SPEC §5: 255, not annotated) get a loss of -1 before the selection, so they
 come last and are masked out. When an image has fewer than K annotated pixels, all of them
 count. Both losses average over the pixels that count in the whole batch.
