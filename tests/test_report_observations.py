@@ -15,7 +15,8 @@ from sewer_jax.config import ReportConfig, load_config
 from sewer_jax.geometry import WallGrid
 from sewer_jax.report import extract_observations, occupied_arc, wrap_components
 from sewer_jax.report.codes import crack_orientation, in_lower_half
-from sewer_jax.report.observations import SPEC_COLUMNS, unsure_observations, write_observations
+from sewer_jax.report.observations import (SPEC_COLUMNS, clock_hours, unsure_observations,
+                                           write_observations)
 from sewer_jax.synth.wall.spec import (CONNECTION, CRACK, JOINT, OBSTACLE, RESIDUE, ROOT, SHAFT,
                                        SPALLING)
 
@@ -303,10 +304,13 @@ def test_half_hours_round_clockwise_and_distances_stay_exact_far_down_the_pipe()
     z0 = 250.0  # float32 holds 250 m to 15 µm only
     grid = WallGrid.for_pipe(DIAMETER_MM, rows=200, z0_m=z0, cols=COLS)
     labels = np.zeros((200, COLS), np.uint8)
-    for row, half_hour_col in zip((20, 80, 140), (50, 650, 1150)):  # 0:30, 6:30, 11:30
+    for row, half_hour_col in zip((20, 80, 140), (50, 550, 1150)):  # 0:30, 5:30, 11:30
         labels[row:row + 20, half_hour_col:half_hour_col + 10] = OBSTACLE
     observations = sorted(extract_observations(labels, None, grid), key=lambda o: o.z_start_m)
-    assert [o.clock_from for o in observations] == [1, 7, 12]
+    assert [o.clock_from for o in observations] == [1, 6, 12]
+    half_hours = np.radians(np.arange(12) * 30.0 + 15.0)  # 0:30 ... 11:30
+    assert clock_hours(half_hours).tolist() == list(range(1, 13))
+    assert clock_hours(np.arange(COLS) * 2 * np.pi / COLS)[50::100].tolist() == list(range(1, 13))
     assert [o.z_start_m for o in observations] == pytest.approx(
         [z0 + (row - 0.5) / 1000 for row in (20, 80, 140)], abs=1e-9, rel=0)
     assert [o.length_m for o in observations] == pytest.approx([0.020] * 3, abs=1e-9, rel=0)

@@ -59,7 +59,7 @@ import jax
 import numpy as np
 
 from sewer_jax.config import DEFECT_CLASSES, Config, ReportConfig
-from sewer_jax.geometry import WallGrid, clock_hour
+from sewer_jax.geometry import WallGrid
 from sewer_jax.io import atomic_write_json, atomic_write_text
 from sewer_jax.report.codes import Geometry, assign_codes
 from sewer_jax.segment.cleanup import row_bands
@@ -148,8 +148,12 @@ def _skeleton_length_px(crop: np.ndarray) -> int:
 
 
 def clock_hours(theta_rad: np.ndarray) -> np.ndarray:
-    """Nearest whole clock hour, 1–12 (SPEC §1; 12 for 0); a half hour rounds clockwise."""
-    hours = np.floor(np.asarray(clock_hour(np.asarray(theta_rad)), np.float64) + 0.5) % 12
+    """Nearest whole clock hour, 1–12 (SPEC §1; 12 for 0); a half hour rounds clockwise.
+
+    In NumPy float64, and the hours rounded to 1e-9 first: a column at an exact half hour
+    comes out a hair below it in float32 (5:30 read 5) and sometimes in float64 too."""
+    hours = np.round(np.mod(np.degrees(np.asarray(theta_rad, np.float64)), 360.0) / 30.0, 9)
+    hours = np.floor(hours + 0.5) % 12
     return np.where(hours == 0, 12, hours).astype(int)
 
 
