@@ -109,9 +109,9 @@ stitch:
 
 # Observations (objects in the label map) and the HTML inspection report (SPEC §6).
 report:
-  # square opening (erode, then dilate) applied to each area class before objects are counted, removing specks (px; 1 = off; cracks are thinner than it and are only closed)
+  # square opening (erode, then dilate) applied to each area class before objects are counted, removing specks (px, odd; 1 = off; cracks are thinner than it and are only closed)
   opening_px: 3
-  # square closing applied to every class, joining fragments of one object a pixel or two apart (px; 1 = off)
+  # square closing applied to every class, joining fragments of one object a pixel or two apart (px, odd; 1 = off)
   closing_px: 3
   # objects smaller than this wall area are dropped (cm2)
   min_area_cm2: 1.0

@@ -30,14 +30,16 @@ OVERRIDE_SOURCE = "--set"
 
 # ---------------------------------------------------------------------- declaring options
 def option(default: Any, doc: str, *, gt: float | None = None, ge: float | None = None,
-           lt: float | None = None, le: float | None = None) -> Any:
-    """A config field: its default, a one-line doc (with units) and optional numeric bounds.
+           lt: float | None = None, le: float | None = None, odd: bool = False) -> Any:
+    """A config field: its default, a one-line doc (with units) and optional numeric bounds
+    (``odd``: an integer that must be odd, e.g. a square element centred on its pixel).
 
     Bounds apply to numbers and to each number of a tuple; ``None`` values are not checked.
     """
     bounds = {name: v for name, v in (("gt", gt), ("ge", ge), ("lt", lt), ("le", le))
               if v is not None}
-    return dataclasses.field(default=default, metadata={"doc": doc, "bounds": bounds})
+    return dataclasses.field(default=default, metadata={"doc": doc, "bounds": bounds,
+                                                        "odd": odd})
 
 
 _BOUND_CHECKS = {"gt": (lambda v, b: v > b, ">"), "ge": (lambda v, b: v >= b, ">="),
@@ -131,9 +133,15 @@ class Section:
             try:
                 value = _coerce(getattr(self, f.name), types_[f.name])
                 _check_bounds(value, f.metadata.get("bounds", {}))
+                if f.metadata.get("odd") and value % 2 == 0:
+                    raise _Invalid(f"must be odd (a square centred on its pixel), got {value!r}")
             except _Invalid as err:
                 raise ConfigError(str(err), key=f.name) from None
             object.__setattr__(self, f.name, value)
+        self._check_together()
+
+    def _check_together(self) -> None:
+        """Checks that involve several fields (ConfigError with the key to blame)."""
 
 
 # ---------------------------------------------------------------------- the sections
@@ -294,10 +302,12 @@ class ReportConfig(Section):
     """Observations (objects in the label map) and the HTML inspection report (SPEC §6)."""
 
     opening_px: int = option(3, "square opening (erode, then dilate) applied to each area "
-                                "class before objects are counted, removing specks (px; 1 = "
-                                "off; cracks are thinner than it and are only closed)", ge=1)
+                                "class before objects are counted, removing specks (px, odd; "
+                                "1 = off; cracks are thinner than it and are only closed)",
+                             ge=1, odd=True)
     closing_px: int = option(3, "square closing applied to every class, joining fragments of "
-                                "one object a pixel or two apart (px; 1 = off)", ge=1)
+                                "one object a pixel or two apart (px, odd; 1 = off)",
+                             ge=1, odd=True)
     min_area_cm2: float = option(1.0, "objects smaller than this wall area are dropped (cm2)",
                                  ge=0)
     min_confidence: float = option(
@@ -411,6 +421,12 @@ class SegmentConfig(Section):
              "an opening; 0 = off)", ge=0, le=1)
     absorb_classes: tuple[AbsorbableClass, ...] = option(
         DEFECT_CLASSES, "the classes whose regions an opening may absorb")
+
+    def _check_together(self) -> None:
+        if self.overlap_rows >= self.chunk_rows:
+            raise ConfigError(f"must be below chunk_rows ({self.chunk_rows}): tiles that share "
+                              f"all their rows never advance, got {self.overlap_rows}",
+                              key="overlap_rows")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -65,6 +65,15 @@ def test_direct_construction_is_validated_and_normalised():
     raises_config(lambda: UnrollConfig(theta0_deg=float("nan")), "expected float")
 
 
+def test_checks_across_and_of_the_kind_of_a_value():
+    raises_config(lambda: load_config(overrides=["segment.overlap_rows=600"]),
+                  "segment.overlap_rows", "below chunk_rows (600)")
+    load_config(overrides=["segment.overlap_rows=599"])
+    for key in ("report.opening_px", "report.closing_px"):  # an even square shifts the objects
+        raises_config(lambda: load_config(overrides=[f"{key}=4"]), key, "must be odd")
+        assert getattr(load_config(overrides=[f"{key}=5"]).report, key.split(".")[1]) == 5
+
+
 # ---------------------------------------------------------------------- loading
 def test_yaml_file_partial_and_overrides(tmp_path):
     path = yaml_file(tmp_path, "unroll:\n  cols: 600\n  lookahead_m: 0.1\n")

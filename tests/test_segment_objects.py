@@ -33,6 +33,8 @@ def test_rule_from_the_report_settings():
     assert ObjectRule.for_class("shaft", cfg, 2.0).group_px == 75
     assert report_rules(cfg, 2.0)[ROOT] == root and len(report_rules(cfg, 2.0)) == 9
     assert root.without_clean_up() == ObjectRule(1, 1, 5, 25.0)
+    with pytest.raises(ValueError, match="odd"):
+        ObjectRule(opening_px=4)
 
 
 def test_class_objects_clean_group_and_size():
@@ -61,7 +63,7 @@ def test_class_objects_clean_group_and_size():
     assert class_objects(mask, unsure)[1] == 2    # unknown confidence: nothing is unsure
 
 
-@pytest.mark.parametrize("opening, closing", [(3, 3), (5, 3), (1, 5), (4, 4)])
+@pytest.mark.parametrize("opening, closing", [(3, 3), (5, 3), (1, 5), (5, 5)])
 def test_clean_up_wraps_around_the_pipe(opening, closing):
     """The clean-up equals the same opening and closing of the wall repeated around the pipe
     (three turns, the middle one kept): the seam is no border. Small dense random masks are

@@ -47,6 +47,12 @@ class ObjectRule:
     min_area_px: float = 0.0
     min_confidence: float = 0.0  # mean confidence an object needs (where it is known)
 
+    def __post_init__(self) -> None:
+        for name in ("opening_px", "closing_px"):  # cv2 anchors an even square off-centre,
+            size = getattr(self, name)             # which would move every object
+            if size < 1 or size % 2 == 0:
+                raise ValueError(f"{name} must be a positive odd size, got {size}")
+
     @classmethod
     def for_class(cls, class_name: str, report_cfg, mm_per_px: float) -> "ObjectRule":
         """The report's rule (``report_cfg``: a :class:`~sewer_jax.config.ReportConfig`) for
