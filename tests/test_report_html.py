@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import os
 import shutil
 import subprocess
 from html.parser import HTMLParser
@@ -19,7 +20,7 @@ from sewer_jax.config import load_config
 from sewer_jax.geometry import WallGrid, axis_poses
 from sewer_jax.report import extract_observations, write_report
 from sewer_jax.report.html import label_overlay, shrink_labels, shrink_mosaic, thumbnail
-from sewer_jax.synth.wall.spec import CLASS_COLOURS, CRACK, JOINT, RESIDUE, ROOT, SHAFT
+from sewer_jax.synth.wall.spec import CLASS_COLOURS, CRACK, JOINT, OBSTACLE, RESIDUE, ROOT, SHAFT
 
 COLS = 240
 DIAMETER_MM = 300.0
@@ -158,6 +159,18 @@ def test_thumbnail_of_an_object_across_the_seam_shows_both_sides():
     assert np.all(thumb == CLASS_COLOURS[CRACK], axis=2).sum() >= cfg.thumbnail_px
 
 
+def test_thumbnail_outlines_its_own_object_only():
+    grid = WallGrid.for_pipe(DIAMETER_MM, rows=300, cols=1200)
+    labels = np.zeros((grid.rows, grid.cols), np.uint8)
+    labels[100:140, 300:340] = labels[100:140, 380:420] = OBSTACLE  # two, 40 px apart
+    mosaic = np.full(labels.shape + (3,), 90, np.uint8)
+    first = min((o for o in extract_observations(labels, None, grid)), key=lambda o: o.col_start)
+    cfg = load_config(overrides=["report.thumbnail_margin_m=0.1"]).report
+    outline = np.all(thumbnail(mosaic, labels, first, grid, cfg) == CLASS_COLOURS[OBSTACLE], 2)
+    count, _ = cv2.connectedComponents(outline.astype(np.uint8), connectivity=8)
+    assert count - 1 == 1  # the neighbour, inside the window, is not outlined
+
+
 def make_run_dir(path, *, with_labels=True, with_poses=True):
     mosaic, labels, grid = planted_run()
     io.write_mosaic(path, mosaic, grid, DIAMETER_MM, section_rows=700)
@@ -228,9 +241,19 @@ def test_cli_report_summarises_the_inspection_and_recorded_timings(tmp_path, cap
                    "<th>time: pose estimation</th><td>42.5 s</td>", "No camera path plot"):
         assert needle in text, needle
     capsys.readouterr()
+    def stamp(name):  # an atomic write is a new file
+        status = os.stat(run_dir / name)
+        return status.st_ino, status.st_mtime_ns
+
+    written = {name: stamp(name) for name in ("observations.csv", "report.html")}
     (inspection / "frames" / "00001.jpg").unlink()
     assert main(["report", str(run_dir), "--inspection", str(inspection)]) == 2
     assert "00001.jpg" in capsys.readouterr().err
+    # Nothing was rewritten before the error; a damaged tracking.json costs only its timing.
+    assert all(stamp(name) == before for name, before in written.items())
+    (run_dir / "tracking.json").write_text('{"seconds": ')
+    assert main(["report", str(run_dir)]) == 0
+    assert "time: pose estimation" not in (run_dir / "report.html").read_text(encoding="utf-8")
 
 
 def test_cli_report_without_labels_is_one_clear_error(tmp_path, capsys):

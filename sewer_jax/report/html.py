@@ -133,7 +133,11 @@ def thumbnail(mosaic: np.ndarray, labels: np.ndarray, obs: Observation, grid: Wa
     left = obs.col_start + obs.col_span // 2 - cols // 2
     col_index = np.arange(left, left + cols) % grid.cols
     crop = np.ascontiguousarray(mosaic[np.ix_(row_index, col_index)])
-    mask = (labels[np.ix_(row_index, col_index)] == CLASS_NAMES.index(obs.class_name))
+    # The class's pixels within the object's own box: not its neighbours of the same class.
+    in_rows = (row_index >= obs.row_start) & (row_index <= obs.row_end)
+    in_cols = (col_index - obs.col_start) % grid.cols < obs.col_span
+    mask = (labels[np.ix_(row_index, col_index)] == CLASS_NAMES.index(obs.class_name)) \
+        & in_rows[:, None] & in_cols[None, :]
     scale = cfg.thumbnail_px / max(crop.shape[:2])
     size = (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale)))
     small = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)

@@ -126,20 +126,24 @@ def _recorded_timings(run_dir: Path) -> dict[str, float]:
     else the pose estimation's from ``tracking.json``."""
     from sewer_jax.run import RUN_JSON
 
+    def tolerant(path: Path) -> dict[str, Any]:
+        try:
+            return read_json_object(path)
+        except InputError:  # a damaged record only costs the timings
+            return {}
+
     timings: dict[str, float] = {}
     if (run_dir / RUN_JSON).is_file():
-        try:
-            stages = read_json_object(run_dir / RUN_JSON).get("stages")
-        except InputError:  # a damaged record only costs the timings
-            stages = None
+        stages = tolerant(run_dir / RUN_JSON).get("stages")
         for stage, name in _STAGE_NAMES.items():
             record = stages.get(stage) if isinstance(stages, Mapping) else None
-            seconds = _finite_seconds(record.get("seconds")) if isinstance(record, Mapping) else None
+            seconds = (_finite_seconds(record.get("seconds")) if isinstance(record, Mapping)
+                       else None)
             if seconds is not None:
                 timings[name] = seconds
     if timings or not (run_dir / "tracking.json").is_file():
         return timings
-    seconds = read_json_object(run_dir / "tracking.json").get("seconds")
+    seconds = tolerant(run_dir / "tracking.json").get("seconds")
     parts = seconds.values() if isinstance(seconds, Mapping) else [seconds]
     values = [_finite_seconds(v) for v in parts]
     if values and all(v is not None for v in values):
@@ -165,21 +169,22 @@ def report_run(run_dir: str | PathLike, *, inspection_dir: str | PathLike | None
     mosaic, grid, meta = io.read_mosaic(run_dir)
     labels = read_labels(run_dir, grid)
     confidence = read_confidence(run_dir, grid)
+    labels_meta = read_json_object(run_dir / "labels.json")
+    # Every input is read before anything is written: a bad one leaves the old report whole.
+    summary = _summary(run_dir, grid, meta,
+                       None if inspection_dir is None else Path(inspection_dir))
+    path_png = _path_plot(run_dir)
     observations, unsure = split_observations(labels, confidence, grid, config=config)
     threshold = None if confidence is None else config.report.min_confidence
     csv_path, json_path = write_observations(run_dir, observations, grid=grid,
                                              unsure=None if confidence is None else unsure,
                                              min_confidence=threshold)
-    observed = time.perf_counter()
-    labels_meta = read_json_object(run_dir / "labels.json")
-    timings = {**_recorded_timings(run_dir), "reading + observations": observed - started}
+    timings = {**_recorded_timings(run_dir),
+               "reading + observations": time.perf_counter() - started}
     html_path = write_report(
-        run_dir, inspection_summary=_summary(run_dir, grid, meta,
-                                             None if inspection_dir is None
-                                             else Path(inspection_dir)),
-        mosaic_rgb=mosaic, labels=labels, grid=grid, observations=observations,
-        path_png=_path_plot(run_dir), timings=timings, model_info=_model_info(labels_meta),
-        config=config, unsure=unsure)
+        run_dir, inspection_summary=summary, mosaic_rgb=mosaic, labels=labels, grid=grid,
+        observations=observations, path_png=path_png, timings=timings,
+        model_info=_model_info(labels_meta), config=config, unsure=unsure)
     return ReportResult(observations=observations, unsure=unsure, observations_csv=csv_path,
                         observations_json=json_path, report_html=html_path,
                         seconds=time.perf_counter() - started)
