@@ -106,8 +106,9 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
     past ``stitch.section_m``) to ``out_dir``.
 
     The stitching steps (lighting, seam, Poisson) follow ``config.stitch``; with all three
-    off the mosaic is the plain straight cut. The sidecar records the steps and the hand-over
-    rows (``frame_rows``) for :mod:`sewer_jax.stitch.quality`.
+    off the mosaic is the plain straight cut through the frames that advance at least
+    ``2 · overlap_px + 1`` rows (:mod:`sewer_jax.stitch.mosaic`). The sidecar records the steps
+    and the hand-over rows (``frame_rows``) for :mod:`sewer_jax.stitch.quality`.
     """
     from sewer_jax.config import config_to_dict
     from sewer_jax.stitch.mosaic import plan_mosaic, stream_mosaic, write_mosaic_stream

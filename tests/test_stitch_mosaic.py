@@ -14,11 +14,12 @@ import pytest
 from sewer_jax import io
 from sewer_jax.cli import main
 from sewer_jax.config import Config, StitchConfig
+from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
 from sewer_jax.pipeline import run_unroll
 from sewer_jax.stitch import mosaic_quality, plain_mosaic, plan_mosaic, stitched_mosaic
 from sewer_jax.stitch.mosaic import MosaicBlock, write_mosaic_stream
-from sewer_jax.stitch.quality import truth_rows
+from sewer_jax.stitch.quality import local_fidelity, truth_rows
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 
 STRAIGHT = StitchConfig(lighting=False, seam=False, poisson=False)
@@ -88,6 +89,24 @@ def test_the_true_wall_is_read_at_the_mosaics_own_rows():
     score = mosaic_quality(mosaic, grid, texture.astype(np.uint8), truth_grid,
                            np.array([30]), max_shift_px=2, local_shift_px=2)
     assert score.shift_rows == 0 and score.fidelity > 0.99
+    # The same wall unrolled from 90 degrees on: its columns are the truth's, turned.
+    turned = dataclasses.replace(grid, theta0_deg=90.0)
+    score = mosaic_quality(np.roll(mosaic, -24, axis=1), turned, texture.astype(np.uint8),
+                           truth_grid, np.array([30]), max_shift_px=2, local_shift_px=2)
+    assert (score.shift_rows, score.shift_cols) == (0, 0) and score.fidelity > 0.99
+    with pytest.raises(InputError, match="whole number of columns"):
+        truth_rows(texture, truth_grid, dataclasses.replace(grid, theta0_deg=1.0), margin=0)
+    # Nothing seen: NaN, not a score below -1 or a division by zero.
+    blank = mosaic_quality(np.zeros_like(mosaic), grid, texture.astype(np.uint8), truth_grid,
+                           np.array([30]), max_shift_px=2, local_shift_px=2)
+    assert np.isnan(blank.fidelity) and np.isnan(blank.local_fidelity)
+    # A tail shorter than half a block joins the last block; a short mosaic is one block.
+    hp = rng.standard_normal((14, 96))
+    truth_hp = np.pad(hp, ((2, 2), (0, 0)))
+    truth_hp[2 + 10:2 + 14] *= -1.0                      # the last four rows disagree
+    seen = np.ones(hp.shape, bool)
+    assert local_fidelity(hp, truth_hp, seen, block_rows=10, max_shift=2) < 0.9
+    assert local_fidelity(hp[:4], np.pad(hp[:4], ((2, 2), (0, 0))), seen[:4], 10, 2) > 0.99
 
 
 def test_straight_cut_is_the_plain_mosaic(inspection, truth, straight):

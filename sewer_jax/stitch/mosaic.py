@@ -20,7 +20,9 @@ duplicate) are skipped, so every band is at least ``2 · overlap_px`` rows long.
 
 Each step can be switched off (``StitchConfig.lighting``, ``seam``, ``poisson``): without the
 seam the hand-over is a straight cut at the band boundary; with all three off the result is
-the plain mosaic's straight cut.
+the plain mosaic's straight cut through the frames kept (frames closer together than
+``2 · overlap_px + 1`` rows, e.g. a video's, are still skipped: set ``overlap_px`` lower to
+keep them).
 """
 
 from __future__ import annotations

@@ -88,7 +88,9 @@ def truth_rows(truth: np.ndarray, truth_grid: WallGrid, grid: WallGrid, margin: 
     A mosaic starts where its first frame's band does, which is rarely on the true wall's
     pixel lattice, so its rows fall between the wall's; each is interpolated linearly from
     the two wall rows around it (taking the nearest one instead misregisters the two images
-    by up to half a row, which the whole-pixel shift search cannot take back).
+    by up to half a row, which the whole-pixel shift search cannot take back). The columns
+    are turned to ``grid``'s ``theta0_deg``, which must differ from the wall's by whole
+    columns.
     """
     if truth_grid.cols != grid.cols or not math.isclose(truth_grid.mm_per_px, grid.mm_per_px,
                                                         rel_tol=1e-6):
@@ -96,6 +98,12 @@ def truth_rows(truth: np.ndarray, truth_grid: WallGrid, grid: WallGrid, margin: 
                          f"{truth_grid.mm_per_px:.4f} mm/px) differs from the mosaic's "
                          f"({grid.cols}, {grid.mm_per_px:.4f}); unroll with the same cols",
                          file=file, key="cols")
+    turn = (grid.theta0_deg - truth_grid.theta0_deg) * grid.cols / 360.0
+    if abs(turn - round(turn)) > 1e-6:
+        raise InputError(f"the mosaic's columns start at {grid.theta0_deg:g} degrees, "
+                         f"{turn:.3f} columns from the true wall's {truth_grid.theta0_deg:g}: "
+                         "unroll with a theta0_deg a whole number of columns from it",
+                         file=file, key="theta0_deg")
     start = (float(grid.z0_m) - float(truth_grid.z0_m)) / grid.m_per_px - margin
     first = math.floor(start + 1e-6)  # a row within 1e-6 of the lattice is on it
     weight = start - first if start - first > 1e-6 else 0.0
@@ -103,7 +111,7 @@ def truth_rows(truth: np.ndarray, truth_grid: WallGrid, grid: WallGrid, margin: 
     last = first + count + (1 if weight else 0)
     if first < 0 or last > truth_grid.rows:
         raise InputError("the mosaic reaches beyond the true wall", file=file, key="z0_m")
-    grey = _grey(truth[first:last])
+    grey = np.roll(_grey(truth[first:last]), -int(round(turn)), axis=1)
     if not weight:
         return grey
     return (1.0 - weight) * grey[:count] + weight * grey[1:count + 1]
@@ -125,24 +133,27 @@ def best_shift(mosaic_hp: np.ndarray, truth_hp: np.ndarray, seen: np.ndarray,
     """``(NCC, rows, cols)`` of the best residual shift; ``truth_hp`` has ``max_shift`` extra
     rows on either side."""
     rows = mosaic_hp.shape[0]
-    best = (-2.0, 0, 0)
+    best = (float("nan"), 0, 0)  # NaN: nothing seen, no shift scores
     for dr in range(-max_shift, max_shift + 1):
         window = truth_hp[max_shift + dr: max_shift + dr + rows]
         for dc in range(-max_shift, max_shift + 1):
             score = _ncc(mosaic_hp, np.roll(window, -dc, axis=1), seen)
-            if score > best[0]:
+            if np.isfinite(score) and not score <= best[0]:
                 best = (score, dr, dc)
     return best
 
 
 def local_fidelity(mosaic_hp: np.ndarray, truth_hp: np.ndarray, seen: np.ndarray,
                    block_rows: int, max_shift: int) -> float:
-    """Seen-weighted mean of the best-shift NCC of blocks of ``block_rows`` rows; ``truth_hp``
-    has ``max_shift`` extra rows on either side."""
+    """Seen-weighted mean of the best-shift NCC of blocks of ``block_rows`` rows (a tail
+    shorter than half a block joins the last one); ``truth_hp`` has ``max_shift`` extra rows
+    on either side. NaN where nothing was seen."""
+    total = mosaic_hp.shape[0]
+    starts = list(range(0, max(total - block_rows // 2, 1), block_rows))
     scores, weights = [], []
-    for row0 in range(0, mosaic_hp.shape[0] - block_rows // 2, block_rows):
-        rows = slice(row0, min(row0 + block_rows, mosaic_hp.shape[0]))
-        window = truth_hp[row0: rows.stop + 2 * max_shift]
+    for row0, stop in zip(starts, starts[1:] + [total]):
+        rows = slice(row0, stop)
+        window = truth_hp[row0: stop + 2 * max_shift]
         score, _, _ = best_shift(mosaic_hp[rows], window, seen[rows], max_shift)
         if np.isfinite(score):
             scores.append(score)
@@ -237,7 +248,8 @@ def _made_with(mosaic_dir, config) -> bool:
         return False
     recorded = io.read_sidecar(mosaic_dir / "mosaic.png")
     return (recorded.get("stitch") == config_to_dict(config)["stitch"]
-            and recorded.get("lookahead_m") == config.unroll.lookahead_m)
+            and all(recorded.get(key) == getattr(config.unroll, key)
+                    for key in ("lookahead_m", "cols", "theta0_deg")))
 
 
 def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
@@ -261,7 +273,10 @@ def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
         raise InputError("not a synthetic inspection (no truth/ folder)", file=inspection.root)
     truth_file = inspection.truth_dir / "wall.json"
     truth, truth_grid, _ = io.read_mosaic(inspection.truth_dir, stem="wall")
-    _, _, meta = io.read_mosaic(run_dir)
+    _, run_grid, meta = io.read_mosaic(run_dir)
+    # The references share the run's columns, where they start and (below) its stitching.
+    config = dc.replace(config, unroll=dc.replace(config.unroll, cols=run_grid.cols,
+                                                  theta0_deg=run_grid.theta0_deg))
     recorded = meta.get("stitch")
     if isinstance(recorded, dict):  # compare like with like: the run's stitching settings
         known = {f.name for f in dc.fields(StitchConfig)}
