@@ -110,6 +110,17 @@ def test_dark_frame_is_bridged_and_flagged(drive):
     assert np.flatnonzero(alone).tolist() == [3]  # the dark frame is in no solved pair
 
 
+def test_two_dark_frames_in_a_row_are_bridged_not_a_stop(drive):
+    """Two blank frames agree with each other wherever the robot is: their pair is no stop
+    (a stop would hold them together and lose the step), it is bridged by the odometer."""
+    ins, frames, truth = drive
+    dark = [(frame * 0.03).astype(np.uint8) for frame in frames[3:5]]
+    estimate = _estimate(ins, frames[:3] + dark + frames[5:6])
+    assert not estimate.matches.still.any() and not estimate.flags["still"].any()
+    assert estimate.flags["bridged"][3:5].all()
+    _assert_sane(estimate, _subset(truth, range(6)), range(6), axial_mm=25.0)
+
+
 def test_missing_frame_is_flagged_by_the_odometer(drive):
     """Frame 4 was never stored: frames 3 and 5 are 98 mm apart, twice the spacing. (Frame 3
     of this drive lies only 13.5 mm past frame 2, so without it the step is 64 mm, within the

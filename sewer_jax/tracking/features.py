@@ -82,7 +82,8 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    are not in it.
 
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
-neighbours passing Lowe's ratio test ``seed_ratio``, nothing else.
+neighbours passing Lowe's ratio test ``seed_ratio``; of the filters only the fixed-pattern one
+(``min_shift_px``) applies, and, as for every pair, the glint zone is kept out of the slots.
 
 The per-pair output is padded to a static ``max_matches`` (``M``) so the pose solvers have
 static shapes; when more matches are found, the best-scoring ones are kept evenly around the
@@ -179,7 +180,9 @@ class FeatureConfig:
             both saw, is below this many grey levels. A move of even a millimetre shifts
             the texture by a pixel and differs by far more; sensor noise and JPEG alone stay
             below it. Matching skips still pairs: every match would sit at zero motion,
-            where the fixed-pattern filter (``min_shift_px``) rejects it.
+            where the fixed-pattern filter (``min_shift_px``) rejects it. Blank frames agree
+            anywhere, so a pair whose unrolls have hardly any texture (median deviation
+            under twice ``still_grey``) is never still: it is bridged.
         guided_px: search radius (unroll pixels) of the pose-guided round (module doc, 4.):
             features in clock sectors the rounds left with fewer than
             ``guided_sector_matches`` matches are searched around where the pair's pose
@@ -770,6 +773,7 @@ _IN_FLIGHT = 3  # pairs matched concurrently (see _match_pairs)
 _PRIOR_TRIES = 4  # re-centrings of the prior round (see prior_round)
 _PRIOR_MIN_MATCHES = 12  # fewer found by the prior round: look-alikes (see prior_round)
 _GUIDE_MIN_MATCHES = 48  # fewer from the rounds: the prior round first (see _pair_entry)
+_STILL_TEXTURE = 2.0  # is_still: the unrolls' median deviation must be this many still_grey
 
 
 def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
@@ -1056,8 +1060,10 @@ def match_pair(a: Features, b: Features, config: FeatureConfig = FeatureConfig()
 
 
 def plain_config(config: FeatureConfig = FeatureConfig(), ratio: float = 0.8) -> FeatureConfig:
-    """The baseline: mutual nearest neighbours + Lowe's ratio test only, no neighbourhoods
-    and no polish."""
+    """The baseline: mutual nearest neighbours + Lowe's ratio test, no neighbourhoods and no
+    polish (matches that move less than ``min_shift_px`` are still dropped, and the glint
+    zone kept out of the slots); pass no guide to :func:`match_sequence` to leave out the
+    pose-guided rounds as well."""
     return dataclasses.replace(config, seed_ratio=ratio, rounds=0, plane_polish_px=0.0)
 
 
@@ -1199,12 +1205,18 @@ def pad_matches(a: Features, matches: Matches, camera: FisheyeCamera, diameter_m
 
 
 def is_still(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> bool:
-    """Whether the two frames show the wall at the same place (see ``still_grey``)."""
+    """Whether the two frames show the wall at the same place (see ``still_grey``).
+
+    Only a wall with texture can tell: two blank frames (dark, fogged, over-exposed) agree
+    wherever the robot is, so they are not called still (the pair is bridged instead)."""
     both = a.seen & b.seen
     if not both.any():
         return False
-    difference = np.abs(a.image[both] - b.image[both])
-    return bool(np.median(difference) < config.still_grey)
+    seen_a, seen_b = a.image[both], b.image[both]
+    texture = min(np.median(np.abs(x - np.median(x))) for x in (seen_a, seen_b))
+    if texture < _STILL_TEXTURE * config.still_grey:
+        return False
+    return bool(np.median(np.abs(seen_a - seen_b)) < config.still_grey)
 
 
 def _pair_entry(a: Features, b: Features, camera: FisheyeCamera, diameter_mm: float,
