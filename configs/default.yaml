@@ -178,9 +178,9 @@ train:
   batch_size: 2
   # Adam learning rate (the paper's)
   learning_rate: 0.0001
-  # the learning rate ramps linearly from 0 to learning_rate over a run's first steps
-  # (fine-tuning: fresh Adam moments make every first step full-size, whatever the gradient's
-  # scale; 0 = no ramp)
+  # the learning rate ramps linearly from learning_rate / warmup_steps to learning_rate over a
+  # run's first steps (fine-tuning: fresh Adam moments make every first step full-size,
+  # whatever the gradient's scale; 0 = no ramp)
   warmup_steps: 0
   # over a run's last steps the learning rate falls along a cosine to decay_to times itself (a
   # final phase of small steps settles the weights the constant rate keeps moving; 0 =

@@ -7,6 +7,7 @@ Every user-fixable problem (bad inspection folder, poses file, config) is printe
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -293,8 +294,11 @@ def cmd_calibrate_segmentation(args) -> int:
     from sewer_jax.segment.infer import load_segmenter
     from sewer_jax.segment.metrics import CLASS_NAMES, finite_or_none
 
-    if not args.limit > 0:
-        raise InputError(f"must be a positive number of logits, got {args.limit}", key="--limit")
+    from sewer_jax.segment.calibrate import DEFAULT_STEP
+
+    if not (math.isfinite(args.limit) and args.limit >= DEFAULT_STEP):
+        raise InputError(f"must be a finite number of logits of at least the grid step "
+                         f"{DEFAULT_STEP}, got {args.limit}", key="--limit")
     cfg = _config(args).segment
     datasets = [SegmentationDataset(root, args.split) for root in args.datasets]
     segmenter, meta, checkpoint = load_segmenter(args.checkpoint)

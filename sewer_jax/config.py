@@ -350,9 +350,9 @@ class TrainConfig(Section):
     batch_size: int = option(2, "images per step", gt=0)
     learning_rate: float = option(1e-4, "Adam learning rate (the paper's)", gt=0)
     warmup_steps: int = option(
-        0, "the learning rate ramps linearly from 0 to learning_rate over a run's first "
-           "steps (fine-tuning: fresh Adam moments make every first step full-size, whatever "
-           "the gradient's scale; 0 = no ramp)", ge=0)
+        0, "the learning rate ramps linearly from learning_rate / warmup_steps to "
+           "learning_rate over a run's first steps (fine-tuning: fresh Adam moments make every "
+           "first step full-size, whatever the gradient's scale; 0 = no ramp)", ge=0)
     decay_steps: int = option(
         0, "over a run's last steps the learning rate falls along a cosine to decay_to times "
            "itself (a final phase of small steps settles the weights the constant rate keeps "

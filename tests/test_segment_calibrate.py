@@ -153,6 +153,10 @@ def test_cli_calibrate_segmentation_writes_a_model_that_segments_with_its_priors
                                                     "classes": list(CLASS_NAMES),
                                                     "mm_per_px": 1.0})
     out = tmp_path / "calibrated.frrn"
+    for limit in ("0.02", "inf", "nan"):  # a grid of one candidate; no grid at all
+        assert main(["calibrate-segmentation", str(dataset), "--checkpoint", str(checkpoint),
+                     "--out", str(out), "--limit", limit]) == 2
+        assert "--limit" in capsys.readouterr().err and not out.exists()
     assert main(["calibrate-segmentation", str(dataset), "--checkpoint", str(checkpoint),
                  "--out", str(out), "--pixel-stride", "1", "--json"]) == 0
     printed = capsys.readouterr().out

@@ -174,10 +174,11 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4]
     assert [r["learning_rate"] for r in records if "loss" in r] == pytest.approx([3e-3] * 4)
     assert records[-1]["split"] == "val" and 0.0 <= records[-1]["miou"] <= 1.0
-    # TensorBoard: the same numbers; the resumed run's file purges steps past its start.
+    # TensorBoard: the same numbers; the resumed run's file purges steps past its start
+    # (TensorBoard keeps the events before a purge step: the restored step's stay).
     events = tensorboard_events(tmp_path / "resumed" / "tensorboard")
     assert [e.session_log.status for e in events if e.HasField("session_log")] == [1]
-    assert [e.step for e in events if e.HasField("session_log")] == [2]
+    assert [e.step for e in events if e.HasField("session_log")] == [3]
     scalars = {(e.step, v.tag): v.simple_value for e in events for v in e.summary.value}
     for r in records:
         if "loss" in r:
@@ -189,10 +190,36 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
     # A long run ended early: lowering `steps` below the newest checkpoint exports it as is.
     ended = train(tiny_config(dataset, steps=3), tmp_path / "resumed", progress=False)
     assert ended.step == 4 and ended.val is not None
+    again = train(cfg, tmp_path / "resumed", progress=False)  # asked once more: nothing new
+    assert again.step == 4
+    records = [json.loads(line) for line in
+               (tmp_path / "resumed" / METRICS_FILE).read_text().splitlines()]
+    assert [(r["step"], r.get("split")) for r in records].count((4, "val")) == 1
     np.testing.assert_array_equal(jax_leaves(load_model(ended.model_file)[0])[0],
                                   jax_leaves(b)[0])
     assert meta_a["model"] == {"num_classes": 9, "in_channels": 3, "wrap": True,
                                "per_image_statistics": True, **TINY}
+
+
+def test_a_run_killed_while_evaluating_evaluates_that_step_again(dataset, tmp_path, monkeypatch):
+    """The val record of a step is written before its checkpoint: a run that dies in between
+    resumes from the checkpoint before and evaluates the step again."""
+    import sewer_jax.segment.train as train_module
+
+    cfg = tiny_config(dataset, eval_every=2, checkpoint_every=2)
+    real = train_module.evaluate_split
+
+    def dies(*args, **kwargs):
+        raise KeyboardInterrupt  # the process killed while evaluating step 2
+    monkeypatch.setattr(train_module, "evaluate_split", dies)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "run", progress=False)
+    monkeypatch.setattr(train_module, "evaluate_split", real)
+    resumed = train(cfg, tmp_path / "run", progress=False)
+    lines = (tmp_path / "run" / METRICS_FILE).read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    assert resumed.step == 4
+    assert [r["step"] for r in records if r.get("split") == "val"] == [2, 4]
 
 
 def tensorboard_events(log_dir: Path) -> list:

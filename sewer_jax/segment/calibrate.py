@@ -13,7 +13,8 @@ fixed, a pixel becomes class ``c`` exactly when ``b_c`` exceeds ``u = max_{k≠c
 z_c``, and otherwise keeps the winner among the other classes. One pass over the pixels
 histograms ``(truth, other winner)`` by where ``u`` falls on the grid of candidate offsets;
 cumulative sums over the grid then give the confusion matrix, and so the mean IoU, of every
-candidate at once — exact on the grid, not sampled. Background is one of the coordinates too
+candidate at once — on the grid, not sampled (exact but for a logit gap that falls exactly
+on a grid value, where the tie may go either way). Background is one of the coordinates too
 (moving it is moving every other class at once, which the ascent needs to converge), and after
 each round all offsets are shifted so that background's is 0: the decision depends on their
 differences only. A class with no true pixel in the calibration data keeps its offset: the

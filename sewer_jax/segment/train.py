@@ -30,8 +30,9 @@ when it begins, and the exported model carries that record (its ``training.init_
 that model's own budget). A resumed run takes its weights from its checkpoint and its origin
 from ``start.json``: ``init_from`` is not read again, so the start file may be gone or replaced.
 
-**Logs.** ``OUT/metrics.jsonl`` has one record per ``log_every`` steps (loss, mIoU of the
-training batches since the last record, seconds per step) and one per evaluation on the val
+**Logs.** ``OUT/metrics.jsonl`` has one record per ``log_every`` steps and at the last step
+(loss, mIoU of the training batches since the last record, seconds per step; after a resume
+the first record covers the steps since the checkpoint) and one per evaluation on the val
 split (mIoU, per-class IoU); it is rewritten atomically, and records past the restored step
 are dropped on resume. With ``train.tensorboard`` the same records also go to TensorBoard event
 files in ``OUT/tensorboard/`` (:class:`TensorBoardLog`, needs the ``tensorboard`` extra).
@@ -312,6 +313,10 @@ class MetricsLog:
                     self.records.append(record)
 
     def add(self, record: dict) -> None:
+        """Append ``record``; one of the same step and split (a finished run's evaluation,
+        asked again) is replaced, not repeated."""
+        same = (record.get("step"), record.get("split"))
+        self.records = [r for r in self.records if (r.get("step"), r.get("split")) != same]
         self.records.append(record)
         if self.mirror is not None:
             self.mirror.add(record)
@@ -328,7 +333,8 @@ class TensorBoardLog:
     Training records give ``train/loss``, ``train/miou``, ``train/seconds_per_step``; val
     records ``val/miou`` and ``val/iou/<class>``. A resumed run starts a new event file that
     purges what the interrupted one logged past the restored step (TensorBoard's
-    ``purge_step``), as metrics.jsonl drops those records.
+    ``purge_step``, which keeps the events before it: the restored step + 1), as metrics.jsonl
+    drops those records.
     """
 
     def __init__(self, log_dir: Path, resume_step: int):
@@ -338,7 +344,8 @@ class TensorBoardLog:
             raise InputError("TensorBoard logs need tensorboardX: pip install "
                              "'sewer-jax[tensorboard]'", key="train.tensorboard") from None
         # The suffix keeps a resume within the same second from overwriting the last file.
-        self.writer = SummaryWriter(str(log_dir), purge_step=resume_step or None,
+        self.writer = SummaryWriter(str(log_dir), purge_step=resume_step + 1 if resume_step
+                                    else None,
                                     filename_suffix=f".from-step-{resume_step:09d}")
 
     def add(self, record: dict) -> None:
@@ -469,7 +476,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         losses.append(float(loss))
         confusion += seg_metrics.confusion_matrix(np.asarray(pred), labels)
         step = int(state.step)
-        if step % cfg.log_every == 0 or step == last:
+        if step % cfg.log_every == 0 or step == cfg.steps:
             seconds = (time.perf_counter() - window_start) / len(losses)
             record = {"step": step, "loss": float(np.mean(losses)),
                       "train_miou": mean_iou(confusion), "seconds_per_step": seconds,
@@ -480,10 +487,12 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
             confusion[:] = 0
             losses.clear()
             window_start = time.perf_counter()
-        if step % cfg.checkpoint_every == 0 or step == last:
-            save_checkpoint(manager, state)
+        # Evaluated before the checkpoint: a run killed between them evaluates that step
+        # again on resume, where the other order would lose its val record for good.
         if step == cfg.steps or (cfg.eval_every and step % cfg.eval_every == 0):
             val = evaluate_and_log(state, step)
+        if step % cfg.checkpoint_every == 0 or step == last:
+            save_checkpoint(manager, state)
     if first >= cfg.steps:  # already there (or past it: `steps` lowered to end a long run)
         val = evaluate_and_log(state, first)
     bar.close()
