@@ -16,15 +16,25 @@ block solver, Jacobian blocks from 12 coloured JVPs), optimistix's default Gauss
     python benchmarks/chain.py [--frames K ...] [--out FILE] [--json] [--no-scipy]
                                [--scipy-max-nfev N] [--repeat R]
 
-Times are the median of ``--repeat`` warm runs. ``--scipy-max-nfev`` caps SciPy's
+Times are the median of ``--repeat`` warm runs, except for the generic route and the dense
+QR, one warm run each (they are slow). SciPy runs with OpenBLAS on one thread (unless
+``OPENBLAS_NUM_THREADS`` says otherwise): its LSMR iterations work on vectors of 10⁴–10⁶
+elements, which OpenBLAS splits over threads that fight for the two cores whenever anything
+else runs (K = 100 took 17.5 s against 6.0 s on one thread under load; 3.6 s against 3.5 s
+at a load of 2). ``--scipy-max-nfev`` caps SciPy's
 iterations (it needs 151 and 15 minutes at K = 1000): its time per iteration is then
 measured on the capped run and its solve time is not a converged one.
 
 ``--json`` prints, as the last line, one JSON object for the last K with at least
-``ms_per_iteration`` and ``scipy_ms_per_iteration``.
+``ms_per_iteration`` and ``scipy_ms_per_iteration`` (null where SciPy did not run: K > 1000
+or ``--no-scipy``).
 """
 
 from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before NumPy loads OpenBLAS (docstring)
 
 import argparse
 import dataclasses
@@ -145,7 +155,7 @@ def time_scipy(initial, rays_a, rays_b, mask, max_nfev: int | None) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--frames", type=int, nargs="*", default=[100, 1000, 5000])
+    parser.add_argument("--frames", type=int, nargs="+", default=[100, 1000, 5000])
     parser.add_argument("--out", type=Path, default=None, help="write all results as JSON here")
     parser.add_argument("--json", action="store_true",
                         help="print the last K's numbers as one JSON object (last line)")

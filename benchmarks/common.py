@@ -37,7 +37,19 @@ def machine() -> dict:
         pass
     return {"cpu": cpu, "cores": os.cpu_count(), "python": sys.version.split()[0],
             "jax": jax.__version__, "jax_backend": jax.default_backend(),
-            "opencv": cv2.__version__, "numpy": np.__version__, "opencv_threads": cv2.getNumThreads()}
+            "opencv": cv2.__version__, "numpy": np.__version__,
+            "opencv_threads": cv2.getNumThreads(),
+            "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
+
+
+def run_child(command: list[str], env: dict | None = None) -> str:
+    """A child process's stdout; if it fails, an error that carries its stderr."""
+    import subprocess
+
+    done = subprocess.run(command, env=env, text=True, capture_output=True)
+    if done.returncode:
+        raise RuntimeError(f"{' '.join(command)} failed:\n{done.stderr}")
+    return done.stdout
 
 
 def in_fresh_process(module: str, function: str, args: tuple, *, fast_cpu_kernels: bool) -> dict:
@@ -45,8 +57,6 @@ def in_fresh_process(module: str, function: str, args: tuple, *, fast_cpu_kernel
     in a fresh Python process: XLA reads its flags once per process, so comparing kernel
     options needs one process each. ``fast_cpu_kernels`` opts into
     :func:`sewer_jax.segment.use_fast_cpu_kernels` there."""
-    import subprocess
-
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
@@ -54,14 +64,16 @@ def in_fresh_process(module: str, function: str, args: tuple, *, fast_cpu_kernel
             + ("from sewer_jax.segment import use_fast_cpu_kernels; use_fast_cpu_kernels(); "
                if fast_cpu_kernels else "")
             + f"print(json.dumps({module}.{function}(*{args!r})))")
-    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, text=True,
-                         capture_output=True).stdout
+    out = run_child([sys.executable, "-c", code], env)
     return json.loads(out.strip().splitlines()[-1])
 
 
 def write_results(path: Path | None, results: dict) -> None:
-    """Write ``results`` (plus the machine) as JSON to ``path``, if one is given."""
+    """Write ``results`` (plus the machine) as JSON to ``path``, if one is given, atomically:
+    an interrupted run leaves the last complete file."""
     if path is None:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({**results, "machine": machine()}, indent=2) + "\n")
+    from sewer_jax.io import atomic_write_text
+
+    document = json.dumps({**results, "machine": machine()}, indent=2) + "\n"
+    atomic_write_text(path, document)

@@ -251,6 +251,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
+    if {"train", "conv"} & set(args.sections):  # their PyTorch side: fail now, not at the end
+        import importlib.util
+
+        if importlib.util.find_spec("torch") is None:
+            parser.error("the train and conv sections compare with PyTorch: "
+                         "pip install torch==2.13.0 (a benchmark-only extra)")
     results = {name: SECTIONS[name](args) for name in args.sections}
     write_results(args.json, results)
     return results

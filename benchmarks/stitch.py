@@ -20,7 +20,6 @@ import argparse
 import dataclasses
 import json
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,7 +28,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from common import timed, write_results
+from common import run_child, timed, write_results
 
 from sewer_jax import io
 from sewer_jax.config import StitchConfig
@@ -189,8 +188,7 @@ def main(argv=None) -> dict:
     for count in (int(c) for c in args.lengths.split(",")):
         child = [sys.executable, __file__, "--one", str(count), "--pool", str(args.pool),
                  "--pool-dir", str(pool_dir)] + (["--write"] if args.write else [])
-        done = subprocess.run(child, capture_output=True, text=True, check=True)
-        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        runs.append(json.loads(run_child(child).strip().splitlines()[-1]))
     results["streams"] = runs
 
     print(f"stitching steps on a {results['window']} window, batches of {BATCH}")

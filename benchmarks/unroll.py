@@ -30,10 +30,14 @@ BATCH = 64
 
 
 def numpy_maps(camera, R: np.ndarray, t: np.ndarray, grid: UnrollGrid):
-    """The OpenCV route's per-frame work: the same geometry in numpy → float32 remap maps."""
-    theta = math.radians(grid.theta0_deg) + np.arange(grid.cols) * (2 * math.pi / grid.cols)
-    z = t[2] + grid.z_near_m + np.arange(grid.rows) * grid.mm_per_px / 1000.0
-    wall = np.empty((grid.rows, grid.cols, 3))
+    """The OpenCV route's per-frame work: the same geometry in NumPy float32 (as the JAX
+    route computes it) → remap maps."""
+    R, t = np.asarray(R, np.float32), np.asarray(t, np.float32)
+    theta = (math.radians(grid.theta0_deg)
+             + np.arange(grid.cols, dtype=np.float32) * np.float32(2 * math.pi / grid.cols))
+    z = t[2] + np.float32(grid.z_near_m) \
+        + np.arange(grid.rows, dtype=np.float32) * np.float32(grid.mm_per_px / 1000.0)
+    wall = np.empty((grid.rows, grid.cols, 3), np.float32)
     wall[..., 0] = RADIUS_M * np.sin(theta)
     wall[..., 1] = -RADIUS_M * np.cos(theta)
     wall[..., 2] = z[:, None]

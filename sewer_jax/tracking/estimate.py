@@ -173,6 +173,7 @@ def solve_matches(matches: MatchSet, radius: float, spacing_m: float, *,
     started = time.perf_counter()
     pairs = [solve_pair(start_a, start_b, matches.rays_a[k], matches.rays_b[k], matches.mask[k],
                         radius, config=pair, seed=k) for k in range(len(matches.counts))]
+    jax.block_until_ready(pairs)  # dispatched, not done: the time would land in no stage
     seconds["pairs"] = time.perf_counter() - started
     initial, alone = initial_path(pairs, spacing_m, matches.still)
     started = time.perf_counter()
