@@ -101,9 +101,11 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
 
 
 def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, config: Config, *,
-               poses_source: str = "", progress: Progress | None = None) -> UnrollResult:
-    """Write ``poses.csv`` and the stitched mosaic (``mosaic.png`` + ``mosaic.json``, sections
-    past ``stitch.section_m``) to ``out_dir``.
+               poses_source: str = "", progress: Progress | None = None,
+               write_poses: bool = True) -> UnrollResult:
+    """Write ``poses.csv`` (unless ``write_poses`` is off: the poses were read from there) and
+    the stitched mosaic (``mosaic.png`` + ``mosaic.json``, sections past ``stitch.section_m``)
+    to ``out_dir``.
 
     The stitching steps (lighting, seam, Poisson) follow ``config.stitch``; with all three
     off the mosaic is the plain straight cut through the frames that advance at least
@@ -123,7 +125,8 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
                        theta0_deg=cfg.theta0_deg)
     grid = plan.grid
     poses_csv = out_dir / "poses.csv"
-    io.write_poses_csv(poses_csv, poses)
+    if write_poses:
+        io.write_poses_csv(poses_csv, poses)
     blocks = stream_mosaic(inspection.frames, inspection.camera, poses, inspection.diameter_mm,
                            plan, steps, batch_frames=cfg.batch_frames,
                            margin_px=cfg.interpolation_margin_px, progress=progress)

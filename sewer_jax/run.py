@@ -9,7 +9,9 @@ input redoes the stages that read it and every stage after them: the inspection
 (``inspection.json``, the frame files' sizes and times), the pose source or poses file and the
 ``tracking`` settings for the poses; ``unroll`` and ``stitch`` for the mosaic; the model file
 and ``segment`` for the labels; ``report`` for the report. Files are told by their bytes (or,
-for frames, size and time), not their names.
+for frames, size and time), not their names. Each stage also records its outputs' bytes: one
+that another command has since rewritten (``sewer-jax unroll`` into the same folder) or that
+was deleted is made again, with every stage after it.
 """
 
 from __future__ import annotations
@@ -47,6 +49,14 @@ def _content(path: Path, what: str) -> dict:
     """A file named by its place and its bytes: the same path may hold another file later."""
     digest = hashlib.sha256(read_bytes(path, what=what)).hexdigest()
     return {"file": str(path.resolve()), "sha256": digest}
+
+
+def _outputs_stamp(out: Path, names: list[str] | None) -> dict[str, str] | None:
+    """The sha256 of each of a stage's outputs ``names`` (in ``out``); None where one is
+    missing or the stage cannot name them (an index that does not read)."""
+    if names is None or not all((out / name).is_file() for name in names):
+        return None
+    return {name: hashlib.sha256((out / name).read_bytes()).hexdigest() for name in names}
 
 
 def _frames_stamp(frames: io.FrameSource) -> str:
@@ -118,6 +128,7 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     model (default: the shipped one); ``progress(stage, unit)`` makes a progress callback for
     a stage; ``log`` receives one line per stage.
     """
+    from sewer_jax.pipeline import ESTIMATE_RECORDS
     from sewer_jax.report.run import report_run
     from sewer_jax.segment.cleanup import OpeningCleanup
     from sewer_jax.segment.infer import OUTPUT_STEMS, segment_run
@@ -140,8 +151,9 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
 
     def mosaic():
         resolved = io.read_poses_csv(out / "poses.csv", expected_count=inspection.frame_count)
+        # poses.csv is the poses stage's output: rewriting it would change its recorded bytes.
         run_unroll(inspection, resolved, out, config, poses_source=str(poses),
-                   progress=reporter("unroll", "frames"))
+                   progress=reporter("unroll", "frames"), write_poses=False)
 
     def labels():
         cfg = config.segment
@@ -152,24 +164,30 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     def report():
         report_run(out, inspection_dir=inspection.root, config=config)
 
-    def files_present(*names: str) -> Callable[[], bool]:
-        return lambda: all((out / name).is_file() for name in names)
+    def files(*names: str) -> Callable[[], list[str]]:
+        return lambda: list(names)
 
-    def mosaics_whole(*stems: str) -> Callable[[], bool]:
-        return lambda: all(io.mosaic_is_whole(out, stem) for stem in stems)
+    def mosaics(*stems: str) -> Callable[[], list[str] | None]:
+        def names():
+            found = [io.mosaic_files(out, stem) for stem in stems]
+            return None if None in found else [p.name for paths in found for p in paths]
+        return names
 
-    # Each stage, in order, with its main output and a check that all its outputs are there
-    # (a user may have deleted one to have it made again).
-    stages = {"poses": ("poses.csv", files_present("poses.csv"), estimate),
-              "mosaic": ("mosaic.json", mosaics_whole("mosaic"), mosaic),
-              "labels": ("labels.json", mosaics_whole(*OUTPUT_STEMS), labels),
-              "report": ("report.html", files_present("report.html", "observations.csv",
-                                                      "observations.json"), report)}
+    estimated = ESTIMATE_RECORDS if str(poses) == "estimated" else ()
+    # Each stage, in order, with its main output and all the files it writes: a user may
+    # have deleted one to have it made again, or another command rewritten it.
+    stages = {"poses": ("poses.csv", files("poses.csv", *estimated), estimate),
+              "mosaic": ("mosaic.json", mosaics("mosaic"), mosaic),
+              "labels": ("labels.json", mosaics(*OUTPUT_STEMS), labels),
+              "report": ("report.html", files("report.html", "observations.csv",
+                                              "observations.json"), report)}
     seconds, reused = {}, []
-    for stage, (output, outputs_present, step) in stages.items():
+    for stage, (output, outputs, step) in stages.items():
         record = done.get(stage)
         if (isinstance(record, dict) and record.get("inputs") == needs[stage]
-                and isinstance(record.get("seconds"), (int, float)) and outputs_present()):
+                and isinstance(record.get("seconds"), (int, float))
+                and record.get("outputs") is not None
+                and record.get("outputs") == _outputs_stamp(out, outputs())):
             seconds[stage] = float(record["seconds"])
             reused.append(stage)
             log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")
@@ -183,7 +201,8 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
         started = time.perf_counter()
         step()
         seconds[stage] = time.perf_counter() - started
-        done[stage] = {"seconds": seconds[stage], "output": output, "inputs": needs[stage]}
+        done[stage] = {"seconds": seconds[stage], "output": output, "inputs": needs[stage],
+                       "outputs": _outputs_stamp(out, outputs())}
         save_state()
         log(f"{stage}: {seconds[stage]:.1f} s")
     return RunResult(out_dir=out, report_html=out / "report.html", seconds=seconds,

@@ -122,6 +122,15 @@ def test_a_stage_that_runs_again_is_forgotten_before_it_writes(inspection, tiny_
     err = capsys.readouterr().err
     assert "mosaic: reused" in err and "labels: reused" not in err
 
+    # Another command wrote into the folder: the stages whose outputs it changed run again.
+    assert main(["unroll", str(inspection), "--out", str(out), "--poses", str(poses),
+                 "--set", "unroll.cols=240"]) == 0
+    capsys.readouterr()
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "poses: reused" in err and "mosaic: reused" not in err
+    assert io.read_mosaic(out)[1].cols == io.read_mosaic(out, "labels")[1].cols == 300
+
     # The same path holding other poses is another run.
     moved = io.read_poses_csv(poses)
     io.write_poses_csv(poses, Pose(moved.R, moved.t + [0.001, 0.0, 0.0]))

@@ -246,25 +246,33 @@ def _read_sections(index_file: Path, meta: Mapping[str, Any], grid: WallGrid, *,
     return np.concatenate(parts, axis=0)
 
 
-def mosaic_is_whole(out_dir: str | PathLike, stem: str = "mosaic") -> bool:
-    """Whether ``stem``'s index in ``out_dir`` reads and every image it names is there with its
-    sidecar (cheap: nothing is decoded) — a finished mosaic that nobody has deleted from."""
+def mosaic_files(out_dir: str | PathLike, stem: str = "mosaic") -> list[Path] | None:
+    """Every file of ``stem``'s mosaic in ``out_dir``, as its index names them: the index
+    (``stem.json``, the single image's sidecar) and ``stem.png``, or the index and each
+    section's image and sidecar. None where the index does not read or names no images."""
     index_file = Path(out_dir) / f"{stem}.json"
     try:
         sections = read_json_object(index_file).get("sections")
     except InputError:
-        return False
+        return None
     if sections is None:
-        return index_file.with_suffix(".png").is_file()
+        return [index_file, index_file.with_suffix(".png")]
     if not isinstance(sections, list) or not sections:
-        return False
+        return None
+    files = [index_file]
     for entry in sections:
         if not isinstance(entry, Mapping) or not isinstance(entry.get("file"), str):
-            return False
+            return None
         image = index_file.parent / entry["file"]
-        if not (image.is_file() and sidecar_path(image).is_file()):
-            return False
-    return True
+        files += [image, sidecar_path(image)]
+    return files
+
+
+def mosaic_is_whole(out_dir: str | PathLike, stem: str = "mosaic") -> bool:
+    """Whether ``stem``'s index in ``out_dir`` reads and every image it names is there with its
+    sidecar (cheap: nothing is decoded) — a finished mosaic that nobody has deleted from."""
+    files = mosaic_files(out_dir, stem)
+    return files is not None and all(path.is_file() for path in files)
 
 
 def read_mosaic(path_or_dir: str | PathLike, stem: str = "mosaic", *, unchanged: bool = False
