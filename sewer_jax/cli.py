@@ -399,9 +399,10 @@ def cmd_info(args) -> int:
     _config(args)  # a bad --config or --set is found now, not an hour into a run
     inspection = io.load_inspection(args.inspection)
     # Decoding every frame would take as long as reading the run; the first and (unless it
-    # is the end of a long video) the last find a folder of the wrong camera, a wrong pattern
-    # or a truncated copy.
+    # is the end of a long video, whose frames are counted instead) the last find a folder of
+    # the wrong camera, a wrong pattern or a truncated copy.
     frames = inspection.frames
+    frames.check(thorough=True)
     for index in sorted({0, inspection.frame_count - 1 if frames.cheap_random_access else 0}):
         frames.read(index)
     camera = inspection.camera
@@ -636,9 +637,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = commands.add_parser(
         "info", help="validate an inspection folder and summarise it",
-        description="Check INSPECTION's inspection.json, that every frame is there, that the "
-                    "first and last decode at the camera's size, and the configuration given; "
-                    "print a summary.")
+        description="Check INSPECTION's inspection.json, that every frame is there (a video's "
+                    "frames are counted), that the first and (for frame files) the last decode "
+                    "at the camera's size, and the configuration given; print a summary.")
     info.add_argument("inspection", metavar="INSPECTION", type=Path)
     _add_config_options(info)
     info.set_defaults(run=cmd_info)
@@ -657,6 +658,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.run(args)
     except SewerJaxError as err:
         print(f"sewer-jax: error: {err}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except OSError as err:  # an output that cannot be written: a file in the way, no room
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"sewer-jax: error: {where}{err.strerror or err}", file=sys.stderr)
         return EXIT_INPUT_ERROR
     except KeyboardInterrupt:
         print("sewer-jax: interrupted", file=sys.stderr)

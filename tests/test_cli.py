@@ -158,6 +158,14 @@ def test_info_decodes_the_ends_and_checks_the_config(inspection, tmp_path, capsy
     one_line_error(code, err, "unroll.colz")
 
 
+def test_an_output_that_cannot_be_written_is_one_clear_line(inspection, tmp_path, capsys):
+    in_the_way = tmp_path / "a-file"
+    in_the_way.write_text("not a folder")
+    for out in (in_the_way, in_the_way / "sub"):
+        code, _, err = run(capsys, "unroll", inspection, "--out", out, "--poses", "axis", *SMALL)
+        one_line_error(code, err, "a-file")
+
+
 def test_bad_poses_and_config_give_one_clear_line(inspection, tmp_path, capsys):
     short = tmp_path / "short.csv"
     lines = (inspection / "truth" / "poses.csv").read_text().splitlines()

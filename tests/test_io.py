@@ -645,6 +645,14 @@ class TestVideoFrames:
         raises_input(lambda: frames.read(3), "video has only 3 frames, frames.count says 5")
         frames.close()
 
+    def test_a_truncated_video_keeps_its_count_but_fails_a_thorough_check(self, tmp_path):
+        path = write_video(tmp_path / "v.avi", video_frames(6))
+        path.write_bytes(path.read_bytes()[:path.stat().st_size * 9 // 10])  # header says 6
+        frames = sio.VideoFrames(path, 6, (48, 64))
+        frames.check()  # the container's own count: nothing to see
+        raises_input(lambda: frames.check(thorough=True), str(path), "frames.count says 6")
+        frames.close()
+
     def test_wrong_size(self, tmp_path):
         path = write_video(tmp_path / "v.avi", video_frames(2))
         with sio.VideoFrames(path, 2, (64, 64)) as frames:

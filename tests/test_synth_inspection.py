@@ -76,6 +76,19 @@ def test_bad_synth_specs(bad, message):
         SynthSpec(**bad).resolved()
 
 
+def test_an_interrupted_render_leaves_no_inspection_behind(tmp_path):
+    """The old inspection.json goes first: half the new frames beside it would pass for the
+    old inspection (the demo reuses a folder rendered as it asks)."""
+    out = write_synthetic_inspection(tmp_path / "s", SynthSpec(frames=2, size_px=64, seed=1))
+
+    def interrupted(done, total):
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        write_synthetic_inspection(out, SynthSpec(frames=2, size_px=64, seed=2),
+                                   progress=interrupted)
+    assert not (out / "inspection.json").exists()
+
+
 def test_bad_arguments_fail_before_anything_is_written(tmp_path):
     with pytest.raises(ValueError, match="section_m"):
         write_synthetic_inspection(tmp_path / "s", SynthSpec(frames=2, size_px=64), section_m=0.0)
@@ -101,6 +114,8 @@ def test_cli_synth_and_its_argument_errors(tmp_path, capsys):
     assert exit_.value.code == 2
     with pytest.raises(SystemExit):
         main(["synth", str(tmp_path / "bad"), "--frames", "1"])
+    code = main(["synth", str(tmp_path / "bad"), "--spacing-mm", "inf"])
+    assert code == 2 and "spacing_mm must be within" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------- dataset
@@ -137,7 +152,7 @@ def test_dataset_argument_errors(tmp_path, capsys):
     code = main(["synth-dataset", str(tmp_path / "x"), "--walls", "3", "--seed", "0",
                  "--length-m", "0.1"])
     assert code == 2 and "length_m" in capsys.readouterr().err
-    for length in ("1.0", "nan"):  # one chunk, but no pipe between the shafts; not a number
+    for length in ("1.0", "nan", "inf"):  # no pipe between the shafts; not a length
         code = main(["synth-dataset", str(tmp_path / "x"), "--walls", "3", "--seed", "0",
                      "--length-m", length])
         err = capsys.readouterr().err

@@ -68,8 +68,9 @@ class FrameSource(abc.ABC):
         for index in range(self.count):
             yield self.read(index)
 
-    def check(self) -> None:
-        """Cheap up-front checks (files present, enough frames); InputError on the first problem."""
+    def check(self, *, thorough: bool = False) -> None:
+        """Cheap up-front checks (files present, enough frames); InputError on the first problem.
+        ``thorough``: also what takes a pass over the source (a video's frames counted)."""
 
     def close(self) -> None:
         """Release open files; the source reopens them if read again."""
@@ -136,8 +137,9 @@ class PatternFrames(FrameSource):
     def files(self) -> list[Path]:
         return [self.path(index) for index in range(self.count)]
 
-    def check(self) -> None:
-        """Every frame file exists and is non-empty (decoding is left to :meth:`read`)."""
+    def check(self, *, thorough: bool = False) -> None:
+        """Every frame file exists and is non-empty (decoding is left to :meth:`read`; a
+        thorough check has nothing to add)."""
         for index in range(self.count):
             path = self.path(index)
             try:
@@ -235,14 +237,15 @@ class VideoFrames(FrameSource):
         return InputError(f"video has only {available} frames, frames.count says {self.count}",
                           file=self.path, key="frames.count")
 
-    def check(self) -> None:
-        """Fail early if the container says it holds fewer than ``count`` frames.
+    def check(self, *, thorough: bool = False) -> None:
+        """Fail early if the container says it holds fewer than ``count`` frames (or, with
+        ``thorough``, if fewer can be grabbed: a truncated file keeps its header's count).
 
         The container's count is only an estimate for some formats, so a shortfall is
         confirmed by counting before it is reported.
         """
         reported = int(self._open().get(cv2.CAP_PROP_FRAME_COUNT))
-        if 0 < reported < self.count:
+        if thorough or 0 < reported < self.count:
             available = self.count_frames()
             if available < self.count:
                 raise self._too_short(available)

@@ -46,9 +46,9 @@ class DatasetSpec:
         # One chunk at the widest pipe, and pipe left between the two end shafts.
         min_length = max(self.chunk_rows * np.pi * 500 / self.cols / 1000,
                          2 * WallSpec.shaft_m + 0.1)
-        if not self.length_m >= min_length:  # NaN too
+        if not min_length <= self.length_m <= 1000.0:  # NaN and inf too
             raise ValueError(f"length_m must be at least {min_length:.2f} m for one chunk "
-                             f"between the end shafts, got {self.length_m:g}")
+                             f"between the end shafts, and at most 1000, got {self.length_m:g}")
 
 
 def split_walls(count: int, rng: np.random.Generator) -> list[str]:

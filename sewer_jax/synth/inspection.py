@@ -106,8 +106,8 @@ class SynthSpec:
             raise ValueError(f"jpeg_quality must be within 1..100, got {spec.jpeg_quality}")
         if spec.size_px < 64:
             raise ValueError(f"size_px must be at least 64, got {spec.size_px}")
-        if not spec.spacing_mm > 0:
-            raise ValueError(f"spacing_mm must be positive, got {spec.spacing_mm:g}")
+        if not 0 < spec.spacing_mm <= 1000.0:  # NaN and inf too; beyond, no two frames overlap
+            raise ValueError(f"spacing_mm must be within (0, 1000], got {spec.spacing_mm:g}")
         if isinstance(spec.batch_frames, bool) or not isinstance(spec.batch_frames, int) \
                 or spec.batch_frames < 1:
             raise ValueError(f"batch_frames must be a positive integer, got {spec.batch_frames!r}")
@@ -216,6 +216,9 @@ def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: f
         raise ValueError(f"section_m must be positive, got {section_m}")
     preset = PRESETS[spec.preset]
     out = Path(out)
+    # Until the new inspection.json is written last, the folder is no inspection: an
+    # interrupted re-render must not pass for the old one beside half its frames.
+    (out / io.INSPECTION_JSON).unlink(missing_ok=True)
     camera = default_camera(spec.size_px)
     trajectory = TrajectorySpec(count=spec.frames, spacing_m=spec.spacing_mm / 1000.0,
                                 seed=spec.seed, **preset.trajectory)
