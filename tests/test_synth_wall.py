@@ -11,7 +11,7 @@ import pytest
 from sewer_jax.synth.wall import (CLASS_NAMES, Connection, WallSpec, iter_wall_sections,
                                   make_layout, paint_region, paint_rows, paint_wall)
 from sewer_jax.synth.wall.layout import PatchCache
-from sewer_jax.synth.wall.spec import (CONNECTION, OBSTACLE, RESIDUE, ROOT, SHAFT)
+from sewer_jax.synth.wall.spec import CONNECTION, JOINT, OBSTACLE, RESIDUE, ROOT, SHAFT
 from sewer_jax.synth.wall.surface import TILE
 
 SHORT = WallSpec(length_m=4.0, seed=7, cols=600, defect_rate=6.0, connections_per_m=0.8)
@@ -210,7 +210,8 @@ def test_objects_in(short_layout):
     (dict(length_m=-3.0), "length_m"), (dict(cols=32), "cols"), (dict(cols=600.0), "cols"),
     (dict(contrast=0.0), "contrast"), (dict(defect_rate=-1.0), "defect_rate"),
     (dict(shaft_m=3.0), "shaft_m"), (dict(length_m=float("nan")), "length_m"),
-    (dict(seed=1.5), "seed"), (dict(stains="yes"), "stains"),
+    (dict(seed=1.5), "seed"), (dict(seed=-1), "seed"), (dict(seed=2 ** 32), "seed"),
+    (dict(stains="yes"), "stains"),
 ])
 def test_spec_validation(change, word):
     spec = dataclasses.replace(WallSpec(length_m=5.0), **change)
@@ -220,7 +221,21 @@ def test_spec_validation(change, word):
         make_layout(spec)
 
 
-def test_bad_region_arguments(short_layout):
+def test_a_joint_ring_is_whole_on_a_coarse_grid():
+    """DN1000 in 300 columns (10.5 mm a pixel): a 14 mm gap is little more than a pixel,
+    which the edges' noise could cross; every column still has joint pixels."""
+    spec = WallSpec(length_m=6.0, cols=300, diameter_mm=1000.0, seed=0, shaft_m=0.0,
+                    defect_rate=0.0, connections_per_m=0.0)
+    layout = make_layout(spec)
+    labels = paint_rows(layout, 0, spec.total_rows).labels
+    checked = 0
+    for joint in layout.joints:
+        row = int(round(spec.row_of(joint.z_m)))
+        reach = int(spec.px(joint.tilt_mm + joint.width_mm)) + 4
+        if reach <= row < spec.total_rows - reach:
+            assert (labels[row - reach:row + reach + 1] == JOINT).any(axis=0).all(), joint
+            checked += 1
+    assert checked >= 4
     with pytest.raises(ValueError):
         paint_rows(short_layout, 0, 0)
     with pytest.raises(ValueError):

@@ -68,6 +68,9 @@ def paint_joint(j: Joint, spec: WallSpec) -> Patch:
                                            spec.circumference_mm)
     bottom = centre + half + edge_px * fbm_1d(derive_key(j.seed, "bottom"), arc_mm, octaves,
                                               spec.circumference_mm)
+    # On a coarse grid the edges' noise can cross a narrow band: at least a pixel stays, so
+    # the ring is never cut (every row span of a pixel holds a pixel centre).
+    bottom = np.maximum(bottom, top + 1.0)
     r = rows.astype(np.float64)[:, None]
     inside = np.minimum(r - top[None, :], bottom[None, :] - r).astype(_F)
     alpha = np.clip(inside + _F(0.5), 0.0, 1.0)

@@ -80,6 +80,8 @@ class WallSpec:
                 raise ValueError(f"WallSpec.{name} must be an integer, got {value!r}")
         if self.cols < 64:
             raise ValueError(f"WallSpec.cols must be >= 64, got {self.cols}")
+        if not 0 <= self.seed < 2 ** 32:  # the placements draw from its 32 bits
+            raise ValueError(f"WallSpec.seed must be in 0..2**32-1, got {self.seed}")
         length = _number("length_m", self.length_m)
         if length <= 0:
             raise ValueError(f"WallSpec.length_m must be > 0, got {self.length_m}")

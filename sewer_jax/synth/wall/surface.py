@@ -161,7 +161,7 @@ class SurfacePainter:
         pore = np.clip((np.float32(-0.72) - fbm(self.pores, rows, None, cols)) * np.float32(6.0),
                        0.0, 1.0)
         pore = np.maximum(pore, (fine > np.float32(0.992)).astype(np.float32))
-        shade *= np.float32(1.0) - pore * np.float32(0.5) * c
+        shade *= np.maximum(np.float32(1.0) - pore * np.float32(0.5) * c, 0.0)  # c up to 3
         height += stone * np.float32(0.6) - pore * np.float32(1.2)
 
     def _glaze(self, rows, shade, fine, c) -> None:
@@ -170,7 +170,7 @@ class SurfacePainter:
         shade *= np.float32(1.0) + drag * np.float32(0.025) * c
         speck = white_noise(derive_key(self.key, "speck"), rows, None, self.spec.cols)
         dark = (speck > np.float32(0.997)).astype(np.float32)
-        shade *= np.float32(1.0) - dark * np.float32(0.4) * c
+        shade *= np.maximum(np.float32(1.0) - dark * np.float32(0.4) * c, 0.0)
 
     def _stains(self, rows, shade, tint, s) -> None:
         """The wetted perimeter around the invert (darker, browner, a high-water line at its
