@@ -6,6 +6,7 @@ from sewer_jax.tracking.chain import (
     ChainResult,
     solve_chain,
 )
+from sewer_jax.tracking.estimate import PoseEstimate, estimate_poses
 from sewer_jax.tracking.features import (
     FeatureConfig,
     Features,
@@ -16,6 +17,7 @@ from sewer_jax.tracking.features import (
     match_pair,
     match_sequence,
 )
+from sewer_jax.tracking.pair import PairConfig, PairResult, solve_pair
 from sewer_jax.tracking.residuals import (
     FREE,
     GAUGED,
@@ -31,4 +33,5 @@ __all__ = ["FeatureConfig", "Features", "Matches", "MatchSet", "detect", "evalua
            "match_pair", "match_sequence",
            "FREE", "GAUGED", "BlockTridiagonalNormalCholesky", "ChainConfig", "ChainResult",
            "apply_delta", "gauge_delta", "match_residuals", "solve_chain", "synthetic_chain",
-           "to_spec_gauge", "wall_hits"]
+           "to_spec_gauge", "wall_hits", "PairConfig", "PairResult", "solve_pair",
+           "PoseEstimate", "estimate_poses"]
