@@ -183,11 +183,12 @@ def test_camera_dict_round_trip(camera):
     ({"width": 0}, "camera.width"),
     ({"circle_diameter_px": 0.0}, "camera.circle_diameter_px"),
     ({"circle_diameter_px": -10.0}, "camera.circle_diameter_px"),
-    ({"circle_diameter_px": 1100.0}, "camera.circle_diameter_px"),
-    ({"cx": 600.0}, "camera.circle_diameter_px"),
+    ({"cx": 1100.0}, "camera.cx"),  # the centre off the sensor (a cropped circle is fine)
+    ({"cy": -3.0}, "camera.cx"),
     ({"fov_deg": 0}, "camera.fov_deg"),
 ])
 def test_bad_camera_blocks_name_the_key(change, key):
+    """(A circle larger than the sensor is a cropped one, not an error: test_unroll.py.)"""
     with pytest.raises(InputError) as err:
         FisheyeCamera.from_dict({**CAMERA_BLOCK, **change})
     assert key in str(err.value)

@@ -449,7 +449,7 @@ class TestInspection:
         ("camera.cx", "31.5", "camera.cx", "number"),
         ("camera.width", 0, "camera.width", "positive"),
         ("camera.model", "pinhole", "camera.model", "unknown camera model"),
-        ("camera.circle_diameter_px", 80.0, "camera.circle_diameter_px", "outside"),
+        ("camera.cx", 70.0, "camera.cx", "outside the 64x64 image"),
         ("pipe", ..., "pipe", "missing"),
         ("pipe", 300, "pipe", "object"),
         ("pipe.diameter_mm", ..., "pipe.diameter_mm", "missing"),

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import json
 
 import cv2
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sewer_jax import io
+from sewer_jax.config import load_config
 from sewer_jax.geometry import Pose, WallGrid, axis_poses, rot_x, rot_y, rot_z
+from sewer_jax.pipeline import run_unroll
 from sewer_jax.stitch import frame_bands, plain_mosaic
 from sewer_jax.synth import default_camera, render_frames, render_truth_wall, render_wall, \
     smooth_wall, wavy_trajectory
@@ -38,6 +42,29 @@ GRID = UnrollGrid.for_pipe(DIAMETER, z_near_m=0.02, z_far_m=0.12, cols=400)
 def truth_on(grid: WallGrid):
     theta, z = jnp.meshgrid(grid.theta(), grid.z())
     return np.asarray(smooth_wall(theta, z))
+
+
+def test_a_circle_cropped_by_the_sensor_unrolls_what_it_sees(tmp_path):
+    """A 185° lens on a wide sensor loses the circle's top and bottom: the inspection loads,
+    the cropped parts of each band stay unseen at the default look-ahead, and a band further
+    ahead, where the crown and the invert are still in the picture, is whole."""
+    from sewer_jax.synth.analytic import write_analytic_inspection
+
+    folder = write_analytic_inspection(tmp_path / "pipe", frames=4, size=256)
+    meta = json.loads((folder / "inspection.json").read_text())
+    top, rows = 38, 180  # the middle 180 of 256 rows: the circle (250 px) is cut
+    for path in sorted((folder / "frames").glob("*.jpg")):
+        io.write_image(path, io.read_image(path)[top:top + rows], quality=95)
+    meta["camera"].update(height=rows, cy=meta["camera"]["cy"] - top)
+    (folder / "inspection.json").write_text(json.dumps(meta))
+    inspection = io.load_inspection(folder)
+    poses = io.read_poses_csv(folder / "truth" / "poses.csv")
+    seen = {}
+    for lookahead in (0.05, 0.09):
+        config = load_config(overrides=[f"unroll.lookahead_m={lookahead}", "unroll.cols=300"])
+        result = run_unroll(inspection, poses, tmp_path / f"run{lookahead}", config)
+        seen[lookahead] = result.seen_fraction
+    assert seen[0.05] < 0.99 and seen[0.09] > 0.999
 
 
 def test_unroll_with_the_true_pose_recovers_the_painted_pattern(rendered):

@@ -102,13 +102,11 @@ class FisheyeCamera:
         fov = number("fov_deg", positive=True)
         if fov >= 360.0:
             raise InputError(f"must be below 360, got {fov!r}", key=f"{prefix}.fov_deg")
-        radius = diameter / 2.0
-        # The image circle may touch the border (±0.5 px: pixel centres sit at integers).
-        if cx - radius < -0.5 - 1e-6 or cx + radius > width - 0.5 + 1e-6 \
-                or cy - radius < -0.5 - 1e-6 or cy + radius > height - 0.5 + 1e-6:
-            raise InputError(
-                f"the image circle (centre {cx:g}, {cy:g}, diameter {diameter:g} px) lies partly "
-                f"outside the {width}x{height} image", key=f"{prefix}.circle_diameter_px")
+        # The image circle may be cropped by the sensor (a 185° lens on a 16:9 sensor loses
+        # its top and bottom; in_image masks what is not there), but its centre is on it.
+        if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+            raise InputError(f"the image centre ({cx:g}, {cy:g}) lies outside the "
+                             f"{width}x{height} image", key=f"{prefix}.cx")
         f_default = diameter / math.radians(fov)
         if model == "equidistant":
             return cls.equidistant(width, height, cx, cy, diameter, fov)
