@@ -33,7 +33,7 @@ from sewer_jax.tracking.chain import (
     pair_residuals,
     solve_chain,
 )
-from sewer_jax.tracking.residuals import match_residuals
+from sewer_jax.tracking.residuals import match_residuals, to_spec_gauge
 from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 
 K, M, RADIUS = 8, 40, 0.15
@@ -425,21 +425,29 @@ def test_a_still_pair_holds_its_frames_together(noisy):
 
 
 def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
-    """Whatever a Gauss-Newton round returns, the chain never hands back NaN poses."""
+    """Whatever a Gauss-Newton round returns, the chain never hands back NaN poses: a round
+    that diverges leaves the one before it."""
     from sewer_jax.tracking import chain as chain_module
 
     _, rays_a, rays_b, mask, initial = noisy
     real = chain_module._gauss_newton
     calls = []
 
+    first_round = []
+
     def diverging(y, problem, config):
         calls.append(1)
         y, steps, ok = real(y, problem, config)
+        if len(calls) == 1:
+            first_round.append(to_spec_gauge(gauged_poses(y, problem.initial)))
         return (y * jnp.nan if len(calls) == 2 else y), steps, ok
     monkeypatch.setattr(chain_module, "_gauss_newton", diverging)
     result = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     assert len(calls) == 2 and not result.converged
     assert np.isfinite(np.asarray(result.poses.t)).all() and np.isfinite(result.covariance).all()
+    np.testing.assert_allclose(np.asarray(result.poses.t), np.asarray(first_round[0].t),
+                               atol=1e-12)
+    assert np.abs(np.asarray(result.poses.t) - initial.t).max() > 1e-4  # not the start
 
 
 def test_motion_prior_averages_frame_noise_and_lets_jolts_go():

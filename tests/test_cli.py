@@ -14,6 +14,7 @@ import pytest
 from sewer_jax import __version__, io
 from sewer_jax.cli import main
 from sewer_jax.synth import write_analytic_inspection
+from sewer_jax.tracking.evaluate import local_axis_truth, pose_errors
 
 SMALL = ["--set", "unroll.cols=300"]
 
@@ -196,9 +197,16 @@ def test_demo_synthesises_runs_and_resumes(tmp_path, capsys):
     report = tmp_path / "demo" / "run" / "report.html"
     assert f"report:     {report}" in out and report.is_file()
     assert (tmp_path / "demo" / "inspection" / "truth" / "poses.csv").is_file()
-    lateral = float(re.search(r"lateral (\d+\.\d+) mm", out).group(1))
-    assert lateral < 20.0  # a sane path even at 160 px (the 1024 px demo: about a millimetre)
-    assert re.search(r"observations: \d+", out)
+    # What it prints is what it wrote (how good the path is, test_estimate.py measures: at
+    # 160 px the frames hold too few features for poses, and the odometer carries them).
+    run_dir, truth_dir = tmp_path / "demo" / "run", tmp_path / "demo" / "inspection" / "truth"
+    local = local_axis_truth(io.read_poses_csv(truth_dir / "poses.csv"),
+                             io.read_truth_sections(truth_dir / "sections.json"))
+    errors = pose_errors(io.read_poses_csv(run_dir / "poses.csv"), local).summary()
+    printed = float(re.search(r"lateral (\d+\.\d+) mm", out).group(1))
+    assert printed == pytest.approx(errors["lateral_mm_median"], abs=0.006)
+    rows = (run_dir / "observations.csv").read_text().strip().splitlines()[1:]
+    assert int(re.search(r"observations: (\d+)", out).group(1)) == len(rows)
     # Again on the same folder: nothing is rendered or recomputed.
     code, out, err = run(capsys, *demo)
     assert code == 0 and "render 0.0 s" in out and "poses: reused" in err

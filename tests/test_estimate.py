@@ -170,6 +170,7 @@ def test_motion_prior_follows_the_frame_spacing():
     tracking = Config().tracking
     at_5cm, at_10cm = stage_configs(tracking, 50.0)[2], stage_configs(tracking, 100.0)[2]
     assert at_5cm.smooth_lateral_mm == tracking.smooth_lateral_mm
+    assert at_10cm.smooth_lateral_mm == pytest.approx(4 * tracking.smooth_lateral_mm)
     assert at_10cm.smooth_tilt_deg == pytest.approx(4 * tracking.smooth_tilt_deg)
     assert at_10cm.smooth_roll_deg == pytest.approx(4 * tracking.smooth_roll_deg)
     assert at_10cm.smooth_outlier_sigma == tracking.smooth_outlier_sigma

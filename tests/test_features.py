@@ -299,9 +299,9 @@ def test_dark_frame_yields_no_matches(inspection):
 
 
 def test_config_validation():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="detector"):
         F.FeatureConfig(detector="akaze")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="rounds"):
         F.FeatureConfig(rounds=5, windows_px=(4.0,))
     for key in ("plane_polish_px", "polish_blur_px", "glint_incidence_deg"):
         with pytest.raises(ValueError, match=key):

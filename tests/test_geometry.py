@@ -269,8 +269,10 @@ def test_pose_constructors_agree():
     np.testing.assert_allclose(Pose.from_quaternion(pose.as_quaternion(), pose.t).R, pose.R, atol=1e-12)
     np.testing.assert_allclose(Pose.from_rotvec(pose.as_rotvec(), pose.t).R, pose.R, atol=1e-12)
     np.testing.assert_allclose(Pose.from_matrix(pose.as_matrix()).R, pose.R)
+    np.testing.assert_allclose(Pose.from_matrix(pose.as_matrix()).t, pose.t)
     stacked = Pose.stack([pose[i] for i in range(len(pose))])
     np.testing.assert_allclose(stacked.t, pose.t)
+    np.testing.assert_allclose(stacked.R, pose.R)
     assert pose.batch_shape == (10,) and pose[3].batch_shape == ()
 
 

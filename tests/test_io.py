@@ -16,7 +16,6 @@ import pytest
 from sewer_jax import io as sio
 from sewer_jax.errors import InputError
 from sewer_jax.geometry import FisheyeCamera, Pose, WallGrid
-from sewer_jax.io import atomic as atomic_mod
 
 CAMERA = FisheyeCamera.equidistant(64, 64, 31.5, 31.5, 60.0, 185.0)
 FRAMES = 3
@@ -60,7 +59,9 @@ class TestAtomic:
 
     def test_finished_file_mode_follows_umask(self, tmp_path):
         path = sio.atomic_write_bytes(tmp_path / "f", b"x")
-        assert path.stat().st_mode & 0o777 == atomic_mod._FILE_MODE
+        with open(tmp_path / "plain", "wb"):  # what open() makes under this process's umask
+            pass
+        assert path.stat().st_mode & 0o777 == (tmp_path / "plain").stat().st_mode & 0o777
 
     @pytest.mark.parametrize("failing", ["os.replace", "os.fsync"])
     def test_failed_write_keeps_old_file_and_no_temp(self, tmp_path, monkeypatch, failing):

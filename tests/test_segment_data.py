@@ -246,16 +246,20 @@ def test_batches_are_resized_flipped_and_preprocessed_chunks(dataset_root):
     plan = data.epoch_plan(len(train), 2, augment=True, seed=5, epoch=0, shuffle=True,
                            drop_last=True)
     assert len(out) == 2  # 5 chunks, static batches of 2: the odd one waits for another epoch
+    by_hand = {data.NO_FLIP: lambda a: a, data.FLIP_ALONG: lambda a: a[::-1],  # rows: the axis
+               data.FLIP_AROUND: lambda a: a[:, ::-1]}                          # columns
+    drawn = {int(flip) for _, flips in plan for flip in flips}
+    assert drawn - {data.NO_FLIP}, "seed 5 draws no flip: the check below would see none"
     for (images, labels), (indices, flips) in zip(out, plan):
         assert images.shape == (2, 6, 12, 3) and images.dtype == np.float32
         assert labels.shape == (2, 6, 12) and labels.dtype == np.uint8
         for k, (index, flip) in enumerate(zip(indices, flips)):
             image, label = train[int(index)]
-            expected = data.apply_flip(data.resize_image(image, size), flip)
+            expected = by_hand[int(flip)](data.resize_image(image, size))
             np.testing.assert_allclose(images[k], data.preprocess(expected, window=3),
                                        atol=1e-5)
             np.testing.assert_array_equal(
-                labels[k], data.apply_flip(data.resize_labels(label, size), flip))
+                labels[k], by_hand[int(flip)](data.resize_labels(label, size)))
     again = list(data.batches(train, 2, size=size, augment=True, seed=5, epoch=0, window=3))
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(out, again))
     evaluation = list(data.batches(train, 2, size=size, augment=False, seed=0, epoch=0))

@@ -82,7 +82,8 @@ def test_any_length_gives_what_a_chunk_gives(segmenter, rows):
 def tiny_frrn(**options):
     from flax import nnx
 
-    frrn = pytest.importorskip("sewer_jax.segment.frrn")
+    from sewer_jax.segment import frrn
+
     return frrn.FRRN(**options, rngs=nnx.Rngs(0))
 
 
@@ -171,7 +172,8 @@ def test_a_run_cut_short_leaves_no_outputs_of_the_last_one(tmp_path, segmenter, 
 # ---------------------------------------------------------------------- the command line
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
-    checkpoint = pytest.importorskip("sewer_jax.segment.checkpoint")
+    from sewer_jax.segment import checkpoint
+
     options = dict(base_filters=4, residual_filters=4, frrus_per_level=1, wrap=True)
     path = tmp_path_factory.mktemp("model") / "tiny.frrn"
     # Trained at 32 x 64 from 75 x 150 chunks, with a 15-pixel window: inference must use

@@ -50,11 +50,12 @@ def test_trajectory_is_seeded_and_smooth():
     assert lateral_steps.max() < 0.003  # no jumps of more than 3 mm between frames
 
 
-@pytest.mark.parametrize("bad", [dict(count=0), dict(count=5, tilt_deg=6.0),
-                                 dict(count=5, offset_below_axis_m=0.02, wander_m=0.01),
-                                 dict(count=5, spacing_m=0.0)])
-def test_trajectory_spec_validation(bad):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize("bad, message", [
+    (dict(count=0), "count must be at least 1"), (dict(count=5, tilt_deg=6.0), "tilt_deg"),
+    (dict(count=5, offset_below_axis_m=0.02, wander_m=0.01), "offset_below_axis_m"),
+    (dict(count=5, spacing_m=0.0), "spacing_m")])
+def test_trajectory_spec_validation(bad, message):
+    with pytest.raises(ValueError, match=message):
         robot_trajectory(TrajectorySpec(**bad))
 
 
