@@ -134,12 +134,13 @@ def test_bad_inspection_folders_give_one_clear_line(inspection, tmp_path, capsys
     code, _, err = run(capsys, "unroll", broken, "--out", tmp_path / "o")
     one_line_error(code, err, "00003.jpg", "decode")
 
-    meta["camera"]["circle_diameter_px"] = 400.0
+    centre = meta["camera"]["cx"]
+    meta["camera"]["cx"] = 400.0  # off the 160-pixel sensor
     (broken / "inspection.json").write_text(json.dumps(meta))
     code, _, err = run(capsys, "info", broken)
-    one_line_error(code, err, "inspection.json", "camera.circle_diameter_px")
+    one_line_error(code, err, "inspection.json", "camera.cx")
 
-    meta["camera"]["circle_diameter_px"] = 156.25
+    meta["camera"]["cx"] = centre
     del meta["frames"]["count"]
     (broken / "inspection.json").write_text(json.dumps(meta))
     code, _, err = run(capsys, "info", broken)
