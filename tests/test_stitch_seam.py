@@ -62,6 +62,9 @@ def test_matches_brute_force_on_a_tiny_overlap(wrap):
         jumps = (np.diff(ends, axis=1) ** 2).sum(1) * beta / height
         best = float((along + jumps).min())
         seam = optimal_seam(jnp.asarray(difference), alpha, beta, wrap=wrap)
+        # The seam found, scored by the brute force's own formula, and by seam_cost.
+        found = np.flatnonzero((seams == np.asarray(seam)).all(axis=1))
+        assert found.size == 1 and float((along + jumps)[found[0]]) == pytest.approx(best, abs=1e-5)
         assert float(seam_cost(cost, seam, beta, wrap=wrap)) == pytest.approx(best, abs=1e-5)
 
 
