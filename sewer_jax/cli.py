@@ -66,6 +66,9 @@ def _with_stitch_flags(config, args):
         if off else config
 
 
+UNSEEN_NOTE_BELOW = 0.99  # unroll: a mosaic seen less than this gets a note on why
+
+
 def cmd_unroll(args) -> int:
     from sewer_jax import io
     from sewer_jax.pipeline import resolve_poses, run_unroll
@@ -82,6 +85,11 @@ def cmd_unroll(args) -> int:
         print(f"wrote {path}")
     print(f"mosaic {result.rows} x {result.cols} px from {inspection.frame_count} frames "
           f"({source} poses) in {result.seconds:.1f} s")
+    if result.seen_fraction < UNSEEN_NOTE_BELOW:
+        print(f"note: {100 * (1 - result.seen_fraction):.1f} % of the mosaic is unseen (black): "
+              "no frame's band showed it. If the sensor crops the image circle, the crown and "
+              "invert near the camera are missing; a larger unroll.lookahead_m (now "
+              f"{config.unroll.lookahead_m:g} m) puts the bands where the whole ring is seen.")
     return 0
 
 

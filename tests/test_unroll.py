@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from sewer_jax import io
-from sewer_jax.config import load_config
+from sewer_jax.cli import main
 from sewer_jax.geometry import Pose, WallGrid, axis_poses, rot_x, rot_y, rot_z
-from sewer_jax.pipeline import run_unroll
 from sewer_jax.stitch import frame_bands, plain_mosaic
 from sewer_jax.synth import default_camera, render_frames, render_truth_wall, render_wall, \
     smooth_wall, wavy_trajectory
@@ -44,7 +43,7 @@ def truth_on(grid: WallGrid):
     return np.asarray(smooth_wall(theta, z))
 
 
-def test_a_circle_cropped_by_the_sensor_unrolls_what_it_sees(tmp_path):
+def test_a_circle_cropped_by_the_sensor_unrolls_what_it_sees(tmp_path, capsys):
     """A 185° lens on a wide sensor loses the circle's top and bottom: the inspection loads,
     the cropped parts of each band stay unseen at the default look-ahead, and a band further
     ahead, where the crown and the invert are still in the picture, is whole."""
@@ -57,14 +56,16 @@ def test_a_circle_cropped_by_the_sensor_unrolls_what_it_sees(tmp_path):
         io.write_image(path, io.read_image(path)[top:top + rows], quality=95)
     meta["camera"].update(height=rows, cy=meta["camera"]["cy"] - top)
     (folder / "inspection.json").write_text(json.dumps(meta))
-    inspection = io.load_inspection(folder)
-    poses = io.read_poses_csv(folder / "truth" / "poses.csv")
-    seen = {}
+    seen, noted = {}, {}
     for lookahead in (0.05, 0.09):
-        config = load_config(overrides=[f"unroll.lookahead_m={lookahead}", "unroll.cols=300"])
-        result = run_unroll(inspection, poses, tmp_path / f"run{lookahead}", config)
-        seen[lookahead] = result.seen_fraction
+        out = tmp_path / f"run{lookahead}"
+        assert main(["unroll", str(folder), "--out", str(out), "--poses",
+                     str(folder / "truth" / "poses.csv"), "--set", "unroll.cols=300",
+                     "--set", f"unroll.lookahead_m={lookahead}"]) == 0
+        seen[lookahead] = json.loads((out / "mosaic.json").read_text())["seen_fraction"]
+        noted[lookahead] = "larger unroll.lookahead_m" in capsys.readouterr().out
     assert seen[0.05] < 0.99 and seen[0.09] > 0.999
+    assert noted == {0.05: True, 0.09: False}  # the user is told what to do about it
 
 
 def test_unroll_with_the_true_pose_recovers_the_painted_pattern(rendered):
