@@ -51,12 +51,32 @@ def _content(path: Path, what: str) -> dict:
     return {"file": str(path.resolve()), "sha256": digest}
 
 
-def _outputs_stamp(out: Path, names: list[str] | None) -> dict[str, str] | None:
-    """The sha256 of each of a stage's outputs ``names`` (in ``out``); None where one is
-    missing or the stage cannot name them (an index that does not read)."""
+def _file_stamp(path: Path, known: dict | None = None) -> dict:
+    """A file's size, modification time and sha256; the hash is taken from ``known`` (an
+    earlier stamp) while size and time are unchanged, so an untouched output is not read."""
+    stat = path.stat()
+    stamp = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+    if isinstance(known, dict) and all(known.get(k) == v for k, v in stamp.items()) \
+            and isinstance(known.get("sha256"), str):
+        return {**stamp, "sha256": known["sha256"]}
+    return {**stamp, "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def _outputs_stamp(out: Path, names: list[str] | None, known: dict | None = None
+                   ) -> dict[str, dict] | None:
+    """The stamps of a stage's outputs ``names`` (in ``out``); None where one is missing or the
+    stage cannot name them (an index that does not read)."""
     if names is None or not all((out / name).is_file() for name in names):
         return None
-    return {name: hashlib.sha256((out / name).read_bytes()).hexdigest() for name in names}
+    known = known if isinstance(known, dict) else {}
+    return {name: _file_stamp(out / name, known.get(name)) for name in names}
+
+
+def _same_outputs(recorded: dict, now: dict | None) -> bool:
+    """Whether the outputs hold the bytes they held when recorded (their times may differ)."""
+    return now is not None and set(recorded) == set(now) and all(
+        isinstance(recorded[name], dict) and recorded[name].get("sha256") == now[name]["sha256"]
+        for name in now)
 
 
 def _frames_stamp(frames: io.FrameSource) -> str:
@@ -184,10 +204,20 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     seconds, reused = {}, []
     for stage, (output, outputs, step) in stages.items():
         record = done.get(stage)
-        if (isinstance(record, dict) and record.get("inputs") == needs[stage]
-                and isinstance(record.get("seconds"), (int, float))
-                and record.get("outputs") is not None
-                and record.get("outputs") == _outputs_stamp(out, outputs())):
+        reusable = (isinstance(record, dict) and record.get("inputs") == needs[stage]
+                    and isinstance(record.get("seconds"), (int, float)))
+        if reusable:
+            recorded = record.get("outputs")
+            now = _outputs_stamp(out, outputs(), recorded)
+            if recorded is None and now is not None:
+                # A record from before outputs were stamped: its files are taken as they are.
+                record["outputs"] = recorded = now
+                save_state()
+            reusable = isinstance(recorded, dict) and _same_outputs(recorded, now)
+            if reusable and now != recorded:  # same bytes, new times: not hashed again
+                record["outputs"] = now
+                save_state()
+        if reusable:
             seconds[stage] = float(record["seconds"])
             reused.append(stage)
             log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")

@@ -122,6 +122,22 @@ def test_a_stage_that_runs_again_is_forgotten_before_it_writes(inspection, tiny_
     err = capsys.readouterr().err
     assert "mosaic: reused" in err and "labels: reused" not in err
 
+    # A folder of an older version (no output stamps): its stages are taken as they are.
+    state = json.loads((out / "run.json").read_text())
+    for record in state["stages"].values():
+        del record["outputs"]
+    (out / "run.json").write_text(json.dumps(state))
+    capsys.readouterr()
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert all(f"{stage}: reused" in err for stage in ("poses", "mosaic", "labels", "report"))
+    stages = json.loads((out / "run.json").read_text())["stages"]
+    assert all("outputs" in record for record in stages.values())
+    # Touched, not changed: still reused (and the new times kept, so it is not hashed again).
+    os.utime(out / "mosaic.png")
+    assert main(args) == 0
+    assert "mosaic: reused" in capsys.readouterr().err
+
     # Another command wrote into the folder: the stages whose outputs it changed run again.
     assert main(["unroll", str(inspection), "--out", str(out), "--poses", str(poses),
                  "--set", "unroll.cols=240"]) == 0

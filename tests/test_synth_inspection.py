@@ -70,7 +70,8 @@ def test_presets_and_overrides_resolve():
     (dict(preset="medium"), "unknown preset"), (dict(diameter_mm=100), "diameter_mm"),
     (dict(material="pvc"), "material"), (dict(jpeg_quality=0), "jpeg_quality"),
     (dict(frames=1), "frames"), (dict(batch_frames=0), "batch_frames"),
-    (dict(batch_frames=-1), "batch_frames"), (dict(seed=-1), "seed")])
+    (dict(batch_frames=-1), "batch_frames"), (dict(seed=-1), "seed"),
+    (dict(seed=2 ** 32), "seed")])
 def test_bad_synth_specs(bad, message):
     with pytest.raises(ValueError, match=message):
         SynthSpec(**bad).resolved()

@@ -111,8 +111,8 @@ class SynthSpec:
         if isinstance(spec.batch_frames, bool) or not isinstance(spec.batch_frames, int) \
                 or spec.batch_frames < 1:
             raise ValueError(f"batch_frames must be a positive integer, got {spec.batch_frames!r}")
-        if spec.seed < 0:
-            raise ValueError(f"seed must not be negative, got {spec.seed}")
+        if not 0 <= spec.seed < 2 ** 32:
+            raise ValueError(f"seed must be in 0..2**32-1, got {spec.seed}")
         return spec
 
 
@@ -216,9 +216,6 @@ def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: f
         raise ValueError(f"section_m must be positive, got {section_m}")
     preset = PRESETS[spec.preset]
     out = Path(out)
-    # Until the new inspection.json is written last, the folder is no inspection: an
-    # interrupted re-render must not pass for the old one beside half its frames.
-    (out / io.INSPECTION_JSON).unlink(missing_ok=True)
     camera = default_camera(spec.size_px)
     trajectory = TrajectorySpec(count=spec.frames, spacing_m=spec.spacing_mm / 1000.0,
                                 seed=spec.seed, **preset.trajectory)
@@ -235,6 +232,9 @@ def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: f
         truth_labels[row0:row0 + region.grid.rows] = region.labels
 
     wall = RollingWall(layout, grid, on_paint=keep_truth)
+    # Everything is checked (the layout too); until the new inspection.json is written last,
+    # the folder is no inspection: an interrupted re-render must not pass for the old one.
+    (out / io.INSPECTION_JSON).unlink(missing_ok=True)
     radius = spec.diameter_mm / 2000.0
     sensor = SensorRays.of(camera)
     settings = preset.render

@@ -48,8 +48,8 @@ class TrajectorySpec:
                              f"{_MAX_LATERAL_M * 1000:.0f} mm")
         if not (0 <= self.tilt_deg <= _MAX_TILT_DEG and 0 <= self.roll_deg <= _MAX_TILT_DEG):
             raise ValueError(f"tilt_deg and roll_deg must be within 0..{_MAX_TILT_DEG}")
-        if self.seed < 0:
-            raise ValueError(f"seed must not be negative, got {self.seed}")
+        if not 0 <= self.seed < 2 ** 32:
+            raise ValueError(f"seed must be in 0..2**32-1, got {self.seed}")
         for name in ("odometry_noise", "slip_probability", "jerk_probability", "wander_m",
                      "smoothness_frames"):
             if getattr(self, name) < 0:

@@ -1213,7 +1213,8 @@ def is_still(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) 
     if not both.any():
         return False
     seen_a, seen_b = a.image[both], b.image[both]
-    texture = min(np.median(np.abs(x - np.median(x))) for x in (seen_a, seen_b))
+    # Every 16th pixel tells the texture's spread as well as all of them, at a sixteenth.
+    texture = min(np.median(np.abs(x - np.median(x))) for x in (seen_a[::16], seen_b[::16]))
     if texture < _STILL_TEXTURE * config.still_grey:
         return False
     return bool(np.median(np.abs(seen_a - seen_b)) < config.still_grey)
