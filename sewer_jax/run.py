@@ -9,7 +9,8 @@ input redoes the stages that read it and every stage after them: the inspection
 (``inspection.json``, the frame files' sizes and times), the pose source or poses file and the
 ``tracking`` settings for the poses; ``unroll`` and ``stitch`` for the mosaic; the model file
 and ``segment`` for the labels; ``report`` for the report. Files are told by their bytes (or,
-for frames, size and time), not their names. Each stage also records its outputs' bytes: one
+for frames, size and time), not their names; the inspection folder's path counts too (the
+mosaic and the report record it), so a moved copy is run again. Each stage also records its outputs' bytes: one
 that another command has since rewritten (``sewer-jax unroll`` into the same folder) or that
 was deleted is made again, with every stage after it.
 """
