@@ -296,13 +296,11 @@ def cmd_calibrate_segmentation(args) -> int:
     import numpy as np
 
     from sewer_jax.errors import InputError
-    from sewer_jax.segment.calibrate import collect_logits, fit_offsets
+    from sewer_jax.segment.calibrate import DEFAULT_STEP, collect_logits, fit_offsets
     from sewer_jax.segment.checkpoint import save_model
     from sewer_jax.segment.data import SegmentationDataset
     from sewer_jax.segment.infer import load_segmenter
     from sewer_jax.segment.metrics import CLASS_NAMES, finite_or_none
-
-    from sewer_jax.segment.calibrate import DEFAULT_STEP
 
     if not (math.isfinite(args.limit) and args.limit >= DEFAULT_STEP):
         raise InputError(f"must be a finite number of logits of at least the grid step "

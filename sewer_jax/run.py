@@ -10,9 +10,9 @@ input redoes the stages that read it and every stage after them: the inspection
 ``tracking`` settings for the poses; ``unroll`` and ``stitch`` for the mosaic; the model file
 and ``segment`` for the labels; ``report`` for the report. Files are told by their bytes (or,
 for frames, size and time), not their names; the inspection folder's path counts too (the
-mosaic and the report record it), so a moved copy is run again. Each stage also records its outputs' bytes: one
-that another command has since rewritten (``sewer-jax unroll`` into the same folder) or that
-was deleted is made again, with every stage after it.
+mosaic and the report record it), so a moved copy is run again. Each stage also records its
+outputs' bytes: one that another command has since rewritten (``sewer-jax unroll`` into the
+same folder) or that was deleted is made again, with every stage after it.
 """
 
 from __future__ import annotations
@@ -73,9 +73,9 @@ def _outputs_stamp(out: Path, names: list[str] | None, known: dict | None = None
     return {name: _file_stamp(out / name, known.get(name)) for name in names}
 
 
-def _same_outputs(recorded: dict, now: dict | None) -> bool:
+def _same_outputs(recorded: dict, now: dict) -> bool:
     """Whether the outputs hold the bytes they held when recorded (their times may differ)."""
-    return now is not None and set(recorded) == set(now) and all(
+    return set(recorded) == set(now) and all(
         isinstance(recorded[name], dict) and recorded[name].get("sha256") == now[name]["sha256"]
         for name in now)
 
@@ -210,12 +210,10 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
         if reusable:
             recorded = record.get("outputs")
             now = _outputs_stamp(out, outputs(), recorded)
-            if recorded is None and now is not None:
-                # A record from before outputs were stamped: its files are taken as they are.
-                record["outputs"] = recorded = now
-                save_state()
-            reusable = isinstance(recorded, dict) and _same_outputs(recorded, now)
-            if reusable and now != recorded:  # same bytes, new times: not hashed again
+            # A record from before outputs were stamped takes its files as they are.
+            reusable = now is not None and (
+                recorded is None or (isinstance(recorded, dict) and _same_outputs(recorded, now)))
+            if reusable and now != recorded:  # stamped now, or the same bytes at new times
                 record["outputs"] = now
                 save_state()
         if reusable:

@@ -43,10 +43,14 @@ def require_object(block: Mapping[str, Any], key: str, *, file, prefix: str | No
     return value
 
 
-def _finite(value: int | float) -> bool:
+def is_finite_number(value: Any) -> bool:
+    """Whether a parsed JSON value is a finite number (a boolean is not one; nor is an int
+    beyond any float)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
     try:
         return math.isfinite(value)
-    except OverflowError:  # an int beyond any float
+    except OverflowError:
         return False
 
 
@@ -55,7 +59,7 @@ def require_number(block: Mapping[str, Any], key: str, *, file, prefix: str | No
     """``block[key]`` as a finite float (``> 0`` unless ``positive=False``; inside the closed
     interval ``within`` if given); bools rejected."""
     value = _get(block, key, file=file, prefix=prefix)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
+    if not is_finite_number(value):
         shown = repr(value)
         if len(shown) > 40:
             shown = f"{shown[:20]}... ({len(shown)} characters)"

@@ -21,6 +21,7 @@ from sewer_jax.errors import InputError
 from sewer_jax.geometry.pose import Pose, matrix_to_quaternion, quaternion_to_matrix
 from sewer_jax.io._common import read_bytes, read_json_object
 from sewer_jax.io.atomic import atomic_write_text
+from sewer_jax.validate import is_finite_number
 
 POSES_HEADER = "frame,x_m,y_m,z_m,qw,qx,qy,qz"
 _COLUMNS = tuple(POSES_HEADER.split(","))
@@ -139,8 +140,9 @@ def read_truth_sections(path: str | PathLike) -> list[dict]:
         offset = section.get("axis_offset_mm") if isinstance(section, dict) else None
         ends = [section.get(k, "missing") if isinstance(section, dict) else "missing"
                 for k in ("z0_m", "z1_m")]
-        if not (isinstance(offset, list) and len(offset) == 2 and all(map(_is_number, offset))
-                and all(end is None or _is_number(end) for end in ends)):
+        if not (isinstance(offset, list) and len(offset) == 2
+                and all(map(is_finite_number, offset))
+                and all(end is None or is_finite_number(end) for end in ends)):
             raise InputError("expected {z0_m, z1_m, axis_offset_mm: [x, y]} (z0_m/z1_m null "
                              "at an open end)", file=path, key=f"sections[{index}]")
         if None not in ends and not ends[0] < ends[1]:
@@ -153,9 +155,3 @@ def read_truth_sections(path: str | PathLike) -> list[dict]:
                              "(null) only at the pipe's two ends", file=path,
                              key=f"sections[{index}].z0_m")
     return sections
-
-
-def _is_number(value) -> bool:
-    """A finite JSON number (a boolean is not one)."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) \
-        and math.isfinite(value)

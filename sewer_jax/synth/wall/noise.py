@@ -40,6 +40,11 @@ def derive_key(*parts: int | str) -> int:
     return h & _MASK32
 
 
+#: seeds the synthetic world accepts: 0 ≤ seed < SEED_LIMIT (seed_words keeps 32 bits of an
+#: int, so a larger seed would place the same objects as its lower 32 bits)
+SEED_LIMIT = 2 ** 32
+
+
 def seed_words(*parts: int | str) -> list[int]:
     """Non-negative words for ``np.random.default_rng`` (per-object layout generators)."""
     return [zlib.crc32(p.encode()) if isinstance(p, str) else int(p) & _MASK32 for p in parts]
