@@ -168,7 +168,8 @@ segment:
 
 # Training the segmentation network (FRRN) on a SPEC §7 dataset: sewer-jax train.
 train:
-  # dataset folder (SPEC §7); trains on train/, evaluates on val/
+  # dataset folder (SPEC §7), or a list of them read as one; trains on their train/,
+  # evaluates on their val/
   dataset: ''
   # run folder: checkpoints/, metrics.jsonl, model.frrn
   out: runs/frrn

@@ -343,7 +343,9 @@ class ReportConfig(Section):
 class TrainConfig(Section):
     """Training the segmentation network (FRRN) on a SPEC §7 dataset: sewer-jax train."""
 
-    dataset: str = option("", "dataset folder (SPEC §7); trains on train/, evaluates on val/")
+    dataset: str | tuple[str, ...] = option(
+        "", "dataset folder (SPEC §7), or a list of them read as one; trains on their train/, "
+            "evaluates on their val/")
     out: str = option("runs/frrn", "run folder: checkpoints/, metrics.jsonl, model.frrn")
     steps: int = option(20000, "optimiser steps in all (a resumed run continues to this)",
                         gt=0)
@@ -392,6 +394,12 @@ class TrainConfig(Section):
                                    "at the last step)", ge=0)
     tensorboard: bool = option(False, "also write the metrics as TensorBoard scalars to "
                                       "OUT/tensorboard/ (pip install 'sewer-jax[tensorboard]')")
+
+    @property
+    def datasets(self) -> tuple[str, ...]:
+        """The dataset folders, one or several (empty: none given)."""
+        folders = (self.dataset,) if isinstance(self.dataset, str) else self.dataset
+        return tuple(f for f in folders if f)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -128,6 +128,27 @@ def test_dataset_reads_chunks_of_a_split(dataset_root):
     assert data.SegmentationDataset(dataset_root, "test")[1][1][0, 0] == 7
 
 
+def test_several_folders_read_as_one_split_in_order(tmp_path, dataset_root):
+    other = write_dataset(tmp_path / "other", counts={"train": 3, "val": 2}, seed=1)
+    meta = json.loads((other / "dataset.json").read_text())
+    io.atomic_write_json(other / "dataset.json", {**meta, "mm_per_px": 0.5})
+    union = data.open_split([dataset_root, other], "train")
+    first, second = (data.SegmentationDataset(root, "train") for root in (dataset_root, other))
+    assert isinstance(union, data.DatasetUnion) and len(union) == 8
+    for index, (part, local) in enumerate([(first, k) for k in range(5)]
+                                          + [(second, k) for k in range(3)]):
+        np.testing.assert_array_equal(union[index][0], part[local][0])
+        np.testing.assert_array_equal(union.label(index), part.label(local))
+        assert union.mm_per_px(index) == (0.785 if part is first else 0.5)
+    with pytest.raises(IndexError):
+        union[8]
+    assert len(data.open_split([other, dataset_root], "val")) == 3
+    assert isinstance(data.open_split([other], "val"), data.SegmentationDataset)
+    with pytest.raises(InputError) as err:  # each folder is checked like a single one
+        data.open_split([dataset_root, tmp_path / "missing"], "train")
+    assert "missing" in err.value.file
+
+
 @pytest.mark.parametrize("damage, file_part, key", [
     (lambda root: (root / "dataset.json").unlink(), "dataset.json", None),
     (lambda root: (root / "dataset.json").write_text(json.dumps({"format": "other"})),

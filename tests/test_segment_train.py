@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import jax
@@ -14,7 +15,7 @@ from flax import nnx, serialization
 
 from sewer_jax import io
 from sewer_jax.cli import main
-from sewer_jax.config import TrainConfig
+from sewer_jax.config import TrainConfig, load_config
 from sewer_jax.errors import InputError
 from sewer_jax.segment.checkpoint import load_model, save_model, shipped_checkpoint
 from sewer_jax.segment.frrn import FRRN
@@ -276,6 +277,21 @@ def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
         train(tiny_config(dataset, init_from=str(moved), base_filters=6),
               tmp_path / "mismatch", progress=False)
     assert "base_filters" in str(err.value)
+
+
+def test_a_run_trains_on_several_dataset_folders(dataset, tmp_path):
+    second = shutil.copytree(dataset, tmp_path / "second")
+    (second / "val" / "images" / "000001.png").unlink()
+    (second / "val" / "labels" / "000001.png").unlink()
+    folders = (str(dataset), str(second))
+    cfg = dataclasses.replace(tiny_config(dataset, steps=2), dataset=folders)
+    result = train(cfg, tmp_path / "run", progress=False)
+    assert result.val["images"] == 3  # both val splits, one chunk fewer in the copy's
+    _, meta = load_model(result.model_file)
+    assert meta["training"]["dataset"] == list(folders)
+    config = tmp_path / "train.yaml"
+    config.write_text(f"train:\n  dataset: [{dataset}, {second}]\n")
+    assert load_config(config).train.datasets == folders
 
 
 def test_a_broken_start_record_is_named(tmp_path):

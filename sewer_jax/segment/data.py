@@ -279,6 +279,51 @@ class SegmentationDataset:
         return label
 
 
+class DatasetUnion:
+    """One split of several dataset folders, read as one: their chunks in the order given.
+
+    Training on more walls than one folder holds (a second synthetic seed, real inspections
+    beside synthetic ones) needs no merged copy on disk. Indexing, ``label`` and
+    ``mm_per_px`` are those of the folder a chunk comes from.
+    """
+
+    def __init__(self, parts: Sequence[SegmentationDataset]):
+        if not parts:
+            raise ValueError("a union needs at least one dataset")
+        self.parts = tuple(parts)
+        self._ends = np.cumsum([len(part) for part in self.parts])
+
+    def __len__(self) -> int:
+        return int(self._ends[-1])
+
+    def _locate(self, index: int) -> tuple[SegmentationDataset, int]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"chunk {index} of {len(self)}")
+        k = int(np.searchsorted(self._ends, index, side="right"))
+        return self.parts[k], index - (int(self._ends[k - 1]) if k else 0)
+
+    def __getitem__(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        part, local = self._locate(index)
+        return part[local]
+
+    def label(self, index: int) -> np.ndarray:
+        part, local = self._locate(index)
+        return part.label(local)
+
+    def mm_per_px(self, index: int) -> float:
+        part, local = self._locate(index)
+        return part.mm_per_px(local)
+
+
+def open_split(roots: str | PathLike | Sequence[str | PathLike], split: str
+               ) -> SegmentationDataset | DatasetUnion:
+    """``split`` of one dataset folder, or of several read as one (:class:`DatasetUnion`)."""
+    if isinstance(roots, (str, PathLike)):
+        return SegmentationDataset(roots, split)
+    parts = [SegmentationDataset(root, split) for root in roots]
+    return parts[0] if len(parts) == 1 else DatasetUnion(parts)
+
+
 # ---------------------------------------------------------------------- rare classes
 def class_presence(dataset) -> np.ndarray:
     """``bool [N, classes]``: which classes each chunk's label map contains."""

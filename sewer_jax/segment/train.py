@@ -228,7 +228,8 @@ def batches_from(dataset, cfg: TrainConfig, first_step: int, steps: int,
     per_epoch = len(dataset) // cfg.batch_size
     if per_epoch == 0:
         raise InputError(f"the train split has {len(dataset)} images, fewer than one batch "
-                         f"of {cfg.batch_size}", file=cfg.dataset, key="train.batch_size")
+                         f"of {cfg.batch_size}", file=", ".join(cfg.datasets),
+                         key="train.batch_size")
 
     def produce():
         step = first_step
@@ -417,7 +418,7 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
 
     started = time.perf_counter()
     run_dir = Path(run_dir)
-    if not cfg.dataset:
+    if not cfg.datasets:
         raise InputError("no dataset given (train.dataset)", key="train.dataset")
     if cfg.warmup_steps + cfg.decay_steps > cfg.steps:
         raise InputError(f"the ramp ({cfg.warmup_steps} steps) and the decay "
@@ -433,8 +434,8 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
         raise InputError(f"network input {list(cfg.size)} must keep the chunks' {chunk_rows} "
                          f"× {chunk_cols} shape (rows = cols × {chunk_rows / chunk_cols:g}, "
                          f"e.g. [256, 512])", key="train.size")
-    train_set = seg_data.SegmentationDataset(cfg.dataset, "train")
-    val_set = seg_data.SegmentationDataset(cfg.dataset, "val")  # checked before training
+    train_set = seg_data.open_split(cfg.datasets, "train")
+    val_set = seg_data.open_split(cfg.datasets, "val")  # checked before training
     run_dir.mkdir(parents=True, exist_ok=True)
     if config_text is not None:
         atomic_write_text(run_dir / "config.yaml", config_text)
@@ -568,7 +569,8 @@ def training_meta(cfg: TrainConfig, step: int, val: dict | None,
                          "warmup_steps": cfg.warmup_steps, "decay_steps": cfg.decay_steps,
                          "decay_to": cfg.decay_to, "loss": cfg.loss,
                          "bootstrap_fraction": cfg.bootstrap_fraction, "seed": cfg.seed,
-                         "dataset": str(cfg.dataset), "backend": jax.default_backend(),
+                         "dataset": str(cfg.dataset) if isinstance(cfg.dataset, str)
+                         else list(cfg.dataset), "backend": jax.default_backend(),
                          "repeat_threshold": cfg.repeat_threshold,
                          "repeat_factors": repeat_factors, "init_from": start},
             "val": val}
