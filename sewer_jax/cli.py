@@ -243,14 +243,14 @@ def cmd_evaluate_segmentation(args) -> int:
     import json
 
     from sewer_jax.segment.cleanup import OpeningCleanup
-    from sewer_jax.segment.data import SegmentationDataset
+    from sewer_jax.segment.data import open_split
     from sewer_jax.segment.infer import evaluate_dataset, load_segmenter
     from sewer_jax.segment.metrics import format_confusion_table, format_object_table
     from sewer_jax.segment.objects import REPORT_OPTIONS
 
     config = _config(args)
     cfg = config.segment
-    dataset = SegmentationDataset(args.dataset, args.split)
+    dataset = open_split(args.datasets, args.split)
     segmenter, meta, checkpoint = load_segmenter(args.checkpoint)
     cleanup = OpeningCleanup.from_config(cfg)
     report = config.report if cfg.objects == "report" else None
@@ -258,7 +258,8 @@ def cmd_evaluate_segmentation(args) -> int:
                               seam_px=cfg.seam_px, iou_threshold=cfg.iou_threshold,
                               cleanup=cleanup, report=report,
                               progress=_progress("evaluate", "chunks"))
-    print(f"{args.split}: {scores['images']} chunks of {args.dataset}, model {checkpoint}")
+    folders = [str(folder) for folder in args.datasets]
+    print(f"{args.split}: {scores['images']} chunks of {', '.join(folders)}, model {checkpoint}")
     if cleanup.enabled:
         print(f"labels cleaned as segment writes them: {', '.join(cleanup.absorbable)} inside an "
               f"opening (border >= {cleanup.border_fraction:g}) become the opening "
@@ -280,7 +281,9 @@ def cmd_evaluate_segmentation(args) -> int:
     print(f"objects (IoU >= {cfg.iou_threshold:g}; {formed}):")
     print(format_object_table(scores["objects"]))
     if args.json:
-        print(json.dumps({"dataset": str(args.dataset), "split": args.split,
+        # "dataset" (one folder) as before; "datasets" lists them, pooled, one or several.
+        named = {"dataset": folders[0]} if len(folders) == 1 else {}
+        print(json.dumps({**named, "datasets": folders, "split": args.split,
                           "checkpoint": str(checkpoint),
                           "logit_offsets": meta.get("logit_offsets"),
                           "cleanup": cleanup.as_record(),
@@ -565,11 +568,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate_seg = commands.add_parser(
         "evaluate-segmentation", help="score the FRRN on a segmentation dataset (SPEC §7)",
-        description="Segment every chunk of one split of DATASET and print the paper's "
+        description="Segment every chunk of one split of DATASET(s) (several: pooled, "
+                    "scored as one) and print the paper's "
                     "row-normalised confusion table with per-class and mean IoU, the seam "
                     "columns scored apart, and per-class object detection and false-positive "
                     "rates.")
-    evaluate_seg.add_argument("dataset", metavar="DATASET", type=Path)
+    evaluate_seg.add_argument("datasets", metavar="DATASET", type=Path, nargs="+",
+                              help="segmentation dataset folder(s) (SPEC §7), pooled")
     evaluate_seg.add_argument("--split", choices=("train", "val", "test", "all"), default="test",
                               help="which chunks (default: test)")
     evaluate_seg.add_argument("--checkpoint", metavar="P", type=Path,

@@ -3,6 +3,8 @@ run folder gets labels, overlay and confidence in the mosaic's sections."""
 
 from __future__ import annotations
 
+import shutil
+
 import cv2
 import jax.numpy as jnp
 import numpy as np
@@ -219,6 +221,16 @@ def test_cli_evaluate_segmentation_and_segment(tmp_path, tiny_checkpoint, capsys
     assert scores["object_settings"]["group_distance_m"] == ReportConfig().group_distance_m
     assert scores["split"] == "test" and scores["images"] == 3 and scores["seam_px"] == 8
     assert "background" in out and "false pos." in out and "as the report forms them" in out
+    assert scores["dataset"] == str(dataset) and scores["datasets"] == [str(dataset)]
+    # Several folders are pooled: the same chunks twice score the same, with twice the objects.
+    again = shutil.copytree(dataset, tmp_path / "again")
+    assert main(["evaluate-segmentation", str(dataset), str(again), "--checkpoint",
+                 str(tiny_checkpoint), "--json", "--set", "segment.seam_px=8"]) == 0
+    pooled = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert pooled["images"] == 6 and pooled["datasets"] == [str(dataset), str(again)]
+    assert "dataset" not in pooled and pooled["mean_iou"] == pytest.approx(scores["mean_iou"])
+    assert {name: 2 * counts["truth_objects"] for name, counts in scores["objects"].items()} \
+        == {name: counts["truth_objects"] for name, counts in pooled["objects"].items()}
     # Objects as connected pieces; a dataset without its scale needs them.
     assert main(["evaluate-segmentation", str(dataset), "--checkpoint", str(tiny_checkpoint),
                  "--json", "--set", "segment.objects=components"]) == 0
