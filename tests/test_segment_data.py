@@ -147,6 +147,9 @@ def test_several_folders_read_as_one_split_in_order(tmp_path, dataset_root):
     with pytest.raises(InputError) as err:  # each folder is checked like a single one
         data.open_split([dataset_root, tmp_path / "missing"], "train")
     assert "missing" in err.value.file
+    with pytest.raises(InputError, match="listed twice") as err:
+        data.open_split([dataset_root, other, dataset_root / "." ], "train")
+    assert err.value.file == str(dataset_root / ".")
 
 
 @pytest.mark.parametrize("damage, file_part, key", [

@@ -20,7 +20,8 @@ from sewer_jax.errors import InputError
 from sewer_jax.segment.checkpoint import load_model, save_model, shipped_checkpoint
 from sewer_jax.segment.frrn import FRRN
 from sewer_jax.segment.loss import cross_entropy
-from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, checkpoint_manager,
+from sewer_jax.segment import train as train_module
+from sewer_jax.segment.train import (METRICS_FILE, MODEL_FILE, batches_from, checkpoint_manager,
                                      compiled_train_step, init_state, learning_rate_schedule,
                                      make_predict,
                                      model_kwargs, optimizer, recorded_start, restore_latest,
@@ -279,14 +280,22 @@ def test_a_run_can_start_from_a_trained_model(dataset, tmp_path):
     assert "base_filters" in str(err.value)
 
 
-def test_a_run_trains_on_several_dataset_folders(dataset, tmp_path):
+def test_a_run_trains_on_several_dataset_folders(dataset, tmp_path, monkeypatch):
     second = shutil.copytree(dataset, tmp_path / "second")
-    (second / "val" / "images" / "000001.png").unlink()
-    (second / "val" / "labels" / "000001.png").unlink()
+    for split in ("train", "val"):  # one chunk fewer in each of the copy's splits
+        for kind in ("images", "labels"):
+            (second / split / kind / "000001.png").unlink()
+    trained_on = []
+
+    def counting_batches(train_set, *args, **kwargs):
+        trained_on.append(len(train_set))
+        return batches_from(train_set, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "batches_from", counting_batches)
     folders = (str(dataset), str(second))
     cfg = dataclasses.replace(tiny_config(dataset, steps=2), dataset=folders)
     result = train(cfg, tmp_path / "run", progress=False)
-    assert result.val["images"] == 3  # both val splits, one chunk fewer in the copy's
+    assert trained_on == [4 + 3] and result.val["images"] == 2 + 1
     _, meta = load_model(result.model_file)
     assert meta["training"]["dataset"] == list(folders)
     config = tmp_path / "train.yaml"

@@ -320,6 +320,11 @@ def open_split(roots: str | PathLike | Sequence[str | PathLike], split: str
     """``split`` of one dataset folder, or of several read as one (:class:`DatasetUnion`)."""
     if isinstance(roots, (str, PathLike)):
         return SegmentationDataset(roots, split)
+    seen: set[Path] = set()
+    for root in roots:
+        if Path(root).resolve() in seen:  # its chunks would count twice, in training and scores
+            raise InputError("dataset folder listed twice", file=root)
+        seen.add(Path(root).resolve())
     parts = [SegmentationDataset(root, split) for root in roots]
     return parts[0] if len(parts) == 1 else DatasetUnion(parts)
 

@@ -569,8 +569,8 @@ def training_meta(cfg: TrainConfig, step: int, val: dict | None,
                          "warmup_steps": cfg.warmup_steps, "decay_steps": cfg.decay_steps,
                          "decay_to": cfg.decay_to, "loss": cfg.loss,
                          "bootstrap_fraction": cfg.bootstrap_fraction, "seed": cfg.seed,
-                         "dataset": str(cfg.dataset) if isinstance(cfg.dataset, str)
-                         else list(cfg.dataset), "backend": jax.default_backend(),
+                         "dataset": cfg.dataset if isinstance(cfg.dataset, str)
+                         else list(cfg.datasets), "backend": jax.default_backend(),
                          "repeat_threshold": cfg.repeat_threshold,
                          "repeat_factors": repeat_factors, "init_from": start},
             "val": val}
