@@ -8,8 +8,12 @@
 #   sewer-jax synth-dataset data/synthetic-b --walls 30 --seed 1 --length-m 12
 #   sewer-jax synth-dataset data/synthetic-c --walls 60 --seed 2 --length-m 12
 #   sewer-jax train configs/train_synthetic_stage8.yaml      (run again to resume)
-# See benchmarks/RESULTS.md, "Stage 8", for the budget it got on the 2-core CPU and whether
-# it was shipped; on a GPU raise train.steps.
+# A CPU budget (benchmarks/RESULTS.md, "Stage 8"): session 25 stopped it at its step-900
+# checkpoint (93 min), exported it with --set train.steps=900 and shipped it calibrated on
+# the three datasets' val splits:
+#   sewer-jax calibrate-segmentation data/synthetic data/synthetic-b data/synthetic-c \
+#       --checkpoint runs/stage8/model.frrn --out frrn-synthetic.frrn
+# Its loss had not begun to fall on these 63 walls: resume it, or on a GPU raise train.steps.
 train:
   dataset: [data/synthetic-b, data/synthetic-c]
   out: runs/stage8
