@@ -322,9 +322,10 @@ def open_split(roots: str | PathLike | Sequence[str | PathLike], split: str
         return SegmentationDataset(roots, split)
     seen: set[Path] = set()
     for root in roots:
-        if Path(root).resolve() in seen:  # its chunks would count twice, in training and scores
+        resolved = Path(root).resolve()
+        if resolved in seen:  # its chunks would count twice, in training and in the scores
             raise InputError("dataset folder listed twice", file=root)
-        seen.add(Path(root).resolve())
+        seen.add(resolved)
     parts = [SegmentationDataset(root, split) for root in roots]
     return parts[0] if len(parts) == 1 else DatasetUnion(parts)
 
