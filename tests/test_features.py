@@ -341,6 +341,24 @@ def test_refinement_of_textureless_patches_finds_nothing():
     np.testing.assert_allclose(rc_b, rc - [4.0, 0.0])
 
 
+def test_search_areas_are_whole_pixel_slices_and_border_areas_repeat_the_edge():
+    """An area centred on a whole pixel is that block of the image itself (no resampling);
+    one reaching past the image's edge repeats the edge pixels, as ``cv2.getRectSubPix``."""
+    import cv2
+    rng = np.random.default_rng(7)
+    image = cv2_blur(rng.uniform(0, 255, (80, 120))).astype(np.float32)
+    templates = np.stack([image[30:51, 40:61], image[0:21, 0:21]]).copy()
+    centres = np.array([[40.0, 50.0], [4.0, 6.0]])  # the second area (25 × 25) sticks out
+    areas = np.empty((2, 25, 25), np.float32)
+    maps = F._template_maps(image, templates, centres, 2, cv2.TM_CCOEFF_NORMED, areas)
+    np.testing.assert_array_equal(areas[0], image[28:53, 38:63])
+    np.testing.assert_array_equal(areas[1], cv2.getRectSubPix(image, (25, 25), (6.0, 4.0)))
+    assert np.unravel_index(np.argmax(maps[0]), maps[0].shape) == (2, 2)
+    for j in range(2):
+        np.testing.assert_allclose(maps[j], cv2.matchTemplate(areas[j], templates[j],
+                                                              cv2.TM_CCOEFF_NORMED))
+
+
 def test_plane_free_correlation_is_the_correlation_of_what_the_planes_leave():
     """Brute force at every offset: remove each side's least-squares plane, then correlate."""
     rng = np.random.default_rng(4)

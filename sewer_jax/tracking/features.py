@@ -739,7 +739,10 @@ def _refine_with_maximum(a: Features, b: Features, rc_a: np.ndarray, guess_b: np
     guess_b[:, 1] = np.mod(guess_b[:, 1], b.cols)  # a predicted position may cross the seam
     out, ncc = guess_b.copy(), np.full(guess_b.shape[0], -1.0)
     best = np.full(guess_b.shape[0], np.nan)
-    at_a, at_b = np.asarray(rc_a, np.float64).reshape(-1, 2) * f, guess_b * f
+    # A search area is centred on the nearest whole fine pixel of its guess: a slice of b's
+    # unroll, not a bilinear resampling that would blur it by an amount that depends on the
+    # guess's fraction; the peak's own sub-pixel offset is what places the match.
+    at_a, at_b = np.asarray(rc_a, np.float64).reshape(-1, 2) * f, np.round(guess_b * f)
     candidates = np.flatnonzero(_inside(a, at_a, h) & _inside(b, at_b, h + s))
     if candidates.size == 0:
         return out, ncc, best
@@ -778,26 +781,32 @@ _STILL_TEXTURE = 2.0  # is_still: the unrolls' median deviation must be this man
 
 def _correlate(image: np.ndarray, templates: np.ndarray, centres: np.ndarray,
                radius: int) -> np.ndarray:
-    """NCC maps ``[P, 2·radius+1, 2·radius+1]`` of each template ``[P, S, S]`` over the area of
-    ``image`` around its centre ``[P, 2]`` (row, col; sub-pixel, bilinear)."""
+    """NCC maps ``[P, 2·radius+1, 2·radius+1]`` of each template ``[P, S, S]`` (S odd) over the
+    area of ``image`` around its centre ``[P, 2]`` (row, col; whole pixels)."""
     return _template_maps(image, templates, centres, radius, cv2.TM_CCOEFF_NORMED)
 
 
 def _template_maps(image: np.ndarray, templates: np.ndarray, centres: np.ndarray, radius: int,
                    method: int, areas: np.ndarray | None = None) -> np.ndarray:
     """``cv2.matchTemplate(area, template, method)`` of each template over the area of
-    ``image`` around its centre, the areas also written to ``areas [P, S+2r, S+2r]`` if given.
+    ``image`` around its centre (whole pixels), the areas also written to ``areas [P, S+2r,
+    S+2r]`` if given. An area reaching beyond the image repeats its border pixels.
 
     The maps are computed on the CPU's cores at once: OpenCV releases the GIL, and the
     correlations are most of the matching time.
     """
     side = templates.shape[1] + 2 * radius
+    half = (side - 1) // 2
     maps = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
+    rows, cols = (np.round(centres[:, i]).astype(int) for i in (0, 1))
+    sliced = ((side % 2 == 1) & (rows >= half) & (rows + half < image.shape[0])
+              & (cols >= half) & (cols + half < image.shape[1]))
 
     def run(start: int) -> None:
         for j in range(start, min(start + _CHUNK, templates.shape[0])):
-            row, col = centres[j]
-            area = cv2.getRectSubPix(image, (side, side), (col, row))
+            row, col = rows[j], cols[j]
+            area = image[row - half:row + half + 1, col - half:col + half + 1] if sliced[j] \
+                else cv2.getRectSubPix(image, (side, side), (float(col), float(row)))
             maps[j] = cv2.matchTemplate(area, templates[j], method)
             if areas is not None:
                 areas[j] = area
@@ -971,7 +980,7 @@ class _Searched:
     look-alike next to the right peak is what the rounds are for.
     """
 
-    _SLACK_PX = 0.5  # how far the new window may stick out (bilinear samples, not peaks)
+    _SLACK_PX = 0.5  # how far the new window may stick out (a guess rounds to its pixel)
 
     def __init__(self, count: int):
         self.guess = np.full((count, 2), np.nan)   # nan: never searched
