@@ -43,7 +43,7 @@ tracking:
   pair_start_lateral: 0.1
   # global chain: scale of the Cauchy loss in its last round (mm; 2-3x an inlier's residual noise)
   robust_scale_mm: 1.0
-  # pairs with fewer inlier matches are weak: their frames are bridged from the neighbours and flagged
+  # pairs with fewer inlier matches are weak: their frames are bridged from the neighbours and flagged (at least RANSAC's 8-match subset: fewer cannot pin a pair's 10 unknowns)
   min_inliers: 12
   # global chain: robust reweighting rounds
   chain_rounds: 4

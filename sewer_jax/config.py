@@ -226,7 +226,9 @@ class TrackingConfig(Section):
     robust_scale_mm: float = option(1.0, "global chain: scale of the Cauchy loss in its last "
                                          "round (mm; 2-3x an inlier's residual noise)", gt=0)
     min_inliers: int = option(12, "pairs with fewer inlier matches are weak: their frames are "
-                                  "bridged from the neighbours and flagged", ge=0)
+                                  "bridged from the neighbours and flagged (at least RANSAC's "
+                                  "8-match subset: fewer cannot pin a pair's 10 unknowns)",
+                              ge=8)  # PairConfig.sample_size (tests/test_config.py checks)
     chain_rounds: int = option(4, "global chain: robust reweighting rounds", gt=0)
     weak_prior_weight: float = option(1.0, "global chain: how firmly a weak pair (fewer than "
                                            "min_inliers) keeps its starting relative pose (1: "

@@ -74,6 +74,16 @@ def test_checks_across_and_of_the_kind_of_a_value():
         assert getattr(load_config(overrides=[f"{key}=5"]).report, key.split(".")[1]) == 5
 
 
+def test_min_inliers_is_at_least_a_ransac_subset():
+    """A pair's fit from fewer matches than RANSAC samples would count as solved with its 10
+    unknowns unpinned; the bound is the pair solver's own subset size."""
+    from sewer_jax.tracking.pair import PairConfig
+    size = PairConfig().sample_size
+    raises_config(lambda: load_config(overrides=[f"tracking.min_inliers={size - 1}"]),
+                  "tracking.min_inliers", f"must be >= {size}")
+    assert load_config(overrides=[f"tracking.min_inliers={size}"]).tracking.min_inliers == size
+
+
 # ---------------------------------------------------------------------- loading
 def test_yaml_file_partial_and_overrides(tmp_path):
     path = yaml_file(tmp_path, "unroll:\n  cols: 600\n  lookahead_m: 0.1\n")
