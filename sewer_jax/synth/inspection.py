@@ -32,7 +32,7 @@ from sewer_jax.synth.wall import (
     make_layout,
     paint_region,
 )
-from sewer_jax.synth.wall.noise import SEED_LIMIT
+from sewer_jax.synth.wall.noise import check_seed
 
 Progress = Callable[[int, int], None]
 
@@ -112,8 +112,7 @@ class SynthSpec:
         if isinstance(spec.batch_frames, bool) or not isinstance(spec.batch_frames, int) \
                 or spec.batch_frames < 1:
             raise ValueError(f"batch_frames must be a positive integer, got {spec.batch_frames!r}")
-        if not 0 <= spec.seed < SEED_LIMIT:
-            raise ValueError(f"seed must be in 0..2**32-1, got {spec.seed}")
+        check_seed(spec.seed)
         return spec
 
 

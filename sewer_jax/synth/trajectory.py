@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 from sewer_jax.geometry.pose import Pose, from_roll_yaw_pitch
-from sewer_jax.synth.wall.noise import SEED_LIMIT
+from sewer_jax.synth.wall.noise import check_seed
 
 _MAX_LATERAL_M = 0.025
 _MAX_TILT_DEG = 5.0
@@ -49,8 +49,7 @@ class TrajectorySpec:
                              f"{_MAX_LATERAL_M * 1000:.0f} mm")
         if not (0 <= self.tilt_deg <= _MAX_TILT_DEG and 0 <= self.roll_deg <= _MAX_TILT_DEG):
             raise ValueError(f"tilt_deg and roll_deg must be within 0..{_MAX_TILT_DEG}")
-        if not 0 <= self.seed < SEED_LIMIT:
-            raise ValueError(f"seed must be in 0..2**32-1, got {self.seed}")
+        check_seed(self.seed)
         for name in ("odometry_noise", "slip_probability", "jerk_probability", "wander_m",
                      "smoothness_frames"):
             if getattr(self, name) < 0:

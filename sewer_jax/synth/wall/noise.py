@@ -45,6 +45,12 @@ def derive_key(*parts: int | str) -> int:
 SEED_LIMIT = 2 ** 32
 
 
+def check_seed(seed: int, name: str = "seed") -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``0 ≤ seed < SEED_LIMIT``."""
+    if not 0 <= seed < SEED_LIMIT:
+        raise ValueError(f"{name} must be in 0..{SEED_LIMIT - 1}, got {seed}")
+
+
 def seed_words(*parts: int | str) -> list[int]:
     """Non-negative words for ``np.random.default_rng`` (per-object layout generators)."""
     return [zlib.crc32(p.encode()) if isinstance(p, str) else int(p) & _MASK32 for p in parts]

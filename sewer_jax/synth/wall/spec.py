@@ -14,7 +14,7 @@ from numbers import Real
 import numpy as np
 
 from sewer_jax.geometry.cylinder import WallGrid
-from sewer_jax.synth.wall.noise import SEED_LIMIT
+from sewer_jax.synth.wall.noise import check_seed
 
 MATERIALS = ("stoneware", "concrete")
 
@@ -81,8 +81,7 @@ class WallSpec:
                 raise ValueError(f"WallSpec.{name} must be an integer, got {value!r}")
         if self.cols < 64:
             raise ValueError(f"WallSpec.cols must be >= 64, got {self.cols}")
-        if not 0 <= self.seed < SEED_LIMIT:
-            raise ValueError(f"WallSpec.seed must be in 0..2**32-1, got {self.seed}")
+        check_seed(self.seed, "WallSpec.seed")
         length = _number("length_m", self.length_m)
         if length <= 0:
             raise ValueError(f"WallSpec.length_m must be > 0, got {self.length_m}")
