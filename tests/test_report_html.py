@@ -125,6 +125,16 @@ def test_observation_table_is_sorted_by_distance_with_codes(report):
     assert sum(a["data-obs"] == str(crown.id) for a in markers) == 2
 
 
+def test_the_first_row_reads_zero_metres_not_minus_zero(report):
+    """The shaft starts at row 0, whose outer edge lies half a pixel before 0 m."""
+    html_path, observations, _ = report
+    text = html_path.read_text(encoding="utf-8")
+    shaft = next(o for o in observations if o.class_name == "shaft")
+    assert shaft.z_start_m < 0 and round(shaft.z_start_m, 2) == 0
+    assert "-0.00" not in text
+    assert f'<tr id="obs-{shaft.id}">' in text and "<td class=num>0.00</td>" in text
+
+
 def test_shrunk_labels_keep_thin_objects_and_overlay_colours():
     _, labels, _ = planted_run()
     small = shrink_labels(labels, 4)

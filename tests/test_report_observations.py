@@ -241,6 +241,7 @@ def test_write_observations_csv_and_json(tmp_path, planted):
     assert rows[0]["class"] == "shaft" and rows[0]["confidence"] == "0.5000"
     document = json.loads(json_path.read_text())
     assert document["format"] == "sewer-jax/observations@1" and document["grid"]["cols"] == COLS
+    assert WallGrid.from_sidecar(document["grid"]) == grid_of(3000)  # read back as a sidecar
     assert [r["id"] for r in document["observations"]] == [o.id for o in observations]
     assert document["observations"][0]["class"] == "shaft"
     assert not list(tmp_path.glob(".*.tmp"))
@@ -254,6 +255,39 @@ def test_bad_inputs_raise_clear_errors():
         extract_observations(np.zeros((11, COLS), np.uint8), None, grid)
     with pytest.raises(ValueError, match="confidence"):
         extract_observations(np.zeros((10, COLS), np.uint8), np.zeros((10, 5)), grid)
+    labels = np.zeros((10, COLS), np.uint8)
+    labels[2:8, 10:20] = OBSTACLE
+    for bad, shown in ((np.nan, "NaN"), (200.0, "200.0"), (-0.5, "-0.5")):
+        confidence = np.full(labels.shape, 0.5, np.float32)
+        confidence[4, 12] = bad  # a NaN read as unsure moved even a joint off the list
+        with pytest.raises(ValueError, match=rf"confidence must be a probability.*{shown}"):
+            extract_observations(labels, confidence, grid)
+
+
+def test_a_record_json_refuses_leaves_neither_file(tmp_path, planted):
+    """The two files are written together or not at all: the CSV is not written first."""
+    import dataclasses
+    _, _, observations = planted
+    broken = [dataclasses.replace(observations[0], confidence=float("nan")), *observations[1:]]
+    with pytest.raises(ValueError, match="JSON"):
+        write_observations(tmp_path, broken)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_diagonal_cracks_are_as_wide_as_straight_ones():
+    """The skeleton's length counts a diagonal step as √2: a pixel count made a crack at 45°
+    √2 times wider than the same crack along the pipe."""
+    rows = np.arange(100, 400)
+    grid = grid_of(500)
+    widths = {}
+    for name, columns in (("along", lambda r: np.full_like(r, 600)), ("diagonal", lambda r: r + 300)):
+        labels = np.zeros((500, COLS), np.uint8)
+        for offset in range(6):  # 6 pixels across each row: 6 / √2 ≈ 4.24 px wide on the slant
+            labels[rows, columns(rows) + offset] = CRACK
+        (crack,) = extract_observations(labels, None, grid)
+        widths[name] = crack.crack_width_mm
+    assert widths["along"] == pytest.approx(6.0, rel=0.03)
+    assert widths["diagonal"] == pytest.approx(6.0 / math.sqrt(2.0), rel=0.05)
 
 
 def test_fragments_closer_than_the_group_distance_are_one_object():
@@ -298,6 +332,10 @@ def test_clock_positions_follow_theta0():
     assert (obstacle.clock_from, obstacle.clock_to) == (3, 4)
     assert spalling.clock_from_deg == pytest.approx(60.0) and spalling.clock_to_deg == pytest.approx(90.6)
     assert (spalling.clock_from, spalling.clock_to) == (2, 3)
+    # A hair before 0 degrees rounds to 0, not to 360 (clock_from_deg lies in [0, 360)).
+    tilted = WallGrid.for_pipe(DIAMETER_MM, rows=200, z0_m=Z0, cols=COLS, theta0_deg=-1e-4)
+    (obstacle,) = extract_observations(np.where(labels == OBSTACLE, labels, 0), None, tilted)
+    assert obstacle.clock_from_deg == 0.0 and obstacle.clock_from == 12
 
 
 def test_half_hours_round_clockwise_and_distances_stay_exact_far_down_the_pipe():

@@ -99,6 +99,11 @@ class WallGrid:
     z0_m: Any = 0.0
     theta0_deg: float = 0.0
 
+    @property
+    def diameter_mm(self) -> float:
+        """The pipe diameter the square pixels imply (``mm_per_px · cols / π``)."""
+        return self.mm_per_px * self.cols / math.pi
+
     @classmethod
     def for_pipe(cls, diameter_mm: float, rows: int, z0_m: float = 0.0, cols: int = 1200,
                  theta0_deg: float = 0.0) -> "WallGrid":

@@ -90,10 +90,12 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"cannot write {type(obj).__name__} as JSON")
 
 
-def atomic_write_json(path: str | PathLike, obj: Any) -> Path:
-    """Write ``obj`` as JSON (indent 2, trailing newline) atomically.
+def json_text(obj: Any) -> str:
+    """``obj`` as the JSON text :func:`atomic_write_json` writes (indent 2, trailing newline);
+    NaN and infinity raise ValueError: they are not JSON and other tools would reject them."""
+    return json.dumps(obj, indent=2, allow_nan=False, default=_json_default) + "\n"
 
-    NaN and infinity raise ValueError: they are not JSON and other tools would reject the file.
-    """
-    text = json.dumps(obj, indent=2, allow_nan=False, default=_json_default)
-    return atomic_write_text(path, text + "\n")
+
+def atomic_write_json(path: str | PathLike, obj: Any) -> Path:
+    """Write ``obj`` as JSON (:func:`json_text`) atomically."""
+    return atomic_write_text(path, json_text(obj))

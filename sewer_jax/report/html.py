@@ -209,9 +209,14 @@ def _esc(value: Any) -> str:
     return html.escape(str(value), quote=True)
 
 
+def _fixed(value: float, decimals: int = 2) -> str:
+    """``value`` with ``decimals`` decimals, never ``-0.00`` for one that rounds to zero (the
+    first row's outer edge lies half a pixel before 0 m)."""
+    return f"{round(value, decimals) + 0.0:.{decimals}f}"
+
+
 def _metres(z: float, decimals: int = 2) -> str:
-    """``z`` in metres, never ``-0.00`` for a value that rounds to zero."""
-    return f"{round(z, decimals) + 0.0:.{decimals}f} m"
+    return f"{_fixed(z, decimals)} m"
 
 
 def _key_value_table(items: Mapping[str, Any]) -> str:
@@ -273,7 +278,7 @@ def _markers(observations: Sequence[Observation], grid: WallGrid, factor: int) -
         for col, span in parts:
             boxes.append(
                 f'<a class="marker" href="#obs-{o.id}" data-obs="{o.id}" '
-                f'title="{o.id}: {_esc(o.class_name)} {o.z_start_m:.2f} m" '
+                f'title="{o.id}: {_esc(o.class_name)} {_metres(o.z_start_m)}" '
                 f'style="top:{top:.1f}px;left:{col / factor:.1f}px;'
                 f'width:{span / factor:.1f}px;height:{height:.1f}px">{o.id}</a>')
     return "".join(boxes)
@@ -319,8 +324,8 @@ def _observation_table(mosaic: np.ndarray, labels: np.ndarray, grid: WallGrid,
             f'<td><img class="thumb" loading="lazy" alt="observation {o.id}" src="{thumb}">'
             f'</td><td>{_swatch(o.class_name)} {_esc(o.class_name)}</td>'
             f'<td>{_esc(o.code_en13508)}</td><td>{_esc(o.code_pacp)}</td>'
-            f'<td class=num>{o.z_start_m:.2f}</td><td class=num>{o.z_end_m:.2f}</td>'
-            f'<td class=num>{o.length_m:.2f}</td>'
+            f'<td class=num>{_fixed(o.z_start_m)}</td><td class=num>{_fixed(o.z_end_m)}</td>'
+            f'<td class=num>{_fixed(o.length_m)}</td>'
             f'<td class=num>{o.clock_from} → {o.clock_to}</td>'
             f'<td class=num>{o.area_cm2:.1f}</td><td>{"yes" if o.continuous else ""}</td>'
             f'<td>{"yes" if o.at_joint else ""}</td><td class=num>{confidence}</td>'

@@ -51,6 +51,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io as _text_io
+import math
 from os import PathLike
 from pathlib import Path
 from typing import Any, Sequence
@@ -60,7 +61,7 @@ import numpy as np
 
 from sewer_jax.config import DEFECT_CLASSES, Config, ReportConfig
 from sewer_jax.geometry import WallGrid
-from sewer_jax.io import atomic_write_json, atomic_write_text
+from sewer_jax.io import atomic_write_text, json_text
 from sewer_jax.report.codes import Geometry, assign_codes
 from sewer_jax.segment.cleanup import row_bands
 from sewer_jax.segment.objects import (THIN_CLASSES, ObjectRule, class_objects, connected_objects,
@@ -141,10 +142,17 @@ def occupied_arc(columns: np.ndarray, cols: int) -> tuple[int, int]:
     return start, cols - int(gaps[widest])
 
 
-def _skeleton_length_px(crop: np.ndarray) -> int:
+def _skeleton_length_px(crop: np.ndarray) -> float:
+    """Length of the skeleton of ``crop`` in pixels: its links, a diagonal one √2 long (a
+    pixel count would make a crack at 45° look √2 times wider), plus the pixel it ends in."""
     from skimage.morphology import skeletonize
 
-    return max(1, int(np.count_nonzero(skeletonize(crop))))
+    s = skeletonize(crop)
+    straight = np.count_nonzero(s[:, 1:] & s[:, :-1]) + np.count_nonzero(s[1:] & s[:-1])
+    # A diagonal neighbour joined through an orthogonal one as well is no link of its own.
+    diagonal = (np.count_nonzero(s[1:, 1:] & s[:-1, :-1] & ~s[1:, :-1] & ~s[:-1, 1:])
+                + np.count_nonzero(s[1:, :-1] & s[:-1, 1:] & ~s[1:, 1:] & ~s[:-1, :-1]))
+    return max(1.0, straight + math.sqrt(2.0) * diagonal + 1.0)
 
 
 def clock_hours(theta_rad: np.ndarray) -> np.ndarray:
@@ -235,6 +243,11 @@ def _check_inputs(labels: np.ndarray, confidence: np.ndarray | None, grid: WallG
     if confidence is not None and confidence.shape != labels.shape:
         raise ValueError(f"confidence of shape {confidence.shape} does not match the labels "
                          f"{labels.shape}")
+    if confidence is not None and not np.all((confidence >= 0.0) & (confidence <= 1.0)):
+        raise ValueError("confidence must be a probability in [0, 1] at every pixel (no NaN); "
+                         f"got values from {np.nanmin(confidence)!r} to "
+                         f"{np.nanmax(confidence)!r}" + (", and NaN" if np.isnan(confidence).any()
+                                                          else ""))
 
 
 def _wall_positions(measured: Sequence[_Measured], grid: WallGrid
@@ -311,7 +324,7 @@ def split_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: 
         return [], []
     z, theta = _wall_positions(measured, grid)
     hours = clock_hours(theta)
-    degrees = np.round(np.degrees(theta) % 360.0, 3)
+    degrees = np.round(np.degrees(theta), 3) % 360.0  # rounded first: 359.9999 is 0, not 360
     at_joint = _near_joint(z, np.array([m.class_name == "joint" for m in measured]),
                            cfg.joint_distance_m)
     # The inspected length's ends: outer edges of the map's first and last rows.
@@ -384,13 +397,13 @@ def write_observations(out_dir: str | PathLike, observations: Sequence[Observati
     document: dict[str, Any] = {"format": OBSERVATIONS_FORMAT,
                                 "columns": [*SPEC_COLUMNS, *EXTRA_COLUMNS]}
     if grid is not None:
-        document["grid"] = {"mm_per_px": grid.mm_per_px, "z0_m": float(grid.z0_m),
-                            "theta0_deg": grid.theta0_deg, "rows": grid.rows,
-                            "cols": grid.cols}
+        document["grid"] = grid.to_sidecar(grid.diameter_mm)
     document["observations"] = [obs.as_record() for obs in observations]
     if unsure is not None:
         document["unsure"] = [obs.as_record() for obs in unsure]
         document["min_confidence"] = min_confidence
-    csv_path = atomic_write_text(out_dir / "observations.csv", observations_csv(observations))
-    json_path = atomic_write_json(out_dir / "observations.json", document)
+    # Both texts first: a value JSON refuses must not leave a new CSV beside an old JSON.
+    csv_text, document_text = observations_csv(observations), json_text(document)
+    csv_path = atomic_write_text(out_dir / "observations.csv", csv_text)
+    json_path = atomic_write_text(out_dir / "observations.json", document_text)
     return csv_path, json_path
