@@ -198,6 +198,13 @@ class StitchConfig(Section):
                                             "seam or a larger step needs more)",
                                      gt=0)
 
+    def _check_together(self) -> None:
+        if self.poisson and self.poisson_band_px + 1 > self.overlap_px:
+            raise ConfigError(f"must be below overlap_px ({self.overlap_px}): the blended band "
+                              f"on either side of the seam must fit inside the "
+                              f"{2 * self.overlap_px} overlap rows, got {self.poisson_band_px}",
+                              key="poisson_band_px")
+
 
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig(Section):

@@ -12,6 +12,7 @@ from sewer_jax.stitch.lighting import (
     correct_lighting_batch,
     lighting_model,
     masked_lowpass,
+    min_fit_pixels,
 )
 
 ROWS, COLS = 96, 240
@@ -112,3 +113,22 @@ def test_batch_matches_single_frames(planted):
         single = np.asarray(correct_lighting(jnp.asarray(frames[k]), jnp.asarray(valid[k])))
         # float32 op order may move a bisected quantile by a step (0.016 grey levels)
         np.testing.assert_allclose(batch[k], single, atol=0.05)
+
+
+def test_a_sparsely_seen_column_is_left_alone_by_a_cubic_fit():
+    """A column seen in four rows fits a line, but a cubic's trim keeps three of the four
+    pixels for four coefficients and gave the trimmed one an arbitrary value."""
+    rows, cols = 60, 8
+    image = (100.0 + np.linspace(0.0, 20.0, rows)[:, None] + np.zeros((1, cols))).astype(np.float32)
+    valid = np.ones((rows, cols), bool)
+    valid[:, 3] = False
+    valid[[0, 20, 40, 59], 3] = True
+    assert min_fit_pixels(1, 0.7) == 4 and min_fit_pixels(3, 0.7) == 6
+    for degree in (1, 3):
+        corrected = np.asarray(correct_lighting(jnp.asarray(image), jnp.asarray(valid),
+                                                degree=degree))
+        sparse = corrected[valid[:, 3], 3]
+        if degree == 1:  # enough for a line: the ramp is taken out
+            assert np.ptp(sparse) < 1.0, sparse
+        else:  # too few pixels for a cubic: left as it was
+            np.testing.assert_allclose(sparse, image[valid[:, 3], 3], atol=1e-3)

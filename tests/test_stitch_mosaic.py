@@ -13,8 +13,8 @@ import pytest
 
 from sewer_jax import io
 from sewer_jax.cli import main
-from sewer_jax.config import Config, StitchConfig
-from sewer_jax.errors import InputError
+from sewer_jax.config import Config, StitchConfig, load_config
+from sewer_jax.errors import ConfigError, InputError
 from sewer_jax.geometry import WallGrid
 from sewer_jax.pipeline import run_unroll
 from sewer_jax.stitch import mosaic_quality, plain_mosaic, plan_mosaic, stitched_mosaic
@@ -238,3 +238,29 @@ def test_a_pixel_one_frame_missed_takes_the_others_value():
                                          StitchConfig())
     assert np.asarray(mosaic_seen).all()  # the previous frame saw those columns
     np.testing.assert_allclose(np.asarray(blended, np.float32), np.round(wall), atol=1.0)
+
+
+def test_a_seam_on_a_flat_wall_is_blended_not_cut_at_the_overlaps_edge():
+    """On a featureless wall every seam row costs the same and the search took the first,
+    row 0: the later frame's brightness then started right below the earlier frame's last
+    row, a step the blend (which fixes the overlap's first row) could not touch."""
+    from sewer_jax.stitch.mosaic import _hand_over
+
+    overlap, cols = 6, 32
+    seen = np.ones((2 * overlap, cols), bool)
+    previous = np.full((2 * overlap, cols, 3), 100.0, np.float32)
+    blended, _, seam = _hand_over(previous, seen, previous + 20.0, seen, 0, overlap,
+                                  StitchConfig())
+    margin = StitchConfig().poisson_band_px + 1
+    assert np.all((np.asarray(seam) >= margin) & (np.asarray(seam) <= 2 * overlap - margin))
+    column = np.asarray(blended, np.float32)[:, 0, 0]
+    steps = np.diff(np.concatenate([[100.0], column, [120.0]]))  # the rows above and below
+    assert np.all(steps >= 0) and steps.max() <= 6.0, column
+
+
+def test_the_blended_band_must_fit_inside_the_overlap():
+    with pytest.raises(ConfigError, match="poisson_band_px.*must be below overlap_px"):
+        load_config(overrides=["stitch.overlap_px=4", "stitch.poisson_band_px=4"])
+    load_config(overrides=["stitch.overlap_px=4", "stitch.poisson_band_px=3"])
+    load_config(overrides=["stitch.overlap_px=4", "stitch.poisson_band_px=4",
+                           "stitch.poisson=false"])  # nothing to fit without the blend

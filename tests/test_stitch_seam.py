@@ -39,6 +39,18 @@ def test_finds_a_planted_path_that_crosses_the_wrap_around():
     assert abs(int(seam[0]) - int(seam[-1])) == 1  # it does cross the wrap
 
 
+def test_a_margin_keeps_the_seam_off_the_overlaps_edges():
+    """A planted path through rows 12 ± 8 is followed where the margin allows and clipped to
+    rows margin … HEIGHT − margin elsewhere."""
+    path = np.rint(12 + 8 * np.sin(2 * np.pi * np.arange(COLS) / COLS)).astype(int)
+    difference = np.random.default_rng(9).uniform(0.3, 1.0, (HEIGHT, COLS)).astype(np.float32)
+    difference[path, np.arange(COLS)] = 0.0  # its own draws: the module's RNG feeds the rest
+    seam = np.asarray(optimal_seam(jnp.asarray(difference), 1.0, 0.5, margin=6))
+    assert seam.min() >= 6 and seam.max() <= HEIGHT - 6
+    inside = (path >= 6) & (path <= HEIGHT - 6)
+    assert np.mean(seam[inside] == path[inside]) > 0.8
+
+
 def test_closed_seam_turns_with_the_pipe():
     # Around the circumference no column is special: rolling the overlap by k columns must
     # roll the closed seam by k (an open DP, with free ends, does not have this property).

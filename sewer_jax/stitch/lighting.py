@@ -22,6 +22,7 @@ fit is vectorised over columns and, in :func:`correct_lighting_batch`, vmapped o
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,12 @@ import jax.numpy as jnp
 _LUMA = jnp.array([0.299, 0.587, 0.114], jnp.float32)
 # A column needs this many seen pixels for a line fit; fewer and it is left as it is.
 _MIN_PIXELS = 4
+
+
+def min_fit_pixels(degree: int, keep: float) -> int:
+    """Seen pixels a column needs for its trimmed fit: :data:`_MIN_PIXELS`, and enough that
+    the ``keep`` fraction left by a trim still pins the ``degree + 1`` coefficients."""
+    return max(_MIN_PIXELS, math.ceil((degree + 1) / keep))
 
 
 def grey(image: jax.Array) -> jax.Array:
@@ -131,8 +138,8 @@ def lighting_model(image: jax.Array, valid: jax.Array, *, sigma: float = 8.0, ke
     """The lighting of one unrolled frame: ``(L[rows, cols], O[cols])``.
 
     ``L`` is the robust per-column fit through the low-passed grey image (the paper's line
-    for ``degree = 1``), ``O`` the column's median grey level. Columns with fewer than a
-    handful of seen pixels get ``L = O`` (no correction).
+    for ``degree = 1``), ``O`` the column's median grey level. Columns with fewer than
+    :func:`min_fit_pixels` seen pixels get ``L = O`` (no correction).
     """
     smooth = masked_lowpass(grey(image.astype(jnp.float32)), valid, sigma)
     rows = image.shape[0]
@@ -148,7 +155,7 @@ def lighting_model(image: jax.Array, valid: jax.Array, *, sigma: float = 8.0, ke
     start = _weighted_polynomial(u, smooth, valid.astype(jnp.float32), degree)
     coeffs = jax.lax.fori_loop(0, iterations, refit, start)
     offset = _masked_quantile(smooth, valid, 0.5)
-    enough = valid.sum(0) >= _MIN_PIXELS
+    enough = valid.sum(0) >= min_fit_pixels(degree, keep)
     line = jnp.where(enough[None, :], _evaluate(coeffs, u), offset[None, :])
     return line, offset
 

@@ -124,8 +124,12 @@ def _hand_over(previous, previous_valid, current, current_valid, offset, overlap
     prev, cur = (jnp.where(prev_valid[..., None], prev, cur),
                  jnp.where(cur_valid[..., None], cur, prev))
     if settings.seam:
+        # The blend fixes the overlap's first and last rows: a seam nearer them than its band
+        # would leave its step outside what the blend may change (a seam at row 0 cuts right
+        # below the earlier frame's last row, unblended).
+        margin = settings.poisson_band_px + 1 if settings.poisson else 0
         seam = optimal_seam(seam_difference(prev, cur, prev_valid, cur_valid),
-                            settings.seam_alpha, settings.seam_beta)
+                            settings.seam_alpha, settings.seam_beta, margin=margin)
     else:
         seam = straight_seam(rows, previous.shape[1])
     if settings.poisson:

@@ -32,6 +32,7 @@ from sewer_jax.stitch.lighting import grey
 
 # The cost of a seam pixel where either frame saw nothing (a difference of 4 × full scale).
 UNSEEN_COST = 4.0
+_FORBIDDEN_COST = 1e4  # a row outside the seam's margin: never worth it, and finite
 
 
 def seam_difference(previous: jax.Array, current: jax.Array, previous_valid: jax.Array,
@@ -83,17 +84,21 @@ def seam_cost(cost: jax.Array, seam: jax.Array, beta: float, *, wrap: bool = Tru
     return along + beta * jumps.sum() / height
 
 
-@functools.partial(jax.jit, static_argnames=("wrap",))
+@functools.partial(jax.jit, static_argnames=("wrap", "margin"))
 def optimal_seam(difference: jax.Array, alpha: float = 1.0, beta: float = 0.5, *,
-                 wrap: bool = True) -> jax.Array:
+                 wrap: bool = True, margin: int = 0) -> jax.Array:
     """The minimum-cost seam through ``difference[h_D, cols]`` → ``rows[cols]`` (int32).
 
     ``rows[v]`` is the first row of column ``v`` taken from the later frame. With ``wrap``
     (the pipe), the seam is closed around the circumference; without, its ends are free
-    (an ordinary image).
+    (an ordinary image). With ``margin``, the seam keeps to rows ``margin … h_D − margin``
+    (the room a blend around it needs inside the overlap).
     """
     height = difference.shape[0]
     cost = alpha * difference.astype(jnp.float32)
+    if margin > 0:
+        rows = jnp.arange(height)[:, None]
+        cost = jnp.where((rows >= margin) & (rows <= height - margin), cost, _FORBIDDEN_COST)
     jump = _jump_cost(height, beta)
     if not wrap:
         final, history = _forward(cost, jump, cost[:, 0])
