@@ -18,6 +18,7 @@ from sewer_jax.cli import main
 from sewer_jax.config import TrainConfig, load_config
 from sewer_jax.errors import InputError
 from sewer_jax.segment.checkpoint import load_model, save_model, shipped_checkpoint
+from sewer_jax.segment.data import SegmentationDataset, load_batch
 from sewer_jax.segment.frrn import FRRN
 from sewer_jax.segment.loss import cross_entropy
 from sewer_jax.segment import train as train_module
@@ -396,6 +397,19 @@ def test_cli_train_reports_a_missing_dataset(tmp_path, capsys):
     assert main(["train", str(config)]) == 2
     assert "dataset folder not found" in capsys.readouterr().err
     assert MODEL_FILE not in [p.name for p in tmp_path.rglob("*")]
-    for stretched_or_unaligned in ("[250, 500]", "[256, 256]", "[128, 512]"):
-        assert main(["train", str(config), "--set", f"train.size={stretched_or_unaligned}"]) == 2
-        assert "train.size" in capsys.readouterr().err
+    assert main(["train", str(config), "--set", "train.size=[250, 500]"]) == 2  # not /16
+    assert "train.size" in capsys.readouterr().err
+
+
+def test_a_network_input_that_would_stretch_the_chunks_is_refused(dataset, tmp_path, capsys):
+    """Inference keeps a mosaic's pixels square; training on stretched chunks would teach the
+    network another scale along the pipe. The dataset's chunks are 64 x 128."""
+    config = tmp_path / "train.yaml"
+    config.write_text(f"train:\n  dataset: {dataset}\n  out: {tmp_path / 'run'}\n")
+    for stretched in ("[256, 256]", "[128, 512]"):
+        assert main(["train", str(config), "--set", f"train.size={stretched}"]) == 2
+        err = capsys.readouterr().err
+        assert "train.size" in err and "000000.png" in err and "a 64 x 128 chunk" in err
+    assert not (tmp_path / "run" / MODEL_FILE).exists()
+    with pytest.raises(InputError, match="stretched by"):  # a chunk read later is checked too
+        load_batch(SegmentationDataset(dataset, "train"), [0], [0], (64, 64))

@@ -255,6 +255,10 @@ class SegmentationDataset:
                 file=manifest, key="mm_per_px")
         return _positive(value, manifest, "mm_per_px")
 
+    def image_path(self, index: int) -> Path:
+        """The file chunk ``index`` is read from (for messages about it)."""
+        return self.items[index][0]
+
     def __getitem__(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         image_path, label_path = self.items[index]
         image = io.read_image(image_path)
@@ -309,6 +313,10 @@ class DatasetUnion:
     def label(self, index: int) -> np.ndarray:
         part, local = self._locate(index)
         return part.label(local)
+
+    def image_path(self, index: int) -> Path:
+        part, local = self._locate(index)
+        return part.image_path(local)
 
     def mm_per_px(self, index: int) -> float:
         part, local = self._locate(index)
@@ -385,12 +393,34 @@ def epoch_plan(count: int, batch_size: int, *, augment: bool, seed: int, epoch: 
             for i in range(0, stop, batch_size)]
 
 
+#: how much a chunk may be stretched along the pipe on its way to the network input
+MAX_STRETCH = 0.03
+
+
+def check_chunk_shape(shape: Sequence[int], size: Sequence[int], file=None,
+                      key: str | None = None) -> None:
+    """Raise :class:`InputError` unless a chunk of ``shape`` (rows, cols) resizes to the
+    network input ``size`` with its pixels kept square (within :data:`MAX_STRETCH`).
+    Inference scales a mosaic's rows like its columns, so a network trained or scored on
+    stretched chunks would see the wall at another scale there."""
+    rows, cols = int(shape[0]), int(shape[1])
+    stretch = size[0] * cols / (size[1] * rows) - 1.0
+    if abs(stretch) > MAX_STRETCH:
+        raise InputError(f"a {rows} x {cols} chunk does not keep its shape in the network "
+                         f"input {list(size)} (rows would be stretched by {stretch:+.0%}); "
+                         f"give the input rows = cols x {rows / cols:g}, or chunks of "
+                         f"{size[0]} x {size[1]}'s shape", file=file, key=key)
+
+
 def load_batch(dataset, indices: Sequence[int], flips: Sequence[int], size: Sequence[int]
                ) -> tuple[np.ndarray, np.ndarray]:
-    """Resized, flipped ``uint8`` images ``[B, H, W, 3]`` and labels ``[B, H, W]``."""
+    """Resized, flipped ``uint8`` images ``[B, H, W, 3]`` and labels ``[B, H, W]``; a chunk
+    whose shape the resize would stretch raises :class:`InputError` (:func:`check_chunk_shape`)."""
     images, labels = [], []
     for index, flip in zip(indices, flips):
         image, label = dataset[int(index)]
+        named = getattr(dataset, "image_path", None)  # any sequence of chunks will do
+        check_chunk_shape(image.shape, size, file=named(int(index)) if named else None)
         images.append(apply_flip(resize_image(image, size), int(flip)))
         labels.append(apply_flip(resize_labels(label, size), int(flip)))
     return np.stack(images), np.stack(labels)

@@ -427,15 +427,11 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     if any(n % FRRN.total_stride for n in cfg.size):
         raise InputError(f"network input {list(cfg.size)} must be multiples of "
                          f"{FRRN.total_stride} (the FRRN's total stride)", key="train.size")
-    chunk_rows, chunk_cols = seg_data.CHUNK_SIZE
-    if abs(cfg.size[0] - cfg.size[1] * chunk_rows / chunk_cols) >= FRRN.total_stride:
-        # Inference scales a mosaic's rows like its columns (its pixels are square on the
-        # wall), so a network trained on stretched chunks would see other shapes there.
-        raise InputError(f"network input {list(cfg.size)} must keep the chunks' {chunk_rows} "
-                         f"× {chunk_cols} shape (rows = cols × {chunk_rows / chunk_cols:g}, "
-                         f"e.g. [256, 512])", key="train.size")
     train_set = seg_data.open_split(cfg.datasets, "train")
     val_set = seg_data.open_split(cfg.datasets, "val")  # checked before training
+    for split in (train_set, val_set):  # every chunk is checked as it is read; the first now
+        seg_data.check_chunk_shape(split[0][0].shape, cfg.size, file=split.image_path(0),
+                                   key="train.size")
     run_dir.mkdir(parents=True, exist_ok=True)
     if config_text is not None:
         atomic_write_text(run_dir / "config.yaml", config_text)
