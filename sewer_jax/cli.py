@@ -75,7 +75,7 @@ def cmd_unroll(args) -> int:
 
     config = _with_stitch_flags(_config(args), args)
     inspection = io.load_inspection(args.inspection)
-    Path(args.out).mkdir(parents=True, exist_ok=True)
+    io.make_folder(args.out)
     poses, source = resolve_poses(inspection, args.poses, config, args.out,
                                   progress=_progress("match", unit="pairs"))
     result = run_unroll(inspection, poses, args.out, config, poses_source=source,

@@ -46,15 +46,22 @@ def resolve_poses(inspection: io.Inspection, poses: str | Path, config: Config |
     """
     if str(poses) == "estimated":
         return estimate_and_report(inspection, config or Config(), out_dir, progress), "estimated"
+    if str(poses) == "axis":
+        resolved, source = axis_poses(inspection.frame_count, inspection.spacing_mm / 1000.0), "axis"
+    else:  # read before anything is removed: a bad file must not cost the earlier records
+        resolved, source = read_given_poses(inspection, poses), str(poses)
     if out_dir is not None:  # an earlier estimate's records would describe other poses
         for record in ESTIMATE_RECORDS:
             (Path(out_dir) / record).unlink(missing_ok=True)
-    if str(poses) == "axis":
-        return axis_poses(inspection.frame_count, inspection.spacing_mm / 1000.0), "axis"
-    path = Path(poses)
-    loaded = io.read_poses_csv(path, expected_count=inspection.frame_count)
+    return resolved, source
+
+
+def read_given_poses(inspection: io.Inspection, path: str | Path) -> Pose:
+    """A poses.csv given for ``inspection``: one pose per frame, every camera inside the pipe
+    (:class:`InputError` naming the file otherwise)."""
+    loaded = io.read_poses_csv(Path(path), expected_count=inspection.frame_count)
     check_poses_inside_pipe(loaded, inspection, str(path))
-    return loaded, str(path)
+    return loaded
 
 
 def _finite_or_none(values) -> list[float | None]:
@@ -117,7 +124,7 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
 
     started = time.perf_counter()
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    io.make_folder(out_dir)
     cfg, steps = config.unroll, config.stitch
     plan = plan_mosaic(np.asarray(poses.t, np.float64)[:, 2], inspection.diameter_mm,
                        cols=cfg.cols, lookahead_m=cfg.lookahead_m,

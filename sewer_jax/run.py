@@ -149,13 +149,15 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     model (default: the shipped one); ``progress(stage, unit)`` makes a progress callback for
     a stage; ``log`` receives one line per stage.
     """
-    from sewer_jax.pipeline import ESTIMATE_RECORDS
+    from sewer_jax.pipeline import ESTIMATE_RECORDS, read_given_poses
     from sewer_jax.report.run import report_run
     from sewer_jax.segment.cleanup import OpeningCleanup
     from sewer_jax.segment.infer import OUTPUT_STEMS, segment_run
 
+    if str(poses) not in ("estimated", "axis"):  # a bad file fails before a record is dropped
+        read_given_poses(inspection, poses)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    io.make_folder(out)
     state_file = out / RUN_JSON
     needs = _stage_inputs(_inputs(inspection, config, poses, checkpoint))
     done = _load_stages(state_file)

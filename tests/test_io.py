@@ -78,6 +78,19 @@ class TestAtomic:
         assert json.loads(target.read_text()) == {"old": True}
         assert listing(tmp_path) == ["keep.json"]
 
+    def test_errors_name_the_destination_not_the_temporary_file(self, tmp_path):
+        (tmp_path / "mosaic.png").mkdir()  # a folder where the file should go
+        with pytest.raises(OSError) as info:
+            sio.atomic_write_bytes(tmp_path / "mosaic.png", b"x")
+        assert info.value.filename == str(tmp_path / "mosaic.png")
+        assert "cannot write" in str(info.value) and listing(tmp_path) == ["mosaic.png"]
+        (tmp_path / "afile").write_text("")
+        for folder in (tmp_path / "afile", tmp_path / "afile" / "below"):
+            with pytest.raises(NotADirectoryError, match="expected a folder") as info:
+                sio.make_folder(folder)
+            assert info.value.filename == str(tmp_path / "afile")
+        assert sio.make_folder(tmp_path / "new" / "deep").is_dir()
+
     def test_nan_is_rejected_before_touching_the_file(self, tmp_path):
         target = tmp_path / "x.json"
         sio.atomic_write_json(target, {"v": 1})
@@ -120,6 +133,27 @@ class TestImages:
         high = sio.write_image(tmp_path / "high.jpeg", image, quality=100)
         assert low.stat().st_size < high.stat().st_size
         assert sio.read_image(high).shape == (32, 32, 3)
+
+    def test_an_exif_orientation_tag_does_not_turn_the_pixels(self, tmp_path):
+        """A camera's pixels are its calibration: read as stored, not turned a quarter."""
+        import cv2
+
+        stored = random_frame(3, (32, 48, 3))
+        ok, jpeg = cv2.imencode(".jpg", stored[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+        (tmp_path / "plain.jpg").write_bytes(jpeg.tobytes())
+        tiff = (b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01"  # one IFD entry:
+                + b"\x01\x12\x00\x03\x00\x00\x00\x01\x00\x06\x00\x00"  # orientation 6
+                + b"\x00\x00\x00\x00")
+        app1 = b"Exif\x00\x00" + tiff
+        data = jpeg.tobytes()
+        path = tmp_path / "turned.jpg"
+        path.write_bytes(data[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1
+                         + data[2:])
+        assert cv2.imread(str(path)).shape[:2] == (48, 32)  # OpenCV would turn it
+        image = sio.read_image(path)
+        assert image.shape == (32, 48, 3)
+        np.testing.assert_array_equal(image, sio.read_image(tmp_path / "plain.jpg"))
+        assert sio.read_image(path, grayscale=True).shape == (32, 48)
 
     def test_grayscale_read_of_colour(self, tmp_path):
         path = sio.write_image(tmp_path / "c.png", random_frame(3, (4, 4, 3)))
@@ -490,6 +524,7 @@ class TestInspection:
         ('"diameter_mm": 3e-7', "pipe.diameter_mm", "expected 50 to 6000"),
         ('"diameter_mm": ' + "[" * 100000 + "]" * 100000, None, "nested too deeply"),
         ('"diameter_mm": 300, "diameter_mm": 600', "diameter_mm", "appears twice"),
+        ('"diameter_mm": 1' + "0" * 5000, None, "invalid JSON"),  # beyond int()'s digit limit
     ])
     def test_hostile_numbers_and_objects(self, inspection_dir, text, key, message):
         path = inspection_dir / "inspection.json"
@@ -757,6 +792,8 @@ class TestPoses:
         (poses_text("0,nan,0,0,1,0,0,0"), "row 1", "x_m: expected a finite number, got 'nan'"),
         (poses_text("0,0,0,inf,1,0,0,0"), "row 1", "z_m"),
         (poses_text("0,0,0,,1,0,0,0"), "row 1", "z_m"),
+        (poses_text("0,0_004,0,0,1,0,0,0"), "row 1", "x_m: expected a finite number, got '0_004'"),
+        (poses_text("0,0,\u0663,0,1,0,0,0"), "row 1", "y_m"),  # an Arabic-Indic 3
         (poses_text("1,0,0,0,1,0,0,0"), "row 1", "frame: expected 0, got 1"),
         (poses_text(GOOD_ROW, "2,0,0,0,1,0,0,0"), "row 2", "frame: expected 1, got 2"),
         (poses_text(GOOD_ROW, GOOD_ROW), "row 2", "frame: expected 1, got 0"),

@@ -88,6 +88,24 @@ def test_run_rejects_a_broken_inspection(tmp_path, capsys):
     assert "inspection.json" in capsys.readouterr().err
 
 
+def test_a_bad_poses_file_costs_neither_the_records_nor_the_outputs(inspection, tmp_path, capsys):
+    """run and unroll read a given poses.csv before they forget or remove anything."""
+    bad = tmp_path / "bad.csv"
+    bad.write_text(f"{io.POSES_HEADER}\n0,0,0,0,1,0,0,0\n")  # one pose for five frames
+    out = tmp_path / "out"
+    out.mkdir()
+    records = {"stages": {"poses": {"seconds": 1.0}}, "sewer_jax_version": "x"}
+    (out / "run.json").write_text(json.dumps(records))
+    for name in ("tracking.json", "path.png"):
+        (out / name).write_text("an earlier estimate's")
+    assert main(["run", str(inspection), "--out", str(out), "--poses", str(bad)]) == 2
+    assert "bad.csv" in capsys.readouterr().err
+    assert json.loads((out / "run.json").read_text()) == records
+    assert main(["unroll", str(inspection), "--out", str(out), "--poses", str(bad)]) == 2
+    assert "bad.csv" in capsys.readouterr().err
+    assert (out / "tracking.json").is_file() and (out / "path.png").is_file()
+
+
 def test_a_stage_that_runs_again_is_forgotten_before_it_writes(inspection, tiny_model, tmp_path,
                                                                 monkeypatch, capsys):
     out = tmp_path / "run"

@@ -6,7 +6,7 @@ back; the numerical stages never touch the disk. Malformed input raises
 """
 
 from sewer_jax.io.atomic import (atomic_write_bytes, atomic_write_json, atomic_write_text,
-                                 json_text)
+                                 json_text, make_folder)
 from sewer_jax.io.frames import FrameSource, PatternFrames, VideoFrames
 from sewer_jax.io.images import (
     encode_image,
@@ -32,6 +32,7 @@ from sewer_jax.io.poses import POSES_HEADER, read_poses_csv, read_truth_sections
 __all__ = [
     "FORMAT", "INSPECTION_JSON", "POSES_HEADER", "FrameSource", "Inspection", "PatternFrames",
     "VideoFrames", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "json_text",
+    "make_folder",
     "encode_image", "load_inspection", "mosaic_files", "mosaic_is_whole", "read_image",
     "read_mosaic",
     "read_poses_csv", "read_sidecar", "read_truth_sections", "rows_per_section", "sidecar_path",

@@ -67,6 +67,8 @@ def read_json_object(path: str | PathLike) -> dict[str, Any]:
     except json.JSONDecodeError as err:
         raise InputError(f"invalid JSON at line {err.lineno}, column {err.colno}: {err.msg}",
                          file=path) from None
+    except ValueError as err:  # e.g. an integer of more digits than Python converts
+        raise InputError(f"invalid JSON: {err}", file=path) from None
     if not isinstance(obj, dict):
         raise InputError(f"expected a JSON object at the top level, got {json_type(obj)}",
                          file=path)

@@ -9,6 +9,7 @@ is left untouched.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import re
@@ -39,12 +40,31 @@ def _fsync_folder(folder: Path) -> None:
             os.close(fd)
 
 
-def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically, creating missing parent folders; returns the path."""
+def make_folder(path: str | PathLike) -> Path:
+    """Create the folder ``path`` (and its parents) unless it exists; a file in its place
+    raises ``NotADirectoryError`` naming it, not a bare "File exists"."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tempfile.NamedTemporaryFile(dir=path.parent, delete=False, prefix=f".{path.name}.",
-                                      suffix=".tmp")
+    for folder in (path, *path.parents):
+        if folder.exists() and not folder.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, "expected a folder (or none, to create it), "
+                                                    "found a file", str(folder))
+        if folder.is_dir():
+            break
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically, creating missing parent folders; returns the path.
+    A failure (no room, a read-only disk, a folder in the way) raises ``OSError`` naming
+    ``path``, not the temporary file."""
+    path = Path(path)
+    make_folder(path.parent)
+    try:
+        tmp = tempfile.NamedTemporaryFile(dir=path.parent, delete=False,
+                                          prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as err:
+        raise OSError(err.errno, f"cannot write here: {err.strerror or err}", str(path)) from err
     try:
         with tmp:
             tmp.write(data)
@@ -52,9 +72,11 @@ def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
             os.fsync(tmp.fileno())
         os.chmod(tmp.name, _FILE_MODE)
         os.replace(tmp.name, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(OSError):
             os.unlink(tmp.name)
+        if isinstance(err, OSError):
+            raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from err
         raise
     _fsync_folder(path.parent)
     return path

@@ -21,7 +21,8 @@ from sewer_jax.errors import InputError
 from sewer_jax.io._common import check_file
 from sewer_jax.io.images import read_image
 
-_FORMAT_ERRORS = (KeyError, ValueError, IndexError, AttributeError, TypeError)
+_FORMAT_ERRORS = (KeyError, ValueError, IndexError, AttributeError, TypeError, MemoryError,
+                  OverflowError)  # the last two: a field width of a billion digits
 
 
 class FrameSource(abc.ABC):

@@ -98,8 +98,11 @@ def read_image(path: str | PathLike, *, grayscale: bool = False, unchanged: bool
         raise ValueError("grayscale and unchanged are mutually exclusive")
     path = Path(path)
     data = read_bytes(path)
-    flag = (cv2.IMREAD_GRAYSCALE if grayscale else
-            cv2.IMREAD_UNCHANGED if unchanged else cv2.IMREAD_COLOR)
+    # The pixels as stored, never turned by an EXIF orientation tag: a fisheye frame's
+    # pixels are its calibration, and a turned frame would unroll a quarter turn off.
+    flag = (cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION if grayscale else
+            cv2.IMREAD_UNCHANGED if unchanged else
+            cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     except cv2.error:

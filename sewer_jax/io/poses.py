@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from os import PathLike
 from pathlib import Path
 
@@ -53,9 +54,13 @@ def write_poses_csv(path: str | PathLike, poses: Pose) -> Path:
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+# A plain decimal number: float() would also take '0_004' (4.0) and non-ASCII digits.
+_DECIMAL = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*", re.ASCII)
+
+
 def _parse_number(text: str, column: str, *, file: Path, key: str) -> float:
     try:
-        value = float(text)
+        value = float(text) if _DECIMAL.fullmatch(text) else None
     except ValueError:
         value = None
     if value is None or not math.isfinite(value):
