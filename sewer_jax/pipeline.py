@@ -47,7 +47,8 @@ def resolve_poses(inspection: io.Inspection, poses: str | Path, config: Config |
     if str(poses) == "estimated":
         return estimate_and_report(inspection, config or Config(), out_dir, progress), "estimated"
     if str(poses) == "axis":
-        resolved, source = axis_poses(inspection.frame_count, inspection.spacing_mm / 1000.0), "axis"
+        resolved = axis_poses(inspection.frame_count, inspection.spacing_mm / 1000.0)
+        source = "axis"
     else:  # read before anything is removed: a bad file must not cost the earlier records
         resolved, source = read_given_poses(inspection, poses), str(poses)
     if out_dir is not None:  # an earlier estimate's records would describe other poses

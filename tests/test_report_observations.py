@@ -280,7 +280,8 @@ def test_diagonal_cracks_are_as_wide_as_straight_ones():
     rows = np.arange(100, 400)
     grid = grid_of(500)
     widths = {}
-    for name, columns in (("along", lambda r: np.full_like(r, 600)), ("diagonal", lambda r: r + 300)):
+    for name, columns in (("along", lambda r: np.full_like(r, 600)),
+                          ("diagonal", lambda r: r + 300)):
         labels = np.zeros((500, COLS), np.uint8)
         for offset in range(6):  # 6 pixels across each row: 6 / √2 ≈ 4.24 px wide on the slant
             labels[rows, columns(rows) + offset] = CRACK
