@@ -60,11 +60,15 @@ def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
     ``path``, not the temporary file."""
     path = Path(path)
     make_folder(path.parent)
+
+    def naming_path(err: OSError) -> OSError:
+        return OSError(err.errno, f"cannot write: {err.strerror or err}", str(path))
+
     try:
         tmp = tempfile.NamedTemporaryFile(dir=path.parent, delete=False,
                                           prefix=f".{path.name}.", suffix=".tmp")
     except OSError as err:
-        raise OSError(err.errno, f"cannot write here: {err.strerror or err}", str(path)) from err
+        raise naming_path(err) from err
     try:
         with tmp:
             tmp.write(data)
@@ -76,7 +80,7 @@ def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
         with contextlib.suppress(OSError):
             os.unlink(tmp.name)
         if isinstance(err, OSError):
-            raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from err
+            raise naming_path(err) from err
         raise
     _fsync_folder(path.parent)
     return path

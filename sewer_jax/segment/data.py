@@ -417,9 +417,9 @@ def load_batch(dataset, indices: Sequence[int], flips: Sequence[int], size: Sequ
     """Resized, flipped ``uint8`` images ``[B, H, W, 3]`` and labels ``[B, H, W]``; a chunk
     whose shape the resize would stretch raises :class:`InputError` (:func:`check_chunk_shape`)."""
     images, labels = [], []
+    named = getattr(dataset, "image_path", None)  # any sequence of chunks will do
     for index, flip in zip(indices, flips):
         image, label = dataset[int(index)]
-        named = getattr(dataset, "image_path", None)  # any sequence of chunks will do
         check_chunk_shape(image.shape, size, file=named(int(index)) if named else None)
         images.append(apply_flip(resize_image(image, size), int(flip)))
         labels.append(apply_flip(resize_labels(label, size), int(flip)))

@@ -796,17 +796,12 @@ def _template_maps(image: np.ndarray, templates: np.ndarray, centres: np.ndarray
     correlations are most of the matching time.
     """
     side = templates.shape[1] + 2 * radius
-    half = (side - 1) // 2
     maps = np.empty((templates.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
-    rows, cols = (np.round(centres[:, i]).astype(int) for i in (0, 1))
-    sliced = ((side % 2 == 1) & (rows >= half) & (rows + half < image.shape[0])
-              & (cols >= half) & (cols + half < image.shape[1]))
 
     def run(start: int) -> None:
         for j in range(start, min(start + _CHUNK, templates.shape[0])):
-            row, col = rows[j], cols[j]
-            area = image[row - half:row + half + 1, col - half:col + half + 1] if sliced[j] \
-                else cv2.getRectSubPix(image, (side, side), (float(col), float(row)))
+            row, col = centres[j]  # whole pixels and an odd side: an exact copy, no resampling
+            area = cv2.getRectSubPix(image, (side, side), (col, row))
             maps[j] = cv2.matchTemplate(area, templates[j], method)
             if areas is not None:
                 areas[j] = area
