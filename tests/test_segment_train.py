@@ -188,6 +188,7 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path):
             assert scalars[(r["step"], "train/loss")] == pytest.approx(r["loss"], rel=1e-6)
     assert scalars[(4, "val/miou")] == pytest.approx(records[-1]["miou"], rel=1e-6)
     assert meta_a["training"]["steps"] == 4 and meta_a["input_size"] == [32, 64]
+    assert meta_a["preprocessing"]["resize_from"] == [64, 128]  # the dataset's chunks
     # Every chunk holds background, joint and residue, and no other class: nothing to repeat.
     assert meta_a["training"]["repeat_factors"] == dict.fromkeys(CLASS_NAMES, 1.0)
     # A long run ended early: lowering `steps` below the newest checkpoint exports it as is.

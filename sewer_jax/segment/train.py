@@ -53,7 +53,7 @@ import sys
 import time
 from os import PathLike
 from pathlib import Path
-from typing import Any, Callable, Iterator, NamedTuple
+from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -501,7 +501,9 @@ def train(cfg: TrainConfig, run_dir: str | PathLike, *, stop_after: int | None =
     model = nnx.merge(graphdef, state.params, state.batch_stats, copy=True)
     step = int(state.step)
     model_file = run_dir / MODEL_FILE
-    save_model(model_file, model, training_meta(cfg, step, val, start_meta, factors))
+    chunk_shape = train_set[0][0].shape[:2]
+    save_model(model_file, model,
+               training_meta(cfg, step, val, start_meta, factors, chunk_shape))
     return TrainResult(run_dir, model_file, step, first, time.perf_counter() - started, val)
 
 
@@ -548,18 +550,20 @@ def recorded_start(run_dir: Path) -> dict | None:
 
 
 def training_meta(cfg: TrainConfig, step: int, val: dict | None,
-                  start: dict | None = None, repeat_factors: dict | None = None) -> dict:
+                  start: dict | None = None, repeat_factors: dict | None = None,
+                  chunk_shape: Sequence[int] = seg_data.CHUNK_SIZE) -> dict:
     """What a checkpoint records beside the weights (SPEC §5 classes, input, budget).
 
     ``start`` is the model a fine-tuning run began from (its own budget, nested), so the
     whole training history stays with the weights; ``repeat_factors``, the per-class factors
-    of repeat-factor sampling, if the run used it.
+    of repeat-factor sampling, if the run used it; ``chunk_shape``, the (rows, cols) of
+    the chunks the network input was resized from.
     """
     return {"model": model_kwargs(cfg), "classes": list(seg_metrics.CLASS_NAMES),
             "input_size": list(cfg.size),
             "preprocessing": {"colour": "ycbcr", "window": seg_data.DEFAULT_WINDOW,
                               "min_std": seg_data.DEFAULT_MIN_STD,
-                              "resize_from": list(seg_data.CHUNK_SIZE)},
+                              "resize_from": [int(n) for n in chunk_shape]},
             "training": {"steps": step, "batch_size": cfg.batch_size,
                          "learning_rate": cfg.learning_rate,
                          "warmup_steps": cfg.warmup_steps, "decay_steps": cfg.decay_steps,
