@@ -148,7 +148,8 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
                "frames_used": int(plan.frames.size),
                "inspection": str(inspection.root.resolve()),
                "lookahead_m": cfg.lookahead_m, "stitch": config_to_dict(config)["stitch"],
-               "frame_rows": plan.bounds[1:-1].tolist(), "sewer_jax_version": __version__})
+               "sewer_jax_version": __version__},
+        frame_rows=plan.bounds[1:-1])
     return UnrollResult(out_dir=out_dir, poses_csv=poses_csv, mosaic_files=files,
                         rows=grid.rows, cols=grid.cols, seconds=time.perf_counter() - started,
                         seen_fraction=seen_fraction)

@@ -152,6 +152,11 @@ def test_run_unroll_writes_sections_with_the_steps_recorded(inspection, truth, s
     np.testing.assert_array_equal(mosaic, stitched[0])
     assert meta["kind"] == "stitched" and meta["stitch"]["seam"] is True
     assert meta["frame_rows"] == stitched[2].bounds[1:-1].tolist()
+    for section in meta["sections"]:  # each section's hand-overs, in its own rows
+        part = json.loads((tmp_path / section["file"]).with_suffix(".json").read_text())
+        rows = np.asarray(meta["frame_rows"])
+        inside = rows[(rows >= part["row0"]) & (rows < part["row0"] + part["rows"])]
+        assert part["frame_rows"] == (inside - part["row0"]).tolist()
     assert result.rows == grid.rows and (tmp_path / "poses.csv").is_file()
 
 

@@ -306,18 +306,23 @@ def _remove_other_layout(out_dir: Path, stem: str, sections: int) -> None:
 
 def write_mosaic_stream(blocks: Iterable[MosaicBlock], out_dir: str | Path, grid: WallGrid,
                         diameter_mm: float, *, section_rows: int, stem: str = "mosaic",
-                        extra: Mapping[str, Any] | None = None) -> tuple[list[Path], float]:
+                        extra: Mapping[str, Any] | None = None,
+                        frame_rows: Sequence[int] | None = None) -> tuple[list[Path], float]:
     """Write a stream of finished row blocks in the SPEC §4 layout, section by section as the
     sections fill up, so memory holds one section, not the pipe → ``(files, seen fraction)``.
 
     The layout is :func:`sewer_jax.io.write_mosaic`'s: one ``stem.png`` up to
     ``section_rows`` rows (assembled, then written by it), else ``stem-000.png``, … each with
     its sidecar (``section``, ``row0``) and the ``stem.json`` index last (with
-    ``seen_fraction``, known only at the end).
+    ``seen_fraction``, known only at the end). ``frame_rows`` (the hand-over rows, if given)
+    go to the index in mosaic rows and to each section in its own rows, those it holds.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = dict(extra or {})
+    hand_overs = None if frame_rows is None else np.asarray(frame_rows, np.int64)
+    if hand_overs is not None:
+        extra["frame_rows"] = hand_overs.tolist()
     rows, cols = grid.rows, grid.cols
     seen_pixels = 0
     if rows <= section_rows:
@@ -341,8 +346,12 @@ def write_mosaic_stream(blocks: Iterable[MosaicBlock], out_dir: str | Path, grid
                         mm_per_px=grid.mm_per_px, z0_m=float(grid.z0_m) + row0 * grid.m_per_px,
                         theta0_deg=grid.theta0_deg)
         image = out_dir / f"{stem}-{k:03d}.png"
+        own = dict(extra)
+        if hand_overs is not None:  # this section's, counted from its first row
+            inside = (hand_overs >= row0) & (hand_overs < row0 + part.rows)
+            own["frame_rows"] = (hand_overs[inside] - row0).tolist()
         io.write_image(image, buffer[:part.rows],
-                       sidecar=part.to_sidecar(diameter_mm, **extra, section=k, row0=row0))
+                       sidecar=part.to_sidecar(diameter_mm, **own, section=k, row0=row0))
         written.extend([image, io.sidecar_path(image)])
         sections.append({"file": image.name, "z0_m": float(part.z0_m), "rows": part.rows})
         buffer[:] = 0
