@@ -6,6 +6,8 @@ import json
 import math
 import os
 import pickle
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -688,6 +690,24 @@ class TestVideoFrames:
         frames.check()  # the container's own count: nothing to see
         raises_input(lambda: frames.check(thorough=True), str(path), "frames.count says 6")
         frames.close()
+
+    def test_ffmpeg_keeps_quiet_about_a_damaged_file(self, tmp_path):
+        """FFmpeg's warnings went to stderr before (or instead of) the one-line error."""
+        path = write_video(tmp_path / "v.avi", video_frames(5))
+        data = path.read_bytes()
+        path.write_bytes(data[:200] + bytes(5000) + data[5200:])  # a damaged header
+        plain = "import cv2, sys; capture = cv2.VideoCapture(sys.argv[1]); capture.read()"
+        ours = ("import sys; from sewer_jax.io.frames import VideoFrames\n"
+                "with VideoFrames(sys.argv[1], 5, (48, 64)) as frames: frames.read(4)")
+        env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+
+        def stderr(script: str) -> str:
+            return subprocess.run([sys.executable, "-c", script, str(path)], text=True, env=env,
+                                  capture_output=True, check=True).stderr
+
+        if "@ 0x" not in stderr(plain):
+            pytest.skip("this OpenCV's FFmpeg does not warn about this damage")
+        assert "@ 0x" not in stderr(ours)
 
     def test_wrong_size(self, tmp_path):
         path = write_video(tmp_path / "v.avi", video_frames(2))

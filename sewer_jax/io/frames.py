@@ -164,6 +164,14 @@ class PatternFrames(FrameSource):
         return f"PatternFrames({str(self.root)!r}, {self.pattern!r}, count={self.count})"
 
 
+def open_capture(path: Path) -> cv2.VideoCapture:
+    """An OpenCV capture of ``path`` whose FFmpeg decoder keeps quiet: a damaged file's
+    warnings would otherwise precede the one-line error that names it (a user's own
+    ``OPENCV_FFMPEG_LOGLEVEL`` is kept; FFmpeg reads it when the first capture opens)."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
+    return cv2.VideoCapture(str(path))
+
+
 class VideoFrames(FrameSource):
     """The first ``count`` frames of a video file, decoded with OpenCV.
 
@@ -189,7 +197,7 @@ class VideoFrames(FrameSource):
 
     def _open(self) -> cv2.VideoCapture:
         if self._capture is None:
-            capture = cv2.VideoCapture(str(self.path))
+            capture = open_capture(self.path)
             if not capture.isOpened():
                 capture.release()
                 raise InputError("cannot open video (corrupt or unsupported format)",
@@ -225,7 +233,7 @@ class VideoFrames(FrameSource):
 
     def count_frames(self) -> int:
         """Frames actually decodable, counted by grabbing them all (slow: error paths only)."""
-        capture = cv2.VideoCapture(str(self.path))
+        capture = open_capture(self.path)
         try:
             n = 0
             while capture.grab():
