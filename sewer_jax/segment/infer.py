@@ -427,5 +427,6 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     files = write("labels", labels)
     files += write("overlay", overlay(mosaic, labels, overlay_alpha), overlay_alpha=overlay_alpha)
     files += write("confidence", np.round(confidence * 255).astype(np.uint8),
-                   confidence="softmax probability of the label = value / 255")
+                   confidence="softmax probability of the network's own label (before the "
+                              "clean-up; labels.json's cleanup) = value / 255")
     return SegmentResult(labels, confidence, files, checkpoint, seconds)
