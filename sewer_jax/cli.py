@@ -421,7 +421,7 @@ def cmd_info(args) -> int:
     print(f"pipe        DN{inspection.diameter_mm:g}"
           + (f", {inspection.material}" if inspection.material else ""))
     print(f"frames      {inspection.frame_count} every {inspection.spacing_mm:g} mm "
-          f"(~{inspection.frame_count * inspection.spacing_mm / 1000:.2f} m)")
+          f"(~{(inspection.frame_count - 1) * inspection.spacing_mm / 1000:.2f} m driven)")
     if inspection.truth_dir is not None:
         print(f"truth       {inspection.truth_dir}")
     return 0
@@ -500,11 +500,12 @@ def build_parser() -> argparse.ArgumentParser:
         "synth", help="render a synthetic inspection with exact ground truth",
         description="Paint a sewer wall (nine classes), drive a robot through it and render "
                     "its fisheye frames with flash, noise and JPEG; writes an inspection folder "
-                    "with truth/ (poses.csv, wall, labels).")
+                    "with truth/ (poses.csv, wall, labels, sections.json).")
     synth.add_argument("out", metavar="OUT", type=Path, help="inspection folder to create")
     synth.add_argument("--frames", type=_int_at_least(2), default=120,
-                       help="frames to render (default: 120, i.e. 6 m at 5 cm)")
-    synth.add_argument("--seed", type=_int_at_least(0), default=0)
+                       help="frames to render (default: 120, i.e. 5.95 m at 5 cm)")
+    synth.add_argument("--seed", type=_int_at_least(0), default=0,
+                       help="the wall's and the drive's random seed (default: 0)")
     synth.add_argument("--preset", choices=("easy", "paper", "hard"), default="paper",
                        help="difficulty (default: paper: DN300 stoneware, JPEG q30, 5 cm)")
     synth.add_argument("--diameter-mm", type=float, help="pipe diameter, 200..500 (preset's)")
@@ -546,7 +547,8 @@ def build_parser() -> argparse.ArgumentParser:
         "report", help="observations (CSV/JSON) and report.html from a run folder",
         description="Find the objects of labels.png (wrap-aware, cleaned up), code them "
                     "(EN 13508-2, PACP) and write observations.csv, observations.json and a "
-                    "self-contained report.html into RUN_DIR.")
+                    "self-contained report.html into RUN_DIR (and path.png from poses.csv "
+                    "if that plot is missing).")
     report.add_argument("run_dir", metavar="RUN_DIR", type=Path,
                         help="run folder with mosaic.png/json and labels.png/json")
     report.add_argument("--inspection", metavar="INSPECTION", type=Path,

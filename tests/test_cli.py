@@ -93,7 +93,7 @@ def test_config_command_prints_effective_yaml(capsys):
 
 def test_info_summarises(inspection, capsys):
     code, out, _ = run(capsys, "info", inspection)
-    assert code == 0 and "DN300" in out and "6 every 50 mm" in out
+    assert code == 0 and "DN300" in out and "6 every 50 mm (~0.25 m driven)" in out
 
 
 def one_line_error(code, err, *needles):
