@@ -51,6 +51,8 @@ tracking:
   weak_prior_weight: 1.0
   # global chain: how firmly a still pair (the robot stood, a duplicate frame) keeps its two frames at one pose, as weak_prior_weight
   still_prior_weight: 100.0
+  # global chain: the uncertainty reported for a weak pair's relative pose, which the odometer's guess bridges (mm of wall motion per component: how far a slip may put it off)
+  bridge_sigma_mm: 10.0
   # matching: motions below this many detection-unroll pixels are fixed patterns, not the wall (3 px = 4.7 mm for DN300; keep it below a wheel slip)
   min_shift_px: 3.0
   # frame pairs whose unrolls differ by less than this median grey level are still (a stop, a duplicate): no motion

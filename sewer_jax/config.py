@@ -244,6 +244,10 @@ class TrackingConfig(Section):
     still_prior_weight: float = option(100.0, "global chain: how firmly a still pair (the "
                                               "robot stood, a duplicate frame) keeps its two "
                                               "frames at one pose, as weak_prior_weight", ge=0)
+    bridge_sigma_mm: float = option(10.0, "global chain: the uncertainty reported for a "
+                                          "weak pair's relative pose, which the odometer's "
+                                          "guess bridges (mm of wall motion per component: "
+                                          "how far a slip may put it off)", gt=0)
     min_shift_px: float = option(3.0, "matching: motions below this many detection-unroll "
                                       "pixels are fixed patterns, not the wall (3 px = 4.7 mm "
                                       "for DN300; keep it below a wheel slip)", gt=0)
@@ -295,6 +299,12 @@ class TrackingConfig(Section):
     odometry_tolerance: float = option(0.5, "flag a frame whose estimated step differs from "
                                             "the odometer's spacing by more than this fraction "
                                             "of it (slip, skipped frame)", gt=0)
+
+    def _check_together(self) -> None:
+        if self.max_matches < self.min_inliers:
+            raise ConfigError(f"must be at least min_inliers ({self.min_inliers}): a pair "
+                              f"holds at most max_matches matches, so with fewer slots every "
+                              f"pair would be weak, got {self.max_matches}", key="max_matches")
 
 
 #: the classes an opening may absorb (sewer_jax.segment.cleanup): not the openings themselves

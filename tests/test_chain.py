@@ -395,6 +395,25 @@ def test_pairs_without_matches_are_bridged_and_flagged(noisy, empty_pairs, flagg
     # The gap shows in the uncertainty: the far side's z and roll lean on the prior only.
     clean = solve_chain(initial, rays_a, rays_b, noisy[3], RADIUS, config=PLAIN)
     assert np.all(result.sigma[flagged[-1]:, [2, 5]] > 1.5 * clean.sigma[flagged[-1]:, [2, 5]])
+    # As far as the odometer's guess may be off (bridge_sigma_mm), not as exact as the
+    # weak pair's prior would be as a measurement (it had said 0.3 mm).
+    beyond_mm = result.sigma[flagged[-1]:, 5] * 1000.0
+    assert np.all(beyond_mm > 0.95 * np.sqrt(len(empty_pairs)) * PLAIN.bridge_sigma_mm)
+    assert np.all(result.sigma[1:flagged[0], 5] < 1.5 * clean.sigma[1:flagged[0], 5])
+
+
+def test_a_chain_without_any_match_reports_the_odometers_uncertainty(noisy):
+    """No match anywhere (every frame dark): the poses are the start's, and their
+    uncertainty grows along the chain like a random walk of bridged steps (it had been 0)."""
+    _, rays_a, rays_b, mask, initial = noisy
+    result = solve_chain(initial, rays_a, rays_b, np.zeros_like(mask), RADIUS, config=PLAIN)
+    steps = [np.linalg.norm(np.diff(np.asarray(p.t), axis=0), axis=1)
+             for p in (result.poses, initial)]
+    np.testing.assert_allclose(*steps, atol=1e-9)  # the start's path, in the SPEC gauge
+    along_mm = result.sigma[:, 5] * 1000.0
+    assert along_mm[0] < 1e-9 and result.weak.all()
+    np.testing.assert_allclose(along_mm[1:] / np.sqrt(np.arange(1, K)),
+                               PLAIN.bridge_sigma_mm, rtol=0.05)
 
 
 def test_a_still_pair_holds_its_frames_together(noisy):

@@ -82,6 +82,10 @@ def test_min_inliers_is_at_least_a_ransac_subset():
     raises_config(lambda: load_config(overrides=[f"tracking.min_inliers={size - 1}"]),
                   "tracking.min_inliers", f"must be >= {size}")
     assert load_config(overrides=[f"tracking.min_inliers={size}"]).tracking.min_inliers == size
+    # A pair holds at most max_matches matches: fewer slots than min_inliers, every pair weak.
+    raises_config(lambda: load_config(overrides=["tracking.max_matches=11"]),
+                  "tracking.max_matches", "at least min_inliers (12)")
+    assert load_config(overrides=["tracking.max_matches=12"]).tracking.max_matches == 12
 
 
 # ---------------------------------------------------------------------- loading

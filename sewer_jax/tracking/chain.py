@@ -119,6 +119,10 @@ class ChainConfig:
             ``still``: the robot stood, both frames show the wall from one place, and their
             matches say nothing of where that is): it holds their initial relative pose
             (start them at one pose), so the pairs before and after both locate them.
+        bridge_sigma_mm: the standard deviation of a weak pair's relative pose (the guess
+            its prior holds; mm of wall motion per component) in the reported covariance.
+            The prior's weight is a device of the solve; as a measurement it would claim
+            the matches' precision for an odometer's guess.
         tikhonov_weight: weight of a pull of every delta towards 0 (keeps ``JᵀJ`` positive
             definite whatever the data; tiny).
         jacobian: how each Gauss–Newton step gets ``JᵀJ``: ``"closed-form"``
@@ -170,6 +174,7 @@ class ChainConfig:
     step_prior_weight: float = 1e-3
     weak_prior_weight: float = 1.0
     still_prior_weight: float = 100.0
+    bridge_sigma_mm: float = 10.0
     tikhonov_weight: float = 1e-4
     jacobian: Literal["closed-form", "coloured-jvp"] = "closed-form"
     newton_iterations: int = 3
@@ -195,6 +200,8 @@ class ChainConfig:
         if min(self.step_prior_weight, self.weak_prior_weight, self.still_prior_weight,
                self.tikhonov_weight) < 0:
             raise ValueError("prior weights must not be negative")
+        if not self.bridge_sigma_mm > 0:
+            raise ValueError(f"bridge_sigma_mm must be positive, got {self.bridge_sigma_mm}")
         if min(self.smooth_lateral_mm, self.smooth_tilt_deg, self.smooth_roll_deg) < 0:
             raise ValueError("the motion prior's sigmas must not be negative (0: off)")
         if not self.smooth_outlier_sigma > 0:
@@ -988,15 +995,20 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     weak_pair = ((pair_inliers < config.min_inliers) & (problem.still <= 0)).astype(y.dtype)
     weak = touching(weak_pair) > 0
 
-    residuals = chain_residuals(y, problem)
-    factor = factor_chain(*closed_form_normal(y, problem, residuals)[:3])
     weight = problem.sqrt_weight ** 2
     dof = jnp.maximum(_MATCH_COMPONENTS * jnp.sum(weight) - (FREE * count - 2), 1.0)
-    sigma0_sq = jnp.sum(weight * norm ** 2) / dof  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
+    # Without a single weighted match the residuals say nothing of the noise: the nominal
+    # scale stands in (a 0 would report every pose as exact).
+    sigma0_sq = jnp.where(jnp.sum(weight) > 0, jnp.sum(weight * norm ** 2) / dof,
+                          config.robust_scale_mm ** 2)  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
     effective_sq = sigma0_sq * problem.noise_inflation
+    # A weak pair's prior counts with the odometer's uncertainty, not the matches' noise.
+    bridged = problem._replace(step_weight=jnp.where(
+        weak_pair > 0, jnp.sqrt(effective_sq) / config.bridge_sigma_mm, problem.step_weight))
+    factor = factor_chain(*closed_form_normal(y, bridged, chain_residuals(y, bridged))[:3])
     free = free_mask(count, y.dtype)
     covariance = effective_sq * chain_covariance(factor) * free[:, :, None] * free[:, None, :]
-    cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
+    cost = 0.5 * sum(jnp.sum(r ** 2) for r in chain_residuals(y, problem))
     return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
                 weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost,
                 noise_inflation=problem.noise_inflation)

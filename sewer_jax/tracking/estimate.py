@@ -142,6 +142,7 @@ def stage_configs(tracking, spacing_mm: float = SMOOTH_SPACING_MM
                         min_inliers=tracking.min_inliers,
                         weak_prior_weight=tracking.weak_prior_weight,
                         still_prior_weight=tracking.still_prior_weight,
+                        bridge_sigma_mm=tracking.bridge_sigma_mm,
                         smooth_lateral_mm=tracking.smooth_lateral_mm * curvature,
                         smooth_tilt_deg=tracking.smooth_tilt_deg * curvature,
                         smooth_roll_deg=tracking.smooth_roll_deg * curvature,
