@@ -93,6 +93,15 @@ def test_iterative_finds_at_least_as_many_correct_as_plain(inspection, detected)
     assert correct(CONFIG) >= correct(F.plain_config(CONFIG)) > 0
 
 
+def test_frames_other_than_8_bit_are_refused_not_clipped():
+    """A float frame in 0..1 had been clipped to black (every pair then bridged, silently)."""
+    frame = np.full((8, 8, 3), 128, np.uint8)
+    assert F.grey_frame(frame).dtype == np.uint8 and F.grey_frame(frame)[0, 0] == 128
+    for other in (frame / 255.0, frame.astype(np.uint16) * 257):
+        with pytest.raises(ValueError, match=f"8-bit frames .* got {other.dtype}"):
+            F.grey_frame(other)
+
+
 def test_wrapped_delta_and_prediction_cross_column_zero():
     cols = 600
     delta = F.wrapped_delta(np.array([[10.0, 2.0]]), np.array([[5.0, 597.0]]), cols)

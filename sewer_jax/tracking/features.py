@@ -363,11 +363,13 @@ class MatchSet:
 
 # ---------------------------------------------------------------------- detection
 def grey_frame(frame: np.ndarray, blur_px: float = 0.0) -> np.ndarray:
-    """uint8 grey frame from RGB / grey input of any numeric dtype, Gaussian-blurred by
-    ``blur_px`` (see :attr:`FeatureConfig.blur_px`; 0: not blurred)."""
+    """uint8 grey frame from an 8-bit RGB or grey frame, Gaussian-blurred by ``blur_px``
+    (see :attr:`FeatureConfig.blur_px`; 0: not blurred). Other dtypes are refused: a float
+    frame in 0..1 or a 16-bit one would have been clipped to black or white in silence."""
     frame = np.asarray(frame)
     if frame.dtype != np.uint8:
-        frame = np.clip(frame, 0, 255).astype(np.uint8)
+        raise ValueError(f"tracking needs 8-bit frames (uint8, 0..255, as cameras and JPEG "
+                         f"give them), got {frame.dtype}; scale and convert them first")
     grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
     return cv2.GaussianBlur(grey, (0, 0), blur_px) if blur_px > 0 else grey
 
