@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -180,6 +181,32 @@ def test_cli_unroll_flags_and_evaluate_mosaic(inspection, tmp_path, capsys):
     assert io.read_mosaic(run / "evaluate" / "true-poses")[2]["lookahead_m"] == 0.04
     assert numbers["axis"]["fidelity"] < 0.5 * numbers["true poses"]["fidelity"]
     assert (run / "evaluate" / "axis" / "mosaic.json").is_file()
+    # Asked again, the references are reused; for another inspection (a copy elsewhere, as
+    # far as the run folder can tell) they are made again, not read for it.
+    evaluate = ["evaluate-mosaic", str(run), str(inspection.root), "--json"]
+    capsys.readouterr()
+    assert main(evaluate) == 0 and "stitching with" not in capsys.readouterr().err
+    copy = tmp_path / "copy"
+    shutil.copytree(inspection.root, copy)
+    assert main(["evaluate-mosaic", str(run), str(copy)]) == 0
+    assert capsys.readouterr().err.count("stitching with") == 2
+
+
+def test_quality_numbers_are_json_without_nan():
+    """A textureless mosaic's correlation is NaN, which ``--json`` had printed bare."""
+    from sewer_jax.stitch.quality import MosaicQuality
+    quality = MosaicQuality(math.nan, 0.5, 1.0, 2.0, 2.0, math.nan, 0, 1, 10)
+    assert json.loads(json.dumps(quality.as_dict(), allow_nan=False))["fidelity"] is None
+
+
+def test_evaluate_mosaic_of_an_axis_run_keeps_the_runs_column(inspection, tmp_path, capsys):
+    run = tmp_path / "axis-run"
+    assert main(["unroll", str(inspection.root), "--out", str(run), "--poses", "axis"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate-mosaic", str(run), str(inspection.root), "--json"]) == 0
+    numbers = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert list(numbers) == ["this run (axis)", "true poses", "axis"]
+    assert numbers["this run (axis)"] == numbers["axis"]  # the same poses and steps
 
 
 def test_evaluate_mosaic_needs_a_synthetic_inspection(inspection, tmp_path, capsys):

@@ -58,7 +58,9 @@ class MosaicQuality:
     rows: int
 
     def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The numbers as JSON takes them: NaN (a mosaic with no texture) is None."""
+        return {key: value if not isinstance(value, float) or math.isfinite(value) else None
+                for key, value in dataclasses.asdict(self).items()}
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -237,19 +239,28 @@ def _quality_of_run(mosaic_dir, truth: np.ndarray, truth_grid: WallGrid, truth_f
                           seam_half_width=overlap_px, truth_file=truth_file)
 
 
-def _made_with(mosaic_dir, config) -> bool:
-    """Whether ``mosaic_dir`` holds a mosaic made with ``config``'s stitching settings and
-    band (a reference made for an earlier run with other settings is made again)."""
+def _made_with(mosaic_dir, config, inspection, poses) -> bool:
+    """Whether ``mosaic_dir`` holds a mosaic of ``inspection`` made from ``poses`` with
+    ``config``'s stitching settings and band (a reference made for an earlier run with other
+    settings, or for another inspection in the same run folder, is made again)."""
     from sewer_jax import io
     from sewer_jax.config import config_to_dict
 
-    index = mosaic_dir / "mosaic.json"
-    if not index.is_file():
+    index, poses_csv = mosaic_dir / "mosaic.json", mosaic_dir / "poses.csv"
+    if not (index.is_file() and poses_csv.is_file()):
         return False
     recorded = io.read_sidecar(mosaic_dir / "mosaic.png")
-    return (recorded.get("stitch") == config_to_dict(config)["stitch"]
+    if not (recorded.get("stitch") == config_to_dict(config)["stitch"]
+            and recorded.get("inspection") == str(inspection.root.resolve())
             and all(recorded.get(key) == getattr(config.unroll, key)
-                    for key in ("lookahead_m", "cols", "theta0_deg")))
+                    for key in ("lookahead_m", "cols", "theta0_deg"))):
+        return False
+    try:
+        made_from = io.read_poses_csv(poses_csv, expected_count=inspection.frame_count)
+    except InputError:
+        return False
+    return bool(np.allclose(np.asarray(made_from.t), np.asarray(poses.t), atol=1e-9)
+                and np.allclose(np.asarray(made_from.R), np.asarray(poses.R), atol=1e-9))
 
 
 def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
@@ -294,14 +305,17 @@ def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
         except InputError as err:
             raise InputError(err.message, file=io.sidecar_path(run_dir / "mosaic.png"),
                              key="lookahead_m") from None
+    references = (("true poses", inspection.truth_dir / "poses.csv"), ("axis", "axis"))
     label = str(meta.get("poses") or "this run")
+    if label in dict(references):  # a run made with the axis keeps its own column
+        label = f"this run ({label})"
     results = {label: _quality_of_run(run_dir, truth, truth_grid, truth_file,
                                       config.stitch.overlap_px)}
-    for name, source in (("true poses", inspection.truth_dir / "poses.csv"), ("axis", "axis")):
+    for name, source in references:
         out = run_dir / "evaluate" / name.replace(" ", "-")
-        if not _made_with(out, config):
+        poses, description = resolve_poses(inspection, source)
+        if not _made_with(out, config, inspection, poses):
             log(f"stitching with {name} -> {out}")
-            poses, description = resolve_poses(inspection, source)
             run_unroll(inspection, poses, out, config, poses_source=description,
                        progress=progress)
         results[name] = _quality_of_run(out, truth, truth_grid, truth_file,
