@@ -85,6 +85,7 @@ def cmd_unroll(args) -> int:
         print(f"wrote {path}")
     print(f"mosaic {result.rows} x {result.cols} px from {inspection.frame_count} frames "
           f"({source} poses) in {result.seconds:.1f} s")
+    _print_bridged_note(args.out)
     if result.seen_fraction < UNSEEN_NOTE_BELOW:
         print(f"note: {100 * (1 - result.seen_fraction):.1f} % of the mosaic is unseen (black): "
               "no frame's band showed it. If the sensor crops the image circle, the crown and "
@@ -108,7 +109,16 @@ def cmd_run(args) -> int:
     print(f"report: {result.report_html}")
     print(f"{inspection.frame_count} frames in {time.perf_counter() - started:.1f} s: "
           f"{stages}{reused}")
+    _print_bridged_note(args.out)
     return 0
+
+
+def _print_bridged_note(run_dir) -> None:
+    from sewer_jax.pipeline import bridged_note
+
+    note = bridged_note(run_dir)
+    if note is not None:
+        print(f"note: {note}; see tracking.json")
 
 
 def cmd_demo(args) -> int:

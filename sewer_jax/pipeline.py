@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -65,6 +65,39 @@ def read_given_poses(inspection: io.Inspection, path: str | Path) -> Pose:
     return loaded
 
 
+def frame_ranges(frames: Sequence[int]) -> str:
+    """``[0, 1, 2, 5]`` → ``"0–2, 5"``."""
+    runs: list[list[int]] = []
+    for frame in sorted(frames):
+        if runs and frame == runs[-1][1] + 1:
+            runs[-1][1] = frame
+        else:
+            runs.append([frame, frame])
+    return ", ".join(f"{a}" if a == b else f"{a}–{b}" for a, b in runs)
+
+
+def bridged_note(run_dir: str | Path) -> str | None:
+    """One line on the frames whose poses lean on the odometer (``tracking.json``'s
+    ``bridged`` flag), or None when there are none or the run did not estimate its poses."""
+    from sewer_jax.io._common import read_json_object
+
+    path = Path(run_dir) / "tracking.json"
+    if not path.is_file():
+        return None
+    try:
+        record = read_json_object(path)
+    except InputError:  # a damaged record only costs the note
+        return None
+    flags = record.get("flags")
+    bridged = flags.get("bridged") if isinstance(flags, dict) else None
+    if not isinstance(bridged, list) or not bridged or \
+            not all(isinstance(k, int) and not isinstance(k, bool) for k in bridged):
+        return None
+    return (f"{len(bridged)} of {record.get('frames', '?')} frames bridged (frames "
+            f"{frame_ranges(bridged)}): too few matches with a neighbour (dark, blurred, "
+            "featureless or not overlapping), so their poses lean on the odometer")
+
+
 def _finite_or_none(values) -> list[float | None]:
     """JSON has no NaN: a frame without a value (no inliers, no uncertainty) gets null."""
     return [float(v) if np.isfinite(v) else None for v in np.asarray(values, np.float64)]
@@ -79,6 +112,10 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
     if inspection.frame_count < 2:
         raise InputError("estimating poses needs at least two frames", file=inspection.json_path,
                          key="frames.count")
+    # The truth (synthetic inspections) is read first: a bad file must not cost the estimate.
+    truth_csv = inspection.root / "truth" / "poses.csv"
+    truth = io.read_poses_csv(truth_csv, expected_count=inspection.frame_count) \
+        if out_dir is not None and truth_csv.is_file() else None
     features, pair, chain = stage_configs(config.tracking, inspection.spacing_mm)
     estimate = estimate_poses(inspection.frames, inspection.camera, inspection.diameter_mm,
                               inspection.spacing_mm, features=features, pair=pair, chain=chain,
@@ -86,9 +123,6 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
                               progress=progress)
     if out_dir is not None:
         out_dir = Path(out_dir)
-        truth_csv = inspection.root / "truth" / "poses.csv"
-        truth = io.read_poses_csv(truth_csv, expected_count=inspection.frame_count) \
-            if truth_csv.is_file() else None
         plot_path(out_dir / "path.png", estimate.poses, truth=truth,
                   title=f"camera path: {inspection.root.name}")
         io.atomic_write_json(out_dir / "tracking.json", {

@@ -47,6 +47,23 @@ def test_cli_unroll_with_estimated_poses_beats_the_axis_assumption(inspection, t
 
 
 # ---------------------------------------------------------------------- robustness
+def test_a_bad_truth_file_is_found_before_the_estimate(inspection, tmp_path, capsys,
+                                                       monkeypatch):
+    """The truth only draws path.png, but a bad one had failed the run after the whole
+    estimate (minutes on a real inspection), on every rerun."""
+    import shutil
+
+    from sewer_jax.tracking import estimate as estimate_module
+    copy = tmp_path / "pipe"
+    shutil.copytree(inspection, copy)
+    lines = (copy / "truth" / "poses.csv").read_text().splitlines()
+    (copy / "truth" / "poses.csv").write_text("\n".join(lines[:-1]) + "\n")
+    monkeypatch.setattr(estimate_module, "estimate_poses",
+                        lambda *a, **k: pytest.fail("estimated before the truth was read"))
+    assert main(["unroll", str(copy), "--out", str(tmp_path / "run")]) == 2
+    assert "truth/poses.csv" in capsys.readouterr().err
+
+
 # Every scenario below runs on 6 frames, the shape of the CLI test above, so they all share
 # its compiled pair and chain solvers.
 @pytest.fixture(scope="module")

@@ -243,12 +243,14 @@ def write_inspection(root, *, frames=3, diameter_mm=DIAMETER_MM):
 
 def test_cli_report_summarises_the_inspection_and_recorded_timings(tmp_path, capsys):
     run_dir = make_run_dir(tmp_path / "run", with_poses=False)
-    io.atomic_write_json(run_dir / "tracking.json", {"frames": 3, "seconds": 42.5})
+    io.atomic_write_json(run_dir / "tracking.json", {"frames": 3, "seconds": 42.5,
+                                                     "flags": {"bridged": [0, 1]}})
     inspection = write_inspection(tmp_path / "inspection")
     assert main(["report", str(run_dir), "--inspection", str(inspection)]) == 0
     text = (run_dir / "report.html").read_text(encoding="utf-8")
     for needle in ("DN300 stoneware", "<th>frames</th><td>3</td>", "50 mm",
-                   "<th>time: pose estimation</th><td>42.5 s</td>", "No camera path plot"):
+                   "<th>time: pose estimation</th><td>42.5 s</td>", "No camera path plot",
+                   "<th>camera path</th><td>2 of 3 frames bridged (frames 0–1)"):
         assert needle in text, needle
     capsys.readouterr()
     def stamp(name):  # an atomic write is a new file
@@ -264,6 +266,23 @@ def test_cli_report_summarises_the_inspection_and_recorded_timings(tmp_path, cap
     (run_dir / "tracking.json").write_text('{"seconds": ')
     assert main(["report", str(run_dir)]) == 0
     assert "time: pose estimation" not in (run_dir / "report.html").read_text(encoding="utf-8")
+
+
+def test_bridged_frames_get_one_line(tmp_path, capsys):
+    """A run whose frames could not be matched must say so: its poses are the odometer's."""
+    from sewer_jax.cli import _print_bridged_note
+    from sewer_jax.pipeline import bridged_note, frame_ranges
+
+    assert frame_ranges([7, 0, 1, 2, 5]) == "0–2, 5, 7" and frame_ranges([]) == ""
+    assert bridged_note(tmp_path) is None  # poses not estimated here
+    for flags in ({"bridged": []}, {"bridged": [True]}, "none"):
+        io.atomic_write_json(tmp_path / "tracking.json", {"frames": 6, "flags": flags})
+        assert bridged_note(tmp_path) is None
+    io.atomic_write_json(tmp_path / "tracking.json", {"frames": 6, "flags": {
+        "bridged": list(range(6)), "odometry": [2]}})
+    _print_bridged_note(tmp_path)
+    out = capsys.readouterr().out
+    assert out.startswith("note: 6 of 6 frames bridged (frames 0–5)") and "odometer" in out
 
 
 def test_cli_report_without_labels_is_one_clear_error(tmp_path, capsys):

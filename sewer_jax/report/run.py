@@ -23,6 +23,7 @@ from sewer_jax.config import Config
 from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
 from sewer_jax.io._common import read_json_object
+from sewer_jax.pipeline import bridged_note
 from sewer_jax.report.html import write_report
 from sewer_jax.report.observations import (NOT_ANNOTATED, Observation, split_observations,
                                             write_observations)
@@ -100,6 +101,9 @@ def _summary(run_dir: Path, grid: WallGrid, meta: Mapping[str, Any],
         frames = len(io.read_poses_csv(run_dir / "poses.csv"))
     summary["frames"] = "unknown" if frames is None else frames
     summary["inspected length"] = f"{grid.rows * grid.m_per_px:.2f} m"
+    note = bridged_note(run_dir)
+    if note is not None:
+        summary["camera path"] = note
     return summary
 
 
