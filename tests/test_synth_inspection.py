@@ -11,6 +11,7 @@ import pytest
 
 from sewer_jax import io
 from sewer_jax.cli import main
+from sewer_jax.errors import InputError
 from sewer_jax.synth.dataset import DatasetSpec, split_walls, write_dataset
 from sewer_jax.synth.analytic import write_analytic_inspection
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
@@ -88,6 +89,30 @@ def test_an_interrupted_render_leaves_no_inspection_behind(tmp_path):
         write_synthetic_inspection(out, SynthSpec(frames=2, size_px=64, seed=2),
                                    progress=interrupted)
     assert not (out / "inspection.json").exists()
+    # ... and the interrupted render is rendered again (truth/ marks it), a shorter render
+    # taking the longer one's extra frames with it.
+    with pytest.raises(KeyboardInterrupt):
+        write_synthetic_inspection(out, SynthSpec(frames=3, size_px=64, seed=2),
+                                   progress=interrupted)
+    write_synthetic_inspection(out, SynthSpec(frames=2, size_px=64, seed=2))
+    assert sorted(f.name for f in (out / "frames").iterdir()) == ["00000.jpg", "00001.jpg"]
+
+
+def test_a_real_inspection_is_not_rendered_over(tmp_path, capsys):
+    """synth had replaced a real inspection's inspection.json and first frames in silence."""
+    out = write_synthetic_inspection(tmp_path / "s", SynthSpec(frames=2, size_px=64, seed=1))
+    real = json.loads((out / "inspection.json").read_text())
+    del real["synthetic"]
+    (out / "inspection.json").write_text(json.dumps(real))
+    before = (out / "frames" / "00000.jpg").read_bytes()
+    assert main(["synth", str(out), "--frames", "2", "--size", "64"]) == 2
+    assert "did not render" in capsys.readouterr().err
+    assert (out / "frames" / "00000.jpg").read_bytes() == before
+    frames_only = tmp_path / "frames-only"
+    (frames_only / "frames").mkdir(parents=True)
+    (frames_only / "frames" / "00000.jpg").write_bytes(before)
+    with pytest.raises(InputError, match="frames without truth"):
+        write_synthetic_inspection(frames_only, SynthSpec(frames=2, size_px=64))
 
 
 def test_bad_arguments_fail_before_anything_is_written(tmp_path):

@@ -19,7 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from sewer_jax import io
+from sewer_jax.errors import InputError
 from sewer_jax.geometry import Pose, WallGrid
+from sewer_jax.io._common import read_json_object
 from sewer_jax.synth.analytic import default_camera
 from sewer_jax.synth.render import RenderSettings, SensorRays, WallTexture, render_photos
 from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory
@@ -204,6 +206,24 @@ def _wall_spec(spec: SynthSpec, poses: Pose) -> WallSpec:
                     seed=spec.seed, z_start_m=start, shaft_m=shaft_m, **preset.wall)
 
 
+def check_not_a_real_inspection(out: Path) -> None:
+    """Refuse to render into a folder that holds a real inspection (an ``inspection.json``
+    without the ``synthetic`` block, or frames without ``truth/``); a synthetic one, even a
+    render that was interrupted, is rendered again."""
+    if (out / io.INSPECTION_JSON).is_file():
+        try:
+            synthetic = "synthetic" in read_json_object(out / io.INSPECTION_JSON)
+        except InputError:
+            synthetic = False
+        if not synthetic:
+            raise InputError("holds an inspection that sewer-jax synth did not render; "
+                             "give another folder", file=out / io.INSPECTION_JSON)
+    elif (out / "frames").is_dir() and any((out / "frames").iterdir()) and \
+            not (out / "truth").is_dir():
+        raise InputError("holds frames without truth/ (not a synthetic inspection); give "
+                         "another folder", file=out / "frames")
+
+
 def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: float = 25.0,
                                progress: Progress | None = None) -> Path:
     """Render ``spec`` into the inspection folder ``out`` (created); returns it.
@@ -232,9 +252,15 @@ def write_synthetic_inspection(out: str | Path, spec: SynthSpec, *, section_m: f
         truth_labels[row0:row0 + region.grid.rows] = region.labels
 
     wall = RollingWall(layout, grid, on_paint=keep_truth)
+    check_not_a_real_inspection(out)
     # Everything is checked (the layout too); until the new inspection.json is written last,
     # the folder is no inspection: an interrupted re-render must not pass for the old one.
+    # truth/ comes first: it marks the folder as a render's, finished or not.
+    (out / "truth").mkdir(parents=True, exist_ok=True)
     (out / io.INSPECTION_JSON).unlink(missing_ok=True)
+    for stale in (out / "frames").glob("[0-9][0-9][0-9][0-9][0-9].jpg"):
+        if int(stale.stem) >= spec.frames:  # an earlier, longer render's
+            stale.unlink()
     radius = spec.diameter_mm / 2000.0
     sensor = SensorRays.of(camera)
     settings = preset.render
