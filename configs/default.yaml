@@ -7,13 +7,13 @@
 
 # Unrolling fisheye frames onto the pipe wall (SPEC §2).
 unroll:
-  # columns around the circumference (pixels are square: mm_per_px = pi * diameter_mm / cols)
+  # columns around the circumference (pixels are square: mm_per_px = pi * diameter_mm / cols; at most 20000, beyond what any fisheye resolves)
   cols: 1200
   # metres ahead of the camera where each frame's band of the plain mosaic starts (where the wall is sharpest)
   lookahead_m: 0.05
   # clock angle of column 0 in degrees (0 = crown, clockwise looking along the pipe)
   theta0_deg: 0.0
-  # frames unrolled per jitted vmap batch (memory vs speed)
+  # frames unrolled per jitted vmap batch (memory vs speed; at most 256)
   batch_frames: 8
   # pixels at the edge of the image circle treated as invalid (bilinear interpolation needs a neighbour)
   interpolation_margin_px: 1.0

@@ -190,9 +190,9 @@ def cmd_evaluate_poses(args) -> int:
 
     _config(args)
     truth = io.read_poses_csv(args.truth)
-    estimate = io.read_poses_csv(args.estimate, expected_count=len(truth))
-    if len(truth) < 2:
+    if len(truth) < 2:  # before the estimate is read: its count would be blamed
         raise InputError("need at least two frames to compare paths", file=args.truth)
+    estimate = io.read_poses_csv(args.estimate, expected_count=len(truth))
     sections_file = args.truth.parent / "sections.json"
     # A synthetic truth: its pipe sections may be displaced. Read before anything is printed.
     sections = io.read_truth_sections(sections_file) if sections_file.is_file() else None

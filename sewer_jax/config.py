@@ -150,14 +150,15 @@ class UnrollConfig(Section):
     """Unrolling fisheye frames onto the pipe wall (SPEC §2)."""
 
     cols: int = option(1200, "columns around the circumference (pixels are square: "
-                             "mm_per_px = pi * diameter_mm / cols)", gt=0)
+                             "mm_per_px = pi * diameter_mm / cols; at most 20000, beyond "
+                             "what any fisheye resolves)", gt=0, le=20000)
     lookahead_m: float = option(0.05, "metres ahead of the camera where each frame's band of "
                                       "the plain mosaic starts (where the wall is sharpest)",
                                 ge=0)
     theta0_deg: float = option(0.0, "clock angle of column 0 in degrees (0 = crown, clockwise "
                                     "looking along the pipe)")
-    batch_frames: int = option(8, "frames unrolled per jitted vmap batch (memory vs speed)",
-                               gt=0)
+    batch_frames: int = option(8, "frames unrolled per jitted vmap batch (memory vs speed; "
+                                  "at most 256)", gt=0, le=256)
     interpolation_margin_px: float = option(1.0, "pixels at the edge of the image circle "
                                                  "treated as invalid (bilinear interpolation "
                                                  "needs a neighbour)", ge=0)
@@ -514,7 +515,18 @@ class _Values:
 
 
 class _Loader(yaml.SafeLoader):
-    """YAML 1.1 reads ``1e-3`` (no dot) as a string; this loader reads it as a float."""
+    """YAML 1.1 reads ``1e-3`` (no dot) as a string; this loader reads it as a float. A key
+    given twice in one mapping is an error (YAML would keep the last in silence)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if isinstance(key, (str, int, float, bool)) and key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"{key!r} is given twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 _Loader.add_implicit_resolver(

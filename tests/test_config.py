@@ -89,6 +89,17 @@ def test_min_inliers_is_at_least_a_ransac_subset():
 
 
 # ---------------------------------------------------------------------- loading
+def test_a_section_or_key_given_twice_is_refused(tmp_path):
+    """YAML keeps the last of two equal keys: the first section's settings were lost."""
+    twice = yaml_file(tmp_path, "unroll:\n  cols: 600\nunroll:\n  lookahead_m: 0.1\n")
+    raises_config(lambda: load_config(twice), str(twice), "line 3, column 1",
+                  "'unroll' is given twice")
+    key = yaml_file(tmp_path, "unroll:\n  cols: 600\n  cols: 900\n", "key.yaml")
+    raises_config(lambda: load_config(key), "line 3, column 3", "'cols' is given twice")
+    assert load_config(yaml_file(tmp_path, "unroll:\n  cols: 600\nstitch: {seam: false}\n",
+                                 "fine.yaml")).unroll.cols == 600
+
+
 def test_yaml_file_partial_and_overrides(tmp_path):
     path = yaml_file(tmp_path, "unroll:\n  cols: 600\n  lookahead_m: 0.1\n")
     cfg = load_config(path)

@@ -61,6 +61,10 @@ def test_cli_evaluate_poses(tmp_path, capsys):
     io.write_poses_csv(tmp_path / "short.csv", truth[:5])
     assert main(["evaluate-poses", str(tmp_path / "short.csv"), str(tmp_path / "truth.csv")]) == 2
     assert "short.csv" in capsys.readouterr().err
+    io.write_poses_csv(tmp_path / "one.csv", truth[:1])  # a one-frame truth is the one to blame
+    assert main(["evaluate-poses", str(tmp_path / "est.csv"), str(tmp_path / "one.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "one.csv" in err and "at least two frames" in err and "est.csv" not in err
 
 
 def test_truth_relative_to_displaced_pipe_sections(tmp_path, capsys):

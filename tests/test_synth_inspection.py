@@ -140,8 +140,9 @@ def test_cli_synth_and_its_argument_errors(tmp_path, capsys):
     assert exit_.value.code == 2
     with pytest.raises(SystemExit):
         main(["synth", str(tmp_path / "bad"), "--frames", "1"])
-    code = main(["synth", str(tmp_path / "bad"), "--spacing-mm", "inf"])
-    assert code == 2 and "spacing_mm must be within" in capsys.readouterr().err
+    for spacing in ("inf", "0.01"):  # 0.01: an inspection no other command would read
+        code = main(["synth", str(tmp_path / "bad"), "--spacing-mm", spacing])
+        assert code == 2 and "spacing_mm must be within 0.1..1000" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------- dataset

@@ -22,6 +22,7 @@ from sewer_jax import io
 from sewer_jax.errors import InputError
 from sewer_jax.geometry import Pose, WallGrid
 from sewer_jax.io._common import read_json_object
+from sewer_jax.io.inspection import SPACING_RANGE_MM
 from sewer_jax.synth.analytic import default_camera
 from sewer_jax.synth.render import RenderSettings, SensorRays, WallTexture, render_photos
 from sewer_jax.synth.trajectory import TrajectorySpec, robot_trajectory
@@ -109,8 +110,10 @@ class SynthSpec:
             raise ValueError(f"jpeg_quality must be within 1..100, got {spec.jpeg_quality}")
         if spec.size_px < 64:
             raise ValueError(f"size_px must be at least 64, got {spec.size_px}")
-        if not 0 < spec.spacing_mm <= 1000.0:  # NaN and inf too; beyond, no two frames overlap
-            raise ValueError(f"spacing_mm must be within (0, 1000], got {spec.spacing_mm:g}")
+        # NaN and inf too; past 1 m no two frames overlap; below, what inspection.json takes
+        if not SPACING_RANGE_MM[0] <= spec.spacing_mm <= 1000.0:
+            raise ValueError(f"spacing_mm must be within {SPACING_RANGE_MM[0]:g}..1000, "
+                             f"got {spec.spacing_mm:g}")
         if isinstance(spec.batch_frames, bool) or not isinstance(spec.batch_frames, int) \
                 or spec.batch_frames < 1:
             raise ValueError(f"batch_frames must be a positive integer, got {spec.batch_frames!r}")
