@@ -62,6 +62,7 @@ def read_given_poses(inspection: io.Inspection, path: str | Path) -> Pose:
     (:class:`InputError` naming the file otherwise)."""
     loaded = io.read_poses_csv(Path(path), expected_count=inspection.frame_count)
     check_poses_inside_pipe(loaded, inspection, str(path))
+    check_poses_advance(loaded, inspection, str(path))
     return loaded
 
 
@@ -187,6 +188,27 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
     return UnrollResult(out_dir=out_dir, poses_csv=poses_csv, mosaic_files=files,
                         rows=grid.rows, cols=grid.cols, seconds=time.perf_counter() - started,
                         seen_fraction=seen_fraction)
+
+
+#: how far a given path's mean step may stray from the odometer's spacing (a factor either
+#: way): long stops or slips stay well inside, millimetres read as metres do not
+STEP_FACTOR_LIMIT = 20.0
+
+
+def check_poses_advance(poses: Pose, inspection: io.Inspection, source: str) -> None:
+    """The path must run along +z (SPEC §1, the survey direction) by about the odometer's
+    spacing a frame: a path that goes back, or whose steps are far from ``frames.spacing_mm``
+    (a unit mistake), would unroll into a mosaic of one frame or of millions of rows."""
+    if len(poses) < 2:
+        return
+    z = np.asarray(poses.t)[:, 2]
+    mean_step_mm = (z[-1] - z[0]) * 1000.0 / (len(z) - 1)
+    spacing = inspection.spacing_mm
+    if not spacing / STEP_FACTOR_LIMIT <= mean_step_mm <= spacing * STEP_FACTOR_LIMIT:
+        raise InputError(
+            f"the path advances {mean_step_mm:.4g} mm a frame along z (rows 1 to {len(z)}); "
+            f"expected about frames.spacing_mm = {spacing:g} mm (within {STEP_FACTOR_LIMIT:g}x), "
+            "in metres, along the survey direction (SPEC §1)", file=source, key="z_m")
 
 
 def check_poses_inside_pipe(poses: Pose, inspection: io.Inspection, source: str) -> None:

@@ -106,6 +106,23 @@ def test_a_bad_poses_file_costs_neither_the_records_nor_the_outputs(inspection, 
     assert (out / "tracking.json").is_file() and (out / "path.png").is_file()
 
 
+@pytest.mark.parametrize("z_m, expected", [
+    ((0.0, -0.05, -0.1, -0.15, -0.2), "advances -50 mm a frame"),  # driven backwards
+    ((0.0, 0.05, 1e300, 1e300, 1e300), "advances 2.5e+302 mm"),     # one mosaic of ~1e305 rows
+    ((0.0, 50.0, 100.0, 150.0, 200.0), "advances 5e+04 mm"),        # millimetres as metres
+])
+def test_a_path_that_does_not_advance_by_its_spacing_is_refused(inspection, tmp_path, capsys,
+                                                                z_m, expected):
+    rows = "".join(f"{k},0,0,{z!r},1,0,0,0\n" for k, z in enumerate(z_m))
+    given = tmp_path / "given.csv"
+    given.write_text(f"{io.POSES_HEADER}\n{rows}")
+    assert main(["unroll", str(inspection), "--out", str(tmp_path / "out"), "--poses",
+                 str(given)]) == 2
+    err = capsys.readouterr().err
+    assert "given.csv: z_m:" in err and expected in err and "spacing_mm = 50 mm" in err
+    assert not (tmp_path / "out" / "poses.csv").exists()
+
+
 def test_a_stage_that_runs_again_is_forgotten_before_it_writes(inspection, tiny_model, tmp_path,
                                                                 monkeypatch, capsys):
     out = tmp_path / "run"
