@@ -204,7 +204,7 @@ class StitchConfig(Section):
             raise ConfigError(f"must be below overlap_px ({self.overlap_px}): the blended band "
                               f"on either side of the seam must fit inside the "
                               f"{2 * self.overlap_px} overlap rows, got {self.poisson_band_px}",
-                              key="poisson_band_px")
+                              key="poisson_band_px", related=("overlap_px", "poisson"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -305,7 +305,8 @@ class TrackingConfig(Section):
         if self.max_matches < self.min_inliers:
             raise ConfigError(f"must be at least min_inliers ({self.min_inliers}): a pair "
                               f"holds at most max_matches matches, so with fewer slots every "
-                              f"pair would be weak, got {self.max_matches}", key="max_matches")
+                              f"pair would be weak, got {self.max_matches}", key="max_matches",
+                              related=("min_inliers",))
 
 
 #: the classes an opening may absorb (sewer_jax.segment.cleanup): not the openings themselves
@@ -454,7 +455,7 @@ class SegmentConfig(Section):
         if self.overlap_rows >= self.chunk_rows:
             raise ConfigError(f"must be below chunk_rows ({self.chunk_rows}): tiles that share "
                               f"all their rows never advance, got {self.overlap_rows}",
-                              key="overlap_rows")
+                              key="overlap_rows", related=("chunk_rows",))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -509,8 +510,9 @@ class _Values:
             try:
                 built[name] = cls(**self.values[name])
             except ConfigError as err:
-                raise ConfigError(err.message, file=self.sources.get((name, err.key)),
-                                  key=f"{name}.{err.key}") from None
+                named = next((self.sources[(name, key)] for key in (err.key, *err.related)
+                              if (name, key) in self.sources), None)
+                raise ConfigError(err.message, file=named, key=f"{name}.{err.key}") from None
         return Config(**built)
 
 

@@ -32,4 +32,11 @@ class InputError(SewerJaxError):
 
 
 class ConfigError(InputError):
-    """A configuration file or a ``--set`` override is invalid."""
+    """A configuration file or a ``--set`` override is invalid. ``related``: the other keys
+    of a check across several (the file that set one of them is named when ``key`` kept its
+    default)."""
+
+    def __init__(self, message: str, *, file: str | PathLike | None = None,
+                 key: str | None = None, related: tuple[str, ...] = ()):
+        self.related = tuple(related)
+        super().__init__(message, file=file, key=key)

@@ -69,6 +69,10 @@ def test_checks_across_and_of_the_kind_of_a_value():
     raises_config(lambda: load_config(overrides=["segment.overlap_rows=600"]),
                   "segment.overlap_rows", "below chunk_rows (600)")
     load_config(overrides=["segment.overlap_rows=599"])
+    # The user set the other key of the check: its source is named, not none at all.
+    err = raises_config(lambda: load_config(overrides=["segment.chunk_rows=1"]),
+                        "--set: segment.overlap_rows", "below chunk_rows (1)")
+    assert err.file == "--set"
     for key in ("report.opening_px", "report.closing_px"):  # an even square shifts the objects
         raises_config(lambda: load_config(overrides=[f"{key}=4"]), key, "must be odd")
         assert getattr(load_config(overrides=[f"{key}=5"]).report, key.split(".")[1]) == 5
