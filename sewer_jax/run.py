@@ -28,7 +28,7 @@ from sewer_jax import __version__, io
 from sewer_jax.config import Config, config_to_dict
 from sewer_jax.errors import InputError
 from sewer_jax.io._common import read_bytes, read_json_object
-from sewer_jax.io.atomic import remove_interrupted_writes
+from sewer_jax.io.atomic import folder_lock, remove_interrupted_writes
 from sewer_jax.pipeline import resolve_poses, run_unroll
 
 RUN_JSON = "run.json"
@@ -149,15 +149,24 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     model (default: the shipped one); ``progress(stage, unit)`` makes a progress callback for
     a stage; ``log`` receives one line per stage.
     """
-    from sewer_jax.pipeline import ESTIMATE_RECORDS, read_given_poses
-    from sewer_jax.report.run import report_run
-    from sewer_jax.segment.cleanup import OpeningCleanup
-    from sewer_jax.segment.infer import OUTPUT_STEMS, segment_run
+    from sewer_jax.pipeline import read_given_poses
 
     if str(poses) not in ("estimated", "axis"):  # a bad file fails before a record is dropped
         read_given_poses(inspection, poses)
     out = Path(out_dir)
     io.make_folder(out)
+    with folder_lock(out):  # one run at a time: a second would remove the first's writes
+        return _run_stages(inspection, out, config, poses, checkpoint, progress, log)
+
+
+def _run_stages(inspection: io.Inspection, out: Path, config: Config, poses: str,
+                checkpoint: str | PathLike | None, progress: ProgressFactory | None,
+                log: Callable[[str], None]) -> RunResult:
+    from sewer_jax.pipeline import ESTIMATE_RECORDS
+    from sewer_jax.report.run import report_run
+    from sewer_jax.segment.cleanup import OpeningCleanup
+    from sewer_jax.segment.infer import OUTPUT_STEMS, segment_run
+
     state_file = out / RUN_JSON
     needs = _stage_inputs(_inputs(inspection, config, poses, checkpoint))
     done = _load_stages(state_file)

@@ -81,6 +81,22 @@ def test_run_writes_every_output_and_resumes_after_an_interruption(inspection, t
     assert "poses: reused" in err and "mosaic: reused" not in err and "labels: reused" not in err
 
 
+def test_a_second_run_into_a_busy_folder_is_refused(inspection, tmp_path, capsys):
+    """Two runs in one folder would remove each other's temporary files and rewrite each
+    other's run.json; the lock goes with the process that held it."""
+    from sewer_jax.io.atomic import folder_lock
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".poses.csv.a1b2c3d4.tmp").write_text("the other run's write in progress")
+    args = ["run", str(inspection), "--out", str(out), "--poses", "axis", *FAST]
+    with folder_lock(out):  # another run holds it (a second open file is another holder)
+        assert main(args) == 2
+    assert "another sewer-jax process is writing into this folder" in capsys.readouterr().err
+    assert (out / ".poses.csv.a1b2c3d4.tmp").is_file() and not (out / "run.json").exists()
+    with folder_lock(out):  # released: it can be held again at once
+        pass
+
+
 def test_run_rejects_a_broken_inspection(tmp_path, capsys):
     (tmp_path / "pipe").mkdir()
     (tmp_path / "pipe" / "inspection.json").write_text('{"format": "sewer-jax/inspection@1"}')

@@ -16,7 +16,9 @@ import re
 import tempfile
 from os import PathLike
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
+
+from sewer_jax.errors import InputError
 
 
 def _current_umask() -> int:
@@ -87,6 +89,34 @@ def atomic_write_bytes(path: str | PathLike, data: bytes) -> Path:
 
 
 _TEMPORARY_NAME = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")  # atomic_write_bytes' own names
+
+
+LOCK_NAME = ".sewer-jax.lock"
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | PathLike) -> Iterator[Path]:
+    """Hold ``folder`` for this process (an advisory lock on ``.sewer-jax.lock`` in it): a
+    second run into the same folder would remove the first one's temporary files and both
+    would rewrite its records. The operating system drops the lock when the process ends,
+    however it ends, so a killed run leaves nothing to clean up; the empty file stays.
+    Where ``fcntl`` is missing (Windows) nothing is locked."""
+    path = Path(folder) / LOCK_NAME
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield path
+        return
+    with open(path, "a+b") as handle:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError("another sewer-jax process is writing into this folder; wait "
+                             "for it or give another folder", file=folder) from None
+        try:
+            yield path
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 def remove_interrupted_writes(folder: str | PathLike) -> list[Path]:
