@@ -230,7 +230,9 @@ def _run_stages(inspection: io.Inspection, out: Path, config: Config, poses: str
         if reusable:
             seconds[stage] = float(record["seconds"])
             reused.append(stage)
-            log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run)")
+            made_by = record.get("sewer_jax_version")
+            other = f", by sewer-jax {made_by}" if made_by and made_by != __version__ else ""
+            log(f"{stage}: reused ({seconds[stage]:.1f} s in an earlier run{other})")
             continue
         # Everything after a stage that runs again depends on it: forget those, on disk too
         # before the stage overwrites anything, so a run cut short in it never leaves a record
@@ -242,7 +244,8 @@ def _run_stages(inspection: io.Inspection, out: Path, config: Config, poses: str
         step()
         seconds[stage] = time.perf_counter() - started
         done[stage] = {"seconds": seconds[stage], "output": output, "inputs": needs[stage],
-                       "outputs": _outputs_stamp(out, outputs())}
+                       "outputs": _outputs_stamp(out, outputs()),
+                       "sewer_jax_version": __version__}
         save_state()
         log(f"{stage}: {seconds[stage]:.1f} s")
     return RunResult(out_dir=out, report_html=out / "report.html", seconds=seconds,

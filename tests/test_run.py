@@ -54,10 +54,13 @@ def test_run_writes_every_output_and_resumes_after_an_interruption(inspection, t
     assert not (out / "labels.json").exists() and not (out / "report.html").exists()
     mosaic_written = (out / "mosaic.png").stat().st_mtime_ns
 
+    state["stages"]["mosaic"]["sewer_jax_version"] = "0.1"  # made by another version
+    (out / "run.json").write_text(json.dumps(state))
     capsys.readouterr()
     assert main(args) == 0
     err = capsys.readouterr().err
     assert "poses: reused" in err and "mosaic: reused" in err
+    assert "in an earlier run, by sewer-jax 0.1)" in err and err.count("by sewer-jax") == 1
     assert (out / "mosaic.png").stat().st_mtime_ns == mosaic_written
     for name in ("poses.csv", "mosaic.json", "labels.json", "overlay.png", "observations.csv",
                  "observations.json", "report.html"):
