@@ -104,7 +104,10 @@ def sample_wall(image: jax.Array, camera: FisheyeCamera, pose: Pose, grid: WallG
 
 
 def _unroll_one(image, camera, pose, grid: UnrollGrid, radius, margin_px):
-    return sample_wall(image, camera, pose, grid.at(pose.t[..., 2]), radius, margin_px)
+    # The grid is camera-relative, so the camera's own z can go: far down the pipe (1 km)
+    # float32 would otherwise lose a quarter pixel to two large terms that cancel.
+    local = Pose(pose.R, pose.t.at[..., 2].set(0.0))
+    return sample_wall(image, camera, local, grid.at(0.0), radius, margin_px)
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "margin_px"))

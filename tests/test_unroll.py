@@ -95,6 +95,22 @@ def test_unroll_batch_matches_single_frames(rendered):
         np.testing.assert_array_equal(batch_mask[k], mask)
 
 
+def test_unroll_far_down_the_pipe_samples_where_it_does_at_the_start(rendered):
+    """The grid is relative to the camera: 1 km down the pipe, float32 had lost 0.2 px."""
+    pose, image = rendered
+    far = Pose(pose.R, pose.t + jnp.array([0.0, 0.0, 1000.0]))
+    near_values, near_mask = unroll(image, CAMERA, pose, GRID, RADIUS)
+    far_values, far_mask = unroll(image, CAMERA, far, GRID, RADIUS)
+    np.testing.assert_array_equal(far_mask, near_mask)
+    np.testing.assert_allclose(far_values, near_values, atol=1e-3)
+
+
+def test_a_ray_along_the_axis_renders_the_far_pipe_not_nan():
+    camera = default_camera(65)  # an odd size: a pixel centre on the principal point
+    image = np.asarray(render_wall(camera, Pose(jnp.eye(3), jnp.zeros(3)), RADIUS, smooth_wall))
+    assert np.isfinite(image).all() and image[32, 32].tolist() == [0.0, 0.0, 0.0]
+
+
 def test_unroll_of_a_grey_frame_keeps_its_shape(rendered):
     pose, image = rendered
     grey = image.mean(axis=-1).astype(np.uint8)

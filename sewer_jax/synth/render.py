@@ -53,8 +53,9 @@ def render_wall(camera: FisheyeCamera, pose: Pose, radius, wall: WallFunction,
     for du in offsets:
         for dv in offsets:
             uv = centres + jnp.array([du, dv], jnp.float32)
-            theta, z, _ = pixel_wall_hits(camera, pose, uv, radius)
-            total = total + wall(theta, z)
+            theta, z, distance = pixel_wall_hits(camera, pose, uv, radius)
+            # A ray along the axis never meets the wall: it sees the far pipe, black.
+            total = total + jnp.where(jnp.isfinite(distance)[..., None], wall(theta, z), 0.0)
     image = total / (supersample * supersample)
     seen = camera.in_image(centres)
     return jnp.where(seen[..., None], image, 0.0)
