@@ -186,6 +186,8 @@ def test_cli_unroll_flags_and_evaluate_mosaic(inspection, tmp_path, capsys):
     evaluate = ["evaluate-mosaic", str(run), str(inspection.root), "--json"]
     capsys.readouterr()
     assert main(evaluate) == 0 and "stitching with" not in capsys.readouterr().err
+    (run / "evaluate" / "axis" / "mosaic.png").unlink()  # a reference missing a file
+    assert main(evaluate) == 0 and capsys.readouterr().err.count("stitching with") == 1
     copy = tmp_path / "copy"
     shutil.copytree(inspection.root, copy)
     assert main(["evaluate-mosaic", str(run), str(copy)]) == 0

@@ -246,8 +246,8 @@ def _made_with(mosaic_dir, config, inspection, poses) -> bool:
     from sewer_jax import io
     from sewer_jax.config import config_to_dict
 
-    index, poses_csv = mosaic_dir / "mosaic.json", mosaic_dir / "poses.csv"
-    if not (index.is_file() and poses_csv.is_file()):
+    poses_csv = mosaic_dir / "poses.csv"
+    if not (io.mosaic_is_whole(mosaic_dir) and poses_csv.is_file()):  # a section deleted
         return False
     recorded = io.read_sidecar(mosaic_dir / "mosaic.png")
     if not (recorded.get("stitch") == config_to_dict(config)["stitch"]
