@@ -3,6 +3,7 @@ run folder gets labels, overlay and confidence in the mosaic's sections."""
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import cv2
@@ -13,6 +14,7 @@ from scipy.ndimage import map_coordinates
 
 from sewer_jax import io
 from sewer_jax.config import ReportConfig
+from sewer_jax.errors import InputError
 from sewer_jax.geometry import WallGrid
 from sewer_jax.segment import data, infer
 from sewer_jax.segment.cleanup import OpeningCleanup
@@ -150,6 +152,23 @@ def test_segment_run_follows_the_mosaic_sections(tmp_path, segmenter):
     confidence, _, meta = io.read_mosaic(tmp_path, "confidence", unchanged=True)
     np.testing.assert_allclose(confidence / 255, result.confidence, atol=0.5 / 255 + 1e-6)
     assert "value / 255" in meta["confidence"]
+
+
+def test_a_report_refuses_labels_of_another_mosaic(tmp_path, segmenter):
+    """unroll into a segmented folder writes a new mosaic beside the old labels: the report
+    had drawn the old labels over the new mosaic (the grid alone matched)."""
+    from sewer_jax.report.run import report_run
+    grid = WallGrid.for_pipe(300.0, rows=200)
+    io.write_mosaic(tmp_path, textured_mosaic(200, seed=7), grid, 300.0, section_rows=120)
+    infer.segment_run(tmp_path, model=segmenter, batch=2)
+    labels_meta = json.loads((tmp_path / "labels.json").read_text())
+    assert labels_meta["mosaic_sha256"] == io.mosaic_digest(tmp_path)
+    report_run(tmp_path)
+    io.write_mosaic(tmp_path, textured_mosaic(200, seed=8), grid, 300.0, section_rows=120)
+    with pytest.raises(InputError, match="made from another mosaic"):
+        report_run(tmp_path)
+    (tmp_path / "mosaic-001.png").unlink()
+    assert io.mosaic_digest(tmp_path) is None
 
 
 def test_a_run_cut_short_leaves_no_outputs_of_the_last_one(tmp_path, segmenter, monkeypatch):

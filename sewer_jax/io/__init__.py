@@ -10,6 +10,7 @@ from sewer_jax.io.atomic import (atomic_write_bytes, atomic_write_json, atomic_w
 from sewer_jax.io.frames import FrameSource, PatternFrames, VideoFrames
 from sewer_jax.io.images import (
     encode_image,
+    mosaic_digest,
     mosaic_files,
     mosaic_is_whole,
     read_image,
@@ -33,8 +34,8 @@ __all__ = [
     "FORMAT", "INSPECTION_JSON", "POSES_HEADER", "FrameSource", "Inspection", "PatternFrames",
     "VideoFrames", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "json_text",
     "make_folder",
-    "encode_image", "load_inspection", "mosaic_files", "mosaic_is_whole", "read_image",
-    "read_mosaic",
+    "encode_image", "load_inspection", "mosaic_digest", "mosaic_files", "mosaic_is_whole",
+    "read_image", "read_mosaic",
     "read_poses_csv", "read_sidecar", "read_truth_sections", "rows_per_section", "sidecar_path",
     "write_image", "write_inspection_json", "write_mosaic", "write_poses_csv",
 ]

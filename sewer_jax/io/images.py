@@ -7,6 +7,7 @@ sidecar (same stem) is written *after* its image, so a sidecar marks a finished 
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 from os import PathLike
@@ -269,6 +270,18 @@ def mosaic_files(out_dir: str | PathLike, stem: str = "mosaic") -> list[Path] | 
         image = index_file.parent / entry["file"]
         files += [image, sidecar_path(image)]
     return files
+
+
+def mosaic_digest(out_dir: str | PathLike, stem: str = "mosaic") -> str | None:
+    """sha256 of every file of ``stem``'s mosaic (:func:`mosaic_files`: names and bytes), or
+    None where one is missing: what a map made from the mosaic records of it."""
+    files = mosaic_files(out_dir, stem)
+    if files is None or not all(path.is_file() for path in files):
+        return None
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(path.name.encode() + b"\0" + read_bytes(path) + b"\0")
+    return digest.hexdigest()
 
 
 def mosaic_is_whole(out_dir: str | PathLike, stem: str = "mosaic") -> bool:

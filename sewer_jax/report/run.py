@@ -174,6 +174,11 @@ def report_run(run_dir: str | PathLike, *, inspection_dir: str | PathLike | None
     labels = read_labels(run_dir, grid)
     confidence = read_confidence(run_dir, grid)
     labels_meta = read_json_object(run_dir / "labels.json")
+    made_from = labels_meta.get("mosaic_sha256")  # None: labels from elsewhere, or older
+    if made_from is not None and made_from != io.mosaic_digest(run_dir):
+        raise InputError("the labels were made from another mosaic (it was written again "
+                         "since): segment the run again", file=run_dir / "labels.json",
+                         key="mosaic_sha256")
     # Every input is read before anything is written: a bad one leaves the old report whole.
     summary = _summary(run_dir, grid, meta,
                        None if inspection_dir is None else Path(inspection_dir))

@@ -397,6 +397,7 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     written ones; the confidence stays the network's, for the class it chose.
     """
     run_dir = Path(run_dir)
+    made_from = io.mosaic_digest(run_dir)  # report.html checks its labels are of this mosaic
     mosaic, grid, meta = io.read_mosaic(run_dir)
     if model is None:
         model, model_meta, checkpoint = load_segmenter(checkpoint)
@@ -414,7 +415,8 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     about = {"classes": list(CLASS_NAMES), "colours": CLASS_COLOURS.tolist(),
              "checkpoint": None if checkpoint is None else str(checkpoint),
              "model": model_summary(checkpoint, model_meta, seconds),
-             "cleanup": None if cleanup is None else cleanup.as_record()}
+             "cleanup": None if cleanup is None else cleanup.as_record(),
+             "mosaic_sha256": made_from}
 
     def write(stem: str, array: np.ndarray, **extra) -> list[Path]:
         return io.write_mosaic(run_dir, array, grid, diameter_mm, stem=stem,
