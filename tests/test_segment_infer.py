@@ -152,6 +152,14 @@ def test_segment_run_follows_the_mosaic_sections(tmp_path, segmenter):
     confidence, _, meta = io.read_mosaic(tmp_path, "confidence", unchanged=True)
     np.testing.assert_allclose(confidence / 255, result.confidence, atol=0.5 / 255 + 1e-6)
     assert "value / 255" in meta["confidence"]
+    # A mosaic cut elsewhere, in sections of its own lengths: the maps follow them.
+    io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=[120, 300, 280])
+    infer.segment_run(tmp_path, model=segmenter, batch=2)
+    for stem in infer.OUTPUT_STEMS:
+        _, _, meta = io.read_mosaic(tmp_path, stem, unchanged=True)
+        assert [s["rows"] for s in meta["sections"]] == [120, 300, 280], stem
+    with pytest.raises(ValueError, match="add up to the mosaic's 700"):
+        io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=[120, 300])
 
 
 def test_a_report_refuses_labels_of_another_mosaic(tmp_path, segmenter):

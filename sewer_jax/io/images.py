@@ -12,7 +12,7 @@ import math
 import re
 from os import PathLike
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -156,16 +156,17 @@ def _section_grid(grid: WallGrid, row0: int, rows: int) -> WallGrid:
 
 
 def write_mosaic(out_dir: str | PathLike, array: np.ndarray, grid: WallGrid, diameter_mm: float,
-                 *, stem: str = "mosaic", section_rows: int | None = None,
+                 *, stem: str = "mosaic", section_rows: int | Sequence[int] | None = None,
                  extra: Mapping[str, Any] | None = None) -> list[Path]:
     """Write a mosaic (or a label map / overlay on the same grid) in the SPEC §4 layout.
 
     One ``stem.png`` + ``stem.json`` when the mosaic has at most ``section_rows`` rows (or
     ``section_rows`` is None); otherwise ``stem-000.png``, ``stem-001.png``, … each with its
     own sidecar (its ``z0_m``, ``rows`` and ``row0``, its first row in the whole mosaic), and
-    ``stem.json`` lists them under ``"sections"``. Files of the other layout with the same stem
-    are removed first, and the ``stem.json`` index is written last. Returns every file
-    written, in order (the index last).
+    ``stem.json`` lists them under ``"sections"``. ``section_rows`` may also list every
+    section's rows (another mosaic's sections, followed exactly). Files of the other layout
+    with the same stem are removed first, and the ``stem.json`` index is written last.
+    Returns every file written, in order (the index last).
     """
     out_dir = Path(out_dir)
     array = np.asarray(array)
@@ -176,21 +177,18 @@ def write_mosaic(out_dir: str | PathLike, array: np.ndarray, grid: WallGrid, dia
     extra = dict(extra or {})
     if clash := _RESERVED_SIDECAR_KEYS & extra.keys():
         raise ValueError(f"extra must not set {', '.join(sorted(clash))}")
-    if section_rows is not None and (isinstance(section_rows, bool) or section_rows <= 0):
-        raise ValueError(f"section_rows must be a positive int, got {section_rows!r}")
+    counts = _section_counts(section_rows, grid.rows)
     index = grid.to_sidecar(diameter_mm, **extra)
     single = out_dir / f"{stem}.png"
-    if section_rows is None or grid.rows <= section_rows:
+    if counts is None:
         _remove_stale(out_dir, stem, keep_single=True, keep_sections=0)
         return [write_image(single, array, sidecar=index), sidecar_path(single)]
 
-    count = math.ceil(grid.rows / section_rows)
-    _remove_stale(out_dir, stem, keep_single=False, keep_sections=count)
+    _remove_stale(out_dir, stem, keep_single=False, keep_sections=len(counts))
     written: list[Path] = []
     sections = []
-    for k in range(count):
-        row0 = k * section_rows
-        part = _section_grid(grid, row0, min(section_rows, grid.rows - row0))
+    for k, row0 in enumerate(np.cumsum([0, *counts[:-1]]).tolist()):
+        part = _section_grid(grid, row0, counts[k])
         image = out_dir / _section_name(stem, k)
         meta = part.to_sidecar(diameter_mm, **extra, section=k, row0=row0)
         written += [write_image(image, array[row0:row0 + part.rows], sidecar=meta),
@@ -198,6 +196,27 @@ def write_mosaic(out_dir: str | PathLike, array: np.ndarray, grid: WallGrid, dia
         sections.append({"file": image.name, "z0_m": float(part.z0_m), "rows": part.rows})
     written.append(atomic_write_json(sidecar_path(single), {**index, "sections": sections}))
     return written
+
+
+def _section_counts(section_rows: int | Sequence[int] | None, rows: int) -> list[int] | None:
+    """The rows of each section :func:`write_mosaic` writes; None: one image."""
+    if section_rows is None:
+        return None
+    if isinstance(section_rows, (int, np.integer)) and not isinstance(section_rows, bool):
+        if section_rows <= 0:
+            raise ValueError(f"section_rows must be a positive int, got {section_rows!r}")
+        if rows <= section_rows:
+            return None
+        count = math.ceil(rows / section_rows)
+        return [section_rows] * (count - 1) + [rows - (count - 1) * section_rows]
+    if isinstance(section_rows, (str, bool)) or not isinstance(section_rows, Sequence):
+        raise ValueError(f"section_rows must be a positive int or a list of them, got "
+                         f"{section_rows!r}")
+    counts = [int(n) for n in section_rows]
+    if not counts or min(counts) <= 0 or sum(counts) != rows:
+        raise ValueError(f"the sections' rows {counts} must be positive and add up to the "
+                         f"mosaic's {rows}")
+    return counts
 
 
 def _index_path(path_or_dir: str | PathLike, stem: str) -> Path:

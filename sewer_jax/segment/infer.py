@@ -375,9 +375,10 @@ def model_summary(checkpoint: Path | None, meta: dict, seconds: float) -> dict:
     return {key: value for key, value in summary.items() if value is not None}
 
 
-def _section_rows(meta: dict) -> int | None:
+def _section_rows(meta: dict) -> list[int] | None:
+    """The mosaic's own sections' rows, which the maps made from it follow (SPEC §4)."""
     sections = meta.get("sections")
-    return int(sections[0]["rows"]) if sections else None
+    return [int(section["rows"]) for section in sections] if sections else None
 
 
 OUTPUT_STEMS = ("labels", "overlay", "confidence")  # what segment_run writes
