@@ -997,10 +997,10 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
 
     weight = problem.sqrt_weight ** 2
     dof = jnp.maximum(_MATCH_COMPONENTS * jnp.sum(weight) - (FREE * count - 2), 1.0)
-    # Without a single weighted match the residuals say nothing of the noise: the nominal
-    # scale stands in (a 0 would report every pose as exact).
+    # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad². Without a single weighted match the residuals say
+    # nothing of the noise: the nominal scale stands in (a 0 would report every pose exact).
     sigma0_sq = jnp.where(jnp.sum(weight) > 0, jnp.sum(weight * norm ** 2) / dof,
-                          config.robust_scale_mm ** 2)  # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad²
+                          config.robust_scale_mm ** 2)
     effective_sq = sigma0_sq * problem.noise_inflation
     # A weak pair's prior counts with the odometer's uncertainty, not the matches' noise.
     bridged = problem._replace(step_weight=jnp.where(
