@@ -11,6 +11,8 @@ unroll:
   cols: 1200
   # metres ahead of the camera where each frame's band of the plain mosaic starts (where the wall is sharpest)
   lookahead_m: 0.05
+  # move the bands further ahead where the sensor crops the image circle (16:9), to where every frame sees the wall all round, so the crown and invert are not left black
+  lookahead_auto: true
   # clock angle of column 0 in degrees (0 = crown, clockwise looking along the pipe)
   theta0_deg: 0.0
   # frames unrolled per jitted vmap batch (memory vs speed; at most 256)

@@ -89,8 +89,9 @@ def cmd_unroll(args) -> int:
     if result.seen_fraction < UNSEEN_NOTE_BELOW:
         print(f"note: {100 * (1 - result.seen_fraction):.1f} % of the mosaic is unseen (black): "
               "no frame's band showed it. If the sensor crops the image circle, the crown and "
-              "invert near the camera are missing; a larger unroll.lookahead_m (now "
-              f"{config.unroll.lookahead_m:g} m) puts the bands where the whole ring is seen.")
+              "invert near the camera are missing; a larger unroll.lookahead_m (the bands "
+              f"began {result.lookahead_m:.3g} m ahead) puts them where more of the ring is "
+              "seen.")
     return 0
 
 

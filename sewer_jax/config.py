@@ -155,6 +155,10 @@ class UnrollConfig(Section):
     lookahead_m: float = option(0.05, "metres ahead of the camera where each frame's band of "
                                       "the plain mosaic starts (where the wall is sharpest)",
                                 ge=0)
+    lookahead_auto: bool = option(True, "move the bands further ahead where the sensor crops "
+                                         "the image circle (16:9), to where every frame sees "
+                                         "the wall all round, so the crown and invert are not "
+                                         "left black")
     theta0_deg: float = option(0.0, "clock angle of column 0 in degrees (0 = crown, clockwise "
                                     "looking along the pipe)")
     batch_frames: int = option(8, "frames unrolled per jitted vmap batch (memory vs speed; "

@@ -3,6 +3,7 @@ outputs (atomically, SPEC §4). The numerics live in the stage modules; this is 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,7 @@ class UnrollResult:
     cols: int
     seconds: float
     seen_fraction: float
+    lookahead_m: float  # where the bands began: unroll.lookahead_m, or further on a crop
 
 
 ESTIMATE_RECORDS = ("path.png", "tracking.json")  # what estimating poses writes beside them
@@ -156,14 +158,22 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
     and the hand-over rows (``frame_rows``) for :mod:`sewer_jax.stitch.quality`.
     """
     from sewer_jax.config import config_to_dict
-    from sewer_jax.stitch.mosaic import plan_mosaic, stream_mosaic, write_mosaic_stream
+    from sewer_jax.stitch.mosaic import (plan_mosaic, ring_lookahead_m, stream_mosaic,
+                                         write_mosaic_stream)
 
     started = time.perf_counter()
     out_dir = Path(out_dir)
     io.make_folder(out_dir)
     cfg, steps = config.unroll, config.stitch
+    lookahead = cfg.lookahead_m
+    if cfg.lookahead_auto:  # the band's nearest row (its overlap included) must see the ring
+        ring = ring_lookahead_m(inspection.camera, poses, inspection.diameter_mm,
+                                cfg.interpolation_margin_px)
+        if ring is not None:
+            mm_per_px = math.pi * inspection.diameter_mm / cfg.cols
+            lookahead = max(lookahead, ring + steps.overlap_px * mm_per_px / 1000.0)
     plan = plan_mosaic(np.asarray(poses.t, np.float64)[:, 2], inspection.diameter_mm,
-                       cols=cfg.cols, lookahead_m=cfg.lookahead_m,
+                       cols=cfg.cols, lookahead_m=lookahead,
                        last_band_m=inspection.spacing_mm / 1000.0, overlap_px=steps.overlap_px,
                        theta0_deg=cfg.theta0_deg)
     grid = plan.grid
@@ -182,12 +192,13 @@ def run_unroll(inspection: io.Inspection, poses: Pose, out_dir: str | Path, conf
                "poses": poses_source, "frames": inspection.frame_count,
                "frames_used": int(plan.frames.size),
                "inspection": str(inspection.root.resolve()),
-               "lookahead_m": cfg.lookahead_m, "stitch": config_to_dict(config)["stitch"],
+               "lookahead_m": lookahead, "lookahead_auto": cfg.lookahead_auto,
+               "stitch": config_to_dict(config)["stitch"],
                "sewer_jax_version": __version__},
         frame_rows=plan.bounds[1:-1])
     return UnrollResult(out_dir=out_dir, poses_csv=poses_csv, mosaic_files=files,
                         rows=grid.rows, cols=grid.cols, seconds=time.perf_counter() - started,
-                        seen_fraction=seen_fraction)
+                        seen_fraction=seen_fraction, lookahead_m=lookahead)
 
 
 #: how far a given path's mean step may stray from the odometer's spacing (a factor either

@@ -45,8 +45,8 @@ def truth_on(grid: WallGrid):
 
 def test_a_circle_cropped_by_the_sensor_unrolls_what_it_sees(tmp_path, capsys):
     """A 185° lens on a wide sensor loses the circle's top and bottom: the inspection loads,
-    the cropped parts of each band stay unseen at the default look-ahead, and a band further
-    ahead, where the crown and the invert are still in the picture, is whole."""
+    the cropped parts of each band would stay unseen at the default look-ahead, so the bands
+    move to where every frame sees the crown and the invert (unless asked not to)."""
     from sewer_jax.synth.analytic import write_analytic_inspection
 
     folder = write_analytic_inspection(tmp_path / "pipe", frames=4, size=256)
@@ -56,16 +56,24 @@ def test_a_circle_cropped_by_the_sensor_unrolls_what_it_sees(tmp_path, capsys):
         io.write_image(path, io.read_image(path)[top:top + rows], quality=95)
     meta["camera"].update(height=rows, cy=meta["camera"]["cy"] - top)
     (folder / "inspection.json").write_text(json.dumps(meta))
-    seen, noted = {}, {}
-    for lookahead in (0.05, 0.09):
-        out = tmp_path / f"run{lookahead}"
+    seen, noted, began = {}, {}, {}
+    for auto in ("true", "false"):
+        out = tmp_path / f"run-{auto}"
         assert main(["unroll", str(folder), "--out", str(out), "--poses",
-                     str(folder / "truth" / "poses.csv"), "--set", "unroll.cols=300",
-                     "--set", f"unroll.lookahead_m={lookahead}"]) == 0
-        seen[lookahead] = json.loads((out / "mosaic.json").read_text())["seen_fraction"]
-        noted[lookahead] = "larger unroll.lookahead_m" in capsys.readouterr().out
-    assert seen[0.05] < 0.99 and seen[0.09] > 0.999
-    assert noted == {0.05: True, 0.09: False}  # the user is told what to do about it
+                     str(folder / "truth" / "poses.csv"),
+                     "--set", f"unroll.lookahead_auto={auto}"]) == 0
+        meta = json.loads((out / "mosaic.json").read_text())
+        seen[auto], began[auto] = meta["seen_fraction"], meta["lookahead_m"]
+        noted[auto] = "larger unroll.lookahead_m" in capsys.readouterr().out
+    assert seen["false"] < 0.99 and seen["true"] > 0.999
+    assert began["false"] == 0.05 and 0.06 < began["true"] < 0.12
+    assert noted == {"false": True, "true": False}  # the user is told what to do about it
+    # evaluate-mosaic's references take the run's band as it was, not a look-ahead of theirs
+    capsys.readouterr()
+    assert main(["evaluate-mosaic", str(tmp_path / "run-true"), str(folder)]) == 0
+    reference = json.loads((tmp_path / "run-true" / "evaluate" / "axis" / "mosaic.json")
+                           .read_text())
+    assert reference["lookahead_m"] == began["true"] and reference["lookahead_auto"] is False
 
 
 def test_unroll_with_the_true_pose_recovers_the_painted_pattern(rendered):

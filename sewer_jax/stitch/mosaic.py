@@ -44,7 +44,7 @@ from sewer_jax.stitch.lighting import correct_lighting
 from sewer_jax.stitch.plain import frame_bands
 from sewer_jax.stitch.poisson import blend_seam, cut
 from sewer_jax.stitch.seam import optimal_seam, seam_difference, straight_seam
-from sewer_jax.unroll import sample_wall_batch
+from sewer_jax.unroll import sample_wall_batch, wall_to_pixels
 
 _ROW_BUCKET = 8  # window heights are rounded up to this, so similar inspections share a compile
 
@@ -75,6 +75,44 @@ def select_frames(camera_z: np.ndarray, min_advance_m: float) -> np.ndarray:
             kept.append(k)
             reach = float(camera_z[k])
     return np.asarray(kept, np.int64)
+
+
+#: how ring_lookahead_m looks: clock positions, the farthest wall ahead, frames sampled
+_RING_COLS, _RING_REACH_M, _RING_FRAMES = 180, 0.6, 64
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "margin_px"))
+def _ring_seen(camera: FisheyeCamera, poses: Pose, grid: WallGrid, radius, margin_px: float):
+    """Per sampled frame, whether each row ahead of it (``grid``, camera-relative) is seen
+    all round."""
+    def one(pose):
+        local = Pose(pose.R, pose.t.at[2].set(0.0))
+        return wall_to_pixels(camera, local, grid, radius, margin_px)[1].all(axis=1)
+    return jax.vmap(one)(poses)
+
+
+def ring_lookahead_m(camera: FisheyeCamera, poses: Pose, diameter_mm: float,
+                     margin_px: float = 1.0) -> float | None:
+    """How far ahead of its camera every frame (up to 64 of them, spread over the drive) sees
+    the wall all round, in metres; None where some frame never does within 0.6 m.
+
+    A sensor that crops the image circle (16:9) misses the crown and invert near the camera:
+    a band nearer than this leaves them black in the mosaic, though the frames further back
+    saw them. A whole circle sees the ring from the camera on (0)."""
+    # Always _RING_FRAMES of them (repeated on short drives): one compile per camera.
+    chosen = np.linspace(0, len(poses) - 1, _RING_FRAMES).round().astype(int)
+    sampled = Pose(jnp.asarray(np.asarray(poses.R)[chosen], jnp.float32),
+                   jnp.asarray(np.asarray(poses.t)[chosen], jnp.float32))
+    grid = WallGrid.for_pipe(diameter_mm, rows=0, cols=_RING_COLS)
+    grid = dataclasses.replace(grid, rows=int(_RING_REACH_M * 1000.0 / grid.mm_per_px) + 1)
+    seen = np.asarray(_ring_seen(camera, sampled, grid, jnp.float32(diameter_mm / 2000.0),
+                                 margin_px))
+    # The first row from which the ring stays seen to the end of the reach, per frame.
+    unseen_after = np.flip(np.cumsum(np.flip(~seen, axis=1), axis=1), axis=1)
+    from_row = np.argmax(unseen_after == 0, axis=1)
+    if not (unseen_after[:, -1] == 0).all():
+        return None
+    return float(from_row.max() * grid.mm_per_px / 1000.0)
 
 
 def plan_mosaic(camera_z: np.ndarray, diameter_mm: float, *, cols: int, lookahead_m: float,

@@ -297,11 +297,11 @@ def evaluate_run(run_dir, inspection, config, *, progress=None, log=print
             raise InputError(err.message, file=io.sidecar_path(run_dir / "mosaic.png"),
                              key=f"stitch.{err.key}") from None
         config = dc.replace(config, stitch=stitch)
-    lookahead = meta.get("lookahead_m")  # ... and the band each frame contributes
+    lookahead = meta.get("lookahead_m")  # ... and the band each frame contributes, exactly
     if isinstance(lookahead, (int, float)) and not isinstance(lookahead, bool):
         try:
-            config = dc.replace(config, unroll=dc.replace(config.unroll,
-                                                          lookahead_m=float(lookahead)))
+            config = dc.replace(config, unroll=dc.replace(
+                config.unroll, lookahead_m=float(lookahead), lookahead_auto=False))
         except InputError as err:
             raise InputError(err.message, file=io.sidecar_path(run_dir / "mosaic.png"),
                              key="lookahead_m") from None
