@@ -102,6 +102,10 @@ def test_a_section_or_key_given_twice_is_refused(tmp_path):
     raises_config(lambda: load_config(key), "line 3, column 3", "'cols' is given twice")
     assert load_config(yaml_file(tmp_path, "unroll:\n  cols: 600\nstitch: {seam: false}\n",
                                  "fine.yaml")).unroll.cols == 600
+    merged = yaml_file(tmp_path, "unroll:\n  <<: {cols: 600}\n  theta0_deg: 2\n", "merge.yaml")
+    assert load_config(merged).unroll.cols == 600  # YAML merge keys still merge
+    raises_config(lambda: load_config(yaml_file(tmp_path, "unroll:\n  ? [a, b]\n  : 1\n",
+                                                "list.yaml")), "unhashable")
 
 
 def test_yaml_file_partial_and_overrides(tmp_path):
