@@ -15,6 +15,7 @@ from sewer_jax import __version__, io
 from sewer_jax.config import Config
 from sewer_jax.errors import InputError
 from sewer_jax.geometry import Pose, axis_poses
+from sewer_jax.io._common import read_json_object
 
 Progress = Callable[[int, int], None]
 
@@ -82,8 +83,6 @@ def frame_ranges(frames: Sequence[int]) -> str:
 def bridged_note(run_dir: str | Path) -> str | None:
     """One line on the frames whose poses lean on the odometer (``tracking.json``'s
     ``bridged`` flag), or None when there are none or the run did not estimate its poses."""
-    from sewer_jax.io._common import read_json_object
-
     path = Path(run_dir) / "tracking.json"
     if not path.is_file():
         return None

@@ -29,7 +29,7 @@ from sewer_jax.config import Config, config_to_dict
 from sewer_jax.errors import InputError
 from sewer_jax.io._common import read_bytes, read_json_object
 from sewer_jax.io.atomic import folder_lock, remove_interrupted_writes
-from sewer_jax.pipeline import resolve_poses, run_unroll
+from sewer_jax.pipeline import ESTIMATE_RECORDS, read_given_poses, resolve_poses, run_unroll
 
 RUN_JSON = "run.json"
 POSE_SOURCES = ("estimated", "axis")  # the sources that are not a file
@@ -149,8 +149,6 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
     model (default: the shipped one); ``progress(stage, unit)`` makes a progress callback for
     a stage; ``log`` receives one line per stage.
     """
-    from sewer_jax.pipeline import read_given_poses
-
     if str(poses) not in ("estimated", "axis"):  # a bad file fails before a record is dropped
         read_given_poses(inspection, poses)
     out = Path(out_dir)
@@ -162,7 +160,6 @@ def run_inspection(inspection: io.Inspection, out_dir: str | PathLike, config: C
 def _run_stages(inspection: io.Inspection, out: Path, config: Config, poses: str,
                 checkpoint: str | PathLike | None, progress: ProgressFactory | None,
                 log: Callable[[str], None]) -> RunResult:
-    from sewer_jax.pipeline import ESTIMATE_RECORDS
     from sewer_jax.report.run import report_run
     from sewer_jax.segment.cleanup import OpeningCleanup
     from sewer_jax.segment.infer import OUTPUT_STEMS, segment_run

@@ -291,11 +291,17 @@ def mosaic_files(out_dir: str | PathLike, stem: str = "mosaic") -> list[Path] | 
     return files
 
 
+def _whole_mosaic_files(out_dir: str | PathLike, stem: str) -> list[Path] | None:
+    """:func:`mosaic_files`, or None unless every one of them is there."""
+    files = mosaic_files(out_dir, stem)
+    return files if files is not None and all(path.is_file() for path in files) else None
+
+
 def mosaic_digest(out_dir: str | PathLike, stem: str = "mosaic") -> str | None:
     """sha256 of every file of ``stem``'s mosaic (:func:`mosaic_files`: names and bytes), or
     None where one is missing: what a map made from the mosaic records of it."""
-    files = mosaic_files(out_dir, stem)
-    if files is None or not all(path.is_file() for path in files):
+    files = _whole_mosaic_files(out_dir, stem)
+    if files is None:
         return None
     digest = hashlib.sha256()
     for path in files:
@@ -306,8 +312,7 @@ def mosaic_digest(out_dir: str | PathLike, stem: str = "mosaic") -> str | None:
 def mosaic_is_whole(out_dir: str | PathLike, stem: str = "mosaic") -> bool:
     """Whether ``stem``'s index in ``out_dir`` reads and every image it names is there with its
     sidecar (cheap: nothing is decoded) — a finished mosaic that nobody has deleted from."""
-    files = mosaic_files(out_dir, stem)
-    return files is not None and all(path.is_file() for path in files)
+    return _whole_mosaic_files(out_dir, stem) is not None
 
 
 def read_mosaic(path_or_dir: str | PathLike, stem: str = "mosaic", *, unchanged: bool = False

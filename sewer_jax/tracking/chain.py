@@ -995,6 +995,7 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     weak_pair = ((pair_inliers < config.min_inliers) & (problem.still <= 0)).astype(y.dtype)
     weak = touching(weak_pair) > 0
 
+    residuals = chain_residuals(y, problem)
     weight = problem.sqrt_weight ** 2
     dof = jnp.maximum(_MATCH_COMPONENTS * jnp.sum(weight) - (FREE * count - 2), 1.0)
     # mm²; × (JᵀJ)⁻¹ [m²/mm²] → m², rad². Without a single weighted match the residuals say
@@ -1005,10 +1006,11 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     # A weak pair's prior counts with the odometer's uncertainty, not the matches' noise.
     bridged = problem._replace(step_weight=jnp.where(
         weak_pair > 0, jnp.sqrt(effective_sq) / config.bridge_sigma_mm, problem.step_weight))
-    factor = factor_chain(*closed_form_normal(y, bridged, chain_residuals(y, bridged))[:3])
+    # (The residuals only enter Jᵀr, which the factor does not take.)
+    factor = factor_chain(*closed_form_normal(y, bridged, residuals)[:3])
     free = free_mask(count, y.dtype)
     covariance = effective_sq * chain_covariance(factor) * free[:, :, None] * free[:, None, :]
-    cost = 0.5 * sum(jnp.sum(r ** 2) for r in chain_residuals(y, problem))
+    cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
     return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
                 weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost,
                 noise_inflation=problem.noise_inflation)
