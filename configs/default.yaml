@@ -55,7 +55,7 @@ tracking:
   still_prior_weight: 100.0
   # global chain: the uncertainty reported for a weak pair's relative pose, which the odometer's guess bridges (mm of wall motion per component: how far a slip may put it off)
   bridge_sigma_mm: 10.0
-  # matching: motions below this many detection-unroll pixels are fixed patterns, not the wall (3 px = 4.7 mm for DN300; keep it below a wheel slip)
+  # matching: motions below this many detection-unroll pixels are fixed patterns, not the wall (3 px = 4.7 mm for DN300 at a 1000-px circle, 7.5 mm at 640 px: scale_to_camera; keep it below a wheel slip)
   min_shift_px: 3.0
   # frame pairs whose unrolls differ by less than this median grey level are still (a stop, a duplicate): no motion
   still_grey: 3.0
@@ -67,8 +67,13 @@ tracking:
   glint_incidence_deg: 20.0
   # matching: each accepted match is correlated once more within this radius with a brightness plane taken out of both patches of the log-brightness unrolls, so the flash falloff's tilt does not pull it (detection-unroll pixels; 0 = off)
   plane_polish_px: 1.0
-  # matching: Gaussian sigma of the frame before the polish's log unroll, less than the rounds' 1.5: the polish moves a match by a pixel at most and a sharper patch locates it better (fisheye pixels; 0 = not blurred)
+  # matching: Gaussian sigma of the frame before the polish's log unroll, less than the rounds' 1.5: the polish moves a match by a pixel at most and a sharper patch locates it better (fisheye pixels of a 1000-px circle, see scale_to_camera; 0 = not blurred)
   polish_blur_px: 1.0
+  # matching: the detection unroll's columns and the blurs follow the camera's resolution
+  # (tuned on a 1000-px image circle over 185 deg: a smaller one unrolls coarser, so each
+  # column spans as many fisheye pixels; a larger one keeps the columns and blurs more);
+  # false: as for that circle
+  scale_to_camera: true
   # global chain: motion prior, the sigma of the second difference of the camera's lateral position over three frames (mm at 5 cm spacing, scaled by the spacing squared; weighed against the matches' own noise; 0 = off)
   smooth_lateral_mm: 0.1
   # global chain: motion prior on the viewing direction, as smooth_lateral_mm (degrees)

@@ -255,7 +255,8 @@ class TrackingConfig(Section):
                                           "how far a slip may put it off)", gt=0)
     min_shift_px: float = option(3.0, "matching: motions below this many detection-unroll "
                                       "pixels are fixed patterns, not the wall (3 px = 4.7 mm "
-                                      "for DN300; keep it below a wheel slip)", gt=0)
+                                      "for DN300 at a 1000-px circle, 7.5 mm at 640 px: "
+                                      "scale_to_camera; keep it below a wheel slip)", gt=0)
     still_grey: float = option(3.0, "frame pairs whose unrolls differ by less than this median "
                                     "grey level are still (a stop, a duplicate): no motion",
                                ge=0)
@@ -281,8 +282,15 @@ class TrackingConfig(Section):
     polish_blur_px: float = option(1.0, "matching: Gaussian sigma of the frame before the "
                                         "polish's log unroll, less than the rounds' 1.5: "
                                         "the polish moves a match by a pixel at most and a "
-                                        "sharper patch locates it better (fisheye pixels; "
-                                        "0 = not blurred)", ge=0)
+                                        "sharper patch locates it better (fisheye pixels "
+                                        "of a 1000-px circle, see scale_to_camera; 0 = not "
+                                        "blurred)", ge=0)
+    scale_to_camera: bool = option(True, "matching: the detection unroll's columns and the "
+                                         "blurs follow the camera's resolution (tuned on a "
+                                         "1000-px image circle over 185 deg: a smaller one "
+                                         "unrolls coarser, so each column spans as many "
+                                         "fisheye pixels; a larger one keeps the columns and "
+                                         "blurs more); false: as for that circle")
     smooth_lateral_mm: float = option(0.1, "global chain: motion prior, the sigma of the "
                                            "second difference of the camera's lateral "
                                            "position over three frames (mm at 5 cm "

@@ -110,6 +110,7 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
     """Estimate the camera path and record how it went (``tracking.json``, ``path.png``)."""
     from sewer_jax.plots import plot_path
     from sewer_jax.tracking.estimate import FLAG_REASONS, estimate_poses, stage_configs
+    from sewer_jax.tracking.features import resolution_scale
 
     if inspection.frame_count < 2:
         raise InputError("estimating poses needs at least two frames", file=inspection.json_path,
@@ -133,6 +134,8 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
             "flags": {reason: np.flatnonzero(frames).tolist()
                       for reason, frames in estimate.flags.items()},
             "flag_reasons": FLAG_REASONS,
+            "detection_cols": estimate.features.cols,
+            "resolution_scale": resolution_scale(inspection.camera),
             "pair_matches": estimate.matches.counts.tolist(),
             "pair_inliers": estimate.pair_inliers.tolist(),
             "frame_rms_mm": _finite_or_none(estimate.chain.rms_mm),

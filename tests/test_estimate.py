@@ -38,6 +38,8 @@ def test_cli_unroll_with_estimated_poses_beats_the_axis_assumption(inspection, t
     # This drive slips between frames 1 and 2 (11 mm instead of 50): matched, and flagged.
     assert report["flagged_frames"] == [2] and report["flags"]["odometry"] == [2]
     assert set(report["flag_reasons"]) == set(report["flags"])
+    # 640-px frames: the detection unroll follows the camera (scale_to_camera, 0.625 x 600)
+    assert report["resolution_scale"] == 0.625 and report["detection_cols"] == 375
     truth = io.read_poses_csv(inspection / "truth" / "poses.csv")
     estimated = pose_errors(io.read_poses_csv(out / "poses.csv"), truth).summary()
     axis = pose_errors(axis_poses(6, 0.05), truth).summary()

@@ -11,12 +11,15 @@ import pytest
 
 from sewer_jax import io
 from sewer_jax.geometry import Pose, wall_point
+from sewer_jax.synth.analytic import default_camera
 from sewer_jax.synth.inspection import SynthSpec, write_synthetic_inspection
 from sewer_jax.tracking import features as F
 from sewer_jax.tracking.residuals import wall_hits
 from sewer_jax.unroll import unroll
 
-CONFIG = F.FeatureConfig()
+# The mechanisms on the 600-column unroll they were tuned on (the 640-px frames would scale it:
+# for_camera; tests of the scaling below).
+CONFIG = F.FeatureConfig(scale_to_camera=False)
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +94,53 @@ def test_iterative_finds_at_least_as_many_correct_as_plain(inspection, detected)
         return int((errors <= F.CORRECT_MM).sum())
 
     assert correct(CONFIG) >= correct(F.plain_config(CONFIG)) > 0
+
+
+def test_settings_follow_the_cameras_resolution():
+    """The pixel sizes were chosen at a 1000-px circle: a smaller camera unrolls coarser and
+    blurs less, a larger one keeps the columns (the speed) and blurs more; once only."""
+    base = F.FeatureConfig()
+    assert F.resolution_scale(default_camera(1024)) == 1.0
+    assert base.for_camera(default_camera(1024)) == dataclasses.replace(base,
+                                                                        scale_to_camera=False)
+    small = base.for_camera(default_camera(640))
+    assert F.resolution_scale(default_camera(640)) == pytest.approx(0.625)
+    assert (small.cols, small.blur_px, small.polish_blur_px) == (375, 0.9375, 0.625)
+    assert small.for_camera(default_camera(640)) == small  # applied once
+    large = base.for_camera(default_camera(2048))
+    assert (large.cols, large.blur_px, large.polish_blur_px) == (600, 3.0, 2.0)
+    assert base.for_camera(default_camera(64)).cols == 2 * F._PAD_COLS  # the padding fits
+    assert CONFIG.for_camera(default_camera(640)) == CONFIG  # off: as given
+    # A lens that spreads the rays at 60 deg over more pixels counts them.
+    camera = default_camera(640)
+    stretched = dataclasses.replace(camera, model="kannala_brandt", k=(0.05, 0.0, 0.0, 0.0))
+    assert F.resolution_scale(stretched) > 1.04 * F.resolution_scale(camera)
+
+
+def test_a_small_camera_finds_more_correct_matches_on_a_coarser_unroll(tmp_path):
+    """On 640-px frames of the poorly textured 'paper' walls the 600-column unroll is an
+    upsampling: its descriptors seeded few pairs (session 29); the unroll that spans the
+    fisheye pixels of the reference finds far more correct matches."""
+    folder = write_synthetic_inspection(tmp_path / "paper",
+                                        SynthSpec(frames=4, seed=3, preset="paper", size_px=640))
+    ins = io.load_inspection(folder)
+    truth = io.read_poses_csv(ins.truth_dir / "poses.csv", ins.frame_count)
+
+    def correct(config):
+        features, _ = F.detect_all(ins.frames, ins.camera, ins.diameter_mm, config)
+        config = config.for_camera(ins.camera)
+        found = []
+        for k in range(1, ins.frame_count - 1):
+            m = F.match_pair(features[k], features[k + 1], config)
+            _, rays_b = F.unroll_to_camera(m.rc_b, ins.camera, ins.diameter_mm, config)
+            errors = F.match_errors_mm(features[k].rays[m.index_a], rays_b,
+                                       Pose(truth.R[k], truth.t[k]),
+                                       Pose(truth.R[k + 1], truth.t[k + 1]), ins.radius_m)
+            found.append(int((errors <= 2 * F.CORRECT_MM).sum()))
+        return np.array(found)
+
+    scaled, fixed = correct(F.FeatureConfig()), correct(CONFIG)
+    assert scaled.sum() > 2 * fixed.sum() and scaled.min() >= 50, (scaled, fixed)
 
 
 def test_frames_other_than_8_bit_are_refused_not_clipped():

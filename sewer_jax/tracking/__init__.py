@@ -16,6 +16,7 @@ from sewer_jax.tracking.features import (
     evaluate_matches,
     match_pair,
     match_sequence,
+    resolution_scale,
 )
 from sewer_jax.tracking.pair import PairConfig, PairResult, solve_pair
 from sewer_jax.tracking.residuals import (
@@ -30,7 +31,7 @@ from sewer_jax.tracking.residuals import (
 from sewer_jax.tracking.synthetic import synthetic_chain
 
 __all__ = ["FeatureConfig", "Features", "Matches", "MatchSet", "detect", "evaluate_matches",
-           "match_pair", "match_sequence",
+           "match_pair", "match_sequence", "resolution_scale",
            "FREE", "GAUGED", "BlockTridiagonalNormalCholesky", "ChainConfig", "ChainResult",
            "apply_delta", "gauge_delta", "match_residuals", "solve_chain", "synthetic_chain",
            "to_spec_gauge", "wall_hits", "PairConfig", "PairResult", "solve_pair",

@@ -37,6 +37,7 @@ class PoseEstimate:
     chain: ChainResult
     matches: MatchSet
     seconds: dict[str, float]
+    features: FeatureConfig  # the matching's settings, scaled to the camera (for_camera)
 
 
 FLAG_REASONS = {
@@ -131,7 +132,8 @@ def stage_configs(tracking, spacing_mm: float = SMOOTH_SPACING_MM
                           prior_px=tracking.prior_px,
                           glint_incidence_deg=tracking.glint_incidence_deg,
                           plane_polish_px=tracking.plane_polish_px,
-                          polish_blur_px=tracking.polish_blur_px),
+                          polish_blur_px=tracking.polish_blur_px,
+                          scale_to_camera=tracking.scale_to_camera),
             PairConfig(inlier_mm=tracking.pair_inlier_mm, hypotheses=tracking.ransac_hypotheses,
                        min_inliers=tracking.min_inliers,
                        second_opinion=tracking.pair_second_opinion,
@@ -213,4 +215,4 @@ def estimate_poses(frames, camera: FisheyeCamera, diameter_mm: float, spacing_mm
         poses=result.poses, flagged=np.any(np.stack(list(flags.values())), axis=0), flags=flags,
         pair_inliers=np.array([int(p.inlier_count) for p in pairs]),
         pair_ok=np.array([bool(p.ok) for p in pairs]), initial=initial, chain=result,
-        matches=matches, seconds=seconds)
+        matches=matches, seconds=seconds, features=features.for_camera(camera))

@@ -81,6 +81,20 @@ Matching (after Furch & Eisert 2013, "An iterative method for improving feature 
    tone curves, which differ from tile to tile and so between the two views of a patch,
    are not in it.
 
+Camera resolution. The sizes above in fisheye pixels (``blur_px``, ``polish_blur_px``) and the
+detection unroll's ``cols`` were chosen on the synthetic lens at 1024 px (a 1000-px circle over
+185°), where 600 columns take about three fisheye pixels each on the band. A camera that puts
+fewer pixels on the wall (a 640-px circle, PAL-era video) unrolled at 600 columns is
+upsampled: its keypoints and descriptors come from interpolation and JPEG blocks more than
+from the wall, few seeds survive and the pose is a few times worse than its pixels allow.
+:meth:`FeatureConfig.for_camera` (applied by :func:`match_sequence` and :func:`detect_all`
+unless ``scale_to_camera`` is off) therefore scales ``cols`` and the blurs by the camera's
+pixels per radian against that lens (:func:`resolution_scale`), so every unroll column and
+every patch spans the same fisheye pixels as on the reference; the sizes in unroll pixels
+(patches, windows, radii) then keep their meaning in fisheye pixels. A camera with more pixels
+keeps 600 columns (the tracker's speed) and scales only the blurs, so its unroll looks like the
+reference's (benchmarks/RESULTS.md, session 29).
+
 ``rounds = 0`` gives the plain baseline instead (:func:`plain_config`): mutual nearest
 neighbours passing Lowe's ratio test ``seed_ratio``; of the filters only the fixed-pattern one
 (``min_shift_px``) applies, and, as for every pair, the glint zone is kept out of the slots.
@@ -120,6 +134,11 @@ _PAD_COLS = 48          # circular padding of the unroll for detection across th
 _MASK_ERODE_PX = 6      # keep descriptors off the border of the seen region
 _SECTORS = 12           # clock sectors for spreading the kept matches around the pipe
 CORRECT_MM = 2.0        # evaluate_matches: a match is correct within this wall distance
+#: pixels per radian of incidence of the lens the tracker's pixel sizes were chosen on (the
+#: synthetic camera at 1024 px: a 1000-px image circle over 185°; see resolution_scale)
+REFERENCE_PX_PER_RADIAN = 1000.0 / math.radians(185.0)
+_REFERENCE_INCIDENCE = math.radians(60.0)  # the middle of the detection band in DN300
+_MIN_COLS = 2 * _PAD_COLS  # the wrap-around padding must not exceed the unroll
 
 Progress = Callable[[int, int], None]
 #: one pair's padded ``(rays_a [M, 3], rays_b [M, 3], mask [M])`` → the two frames' poses (any
@@ -224,6 +243,10 @@ class FeatureConfig:
             block edges, since the polish only moves a match within ``plane_polish_px`` and
             a sharper patch locates it better (panel 0.59 mm at 1.5, 0.54 at 1.0;
             benchmarks/RESULTS.md, session 18). 0: not blurred.
+        scale_to_camera: ``cols``, ``blur_px`` and ``polish_blur_px`` are the reference
+            lens's (:data:`REFERENCE_PX_PER_RADIAN`); :func:`match_sequence` and
+            :func:`detect_all` scale them to the camera first (:meth:`for_camera`, module
+            doc). False: use them as given (what :meth:`for_camera` returns).
     """
 
     detector: str = "orb"
@@ -261,6 +284,7 @@ class FeatureConfig:
     glint_incidence_deg: float = 20.0
     plane_polish_px: float = 1.0
     polish_blur_px: float = 1.0
+    scale_to_camera: bool = True
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -278,10 +302,34 @@ class FeatureConfig:
         if self.polish_blur_px < 0:
             raise ValueError(f"polish_blur_px must not be negative, got {self.polish_blur_px}")
 
+    def for_camera(self, camera: FisheyeCamera) -> "FeatureConfig":
+        """These settings in ``camera``'s pixels (module doc, "Camera resolution"): ``cols``
+        times the camera's :func:`resolution_scale` where it is below 1 (at least
+        ``2 · _PAD_COLS``), both blurs times it; unchanged with ``scale_to_camera`` off.
+        The result has ``scale_to_camera`` off, so applying it again changes nothing."""
+        if not self.scale_to_camera:
+            return self
+        scale = resolution_scale(camera)
+        cols = max(_MIN_COLS, round(self.cols * min(scale, 1.0)))
+        return dataclasses.replace(self, cols=min(cols, self.cols), blur_px=self.blur_px * scale,
+                                   polish_blur_px=self.polish_blur_px * scale,
+                                   scale_to_camera=False)
+
     def grid(self, diameter_mm: float, scale: int = 1) -> UnrollGrid:
         """The provisional unroll grid of the detection band (``scale`` × its resolution)."""
         return UnrollGrid.for_pipe(diameter_mm, z_near_m=self.z_near_m, z_far_m=self.z_far_m,
                                    cols=self.cols * scale)
+
+
+def resolution_scale(camera: FisheyeCamera) -> float:
+    """How finely ``camera`` images the wall against the lens the tracker was tuned on: its
+    pixels per radian of incidence out to 60° (the detection band's middle in a DN300 pipe),
+    over :data:`REFERENCE_PX_PER_RADIAN`. For the equidistant model this is ``fx`` over the
+    reference's focal length; a Kannala–Brandt lens counts its distortion up to 60°."""
+    with jax.enable_x64(True):  # the reference lens must come out at exactly 1
+        distorted = float(camera.distort(jnp.asarray(_REFERENCE_INCIDENCE, jnp.float64)))
+    focal_px = 0.5 * (float(camera.fx) + float(camera.fy))
+    return distorted / _REFERENCE_INCIDENCE * (focal_px / REFERENCE_PX_PER_RADIAN)
 
 
 # ---------------------------------------------------------------------- data
@@ -1323,7 +1371,9 @@ def match_features(features: Sequence[Features], camera: FisheyeCamera, diameter
                    config: FeatureConfig = FeatureConfig(),
                    progress: Progress | None = None, guide: PairGuide | None = None,
                    prior: PairPrior | None = None) -> MatchSet:
-    """Matches of every consecutive pair of already detected frames (see :func:`match_sequence`)."""
+    """Matches of every consecutive pair of already detected frames (see :func:`match_sequence`;
+    ``config`` as given to :func:`detect_all`, scaled to the camera alike)."""
+    config = config.for_camera(camera)
     if len(features) < 2:
         raise ValueError(f"need at least 2 frames, got {len(features)}")
     pairs, _, match_seconds = _match_pairs(features.__getitem__, len(features), camera,
@@ -1333,8 +1383,10 @@ def match_features(features: Sequence[Features], camera: FisheyeCamera, diameter
 
 def detect_all(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter_mm: float,
                config: FeatureConfig = FeatureConfig()) -> tuple[list[Features], float]:
-    """Features of every frame and the mean detection time per frame (ms). Each holds its
-    unroll (a few MB): for long inspections use the streaming :func:`match_sequence`."""
+    """Features of every frame and the mean detection time per frame (ms), with ``config``
+    scaled to the camera (:meth:`FeatureConfig.for_camera`). Each holds its unroll (a few
+    MB): for long inspections use the streaming :func:`match_sequence`."""
+    config = config.for_camera(camera)
     start = time.perf_counter()
     features = [detect(frames[k], camera, diameter_mm, config) for k in range(len(frames))]
     return features, 1000.0 * (time.perf_counter() - start) / max(len(features), 1)
@@ -1355,7 +1407,9 @@ def match_sequence(frames: Sequence[np.ndarray], camera: FisheyeCamera, diameter
     flight are held. The detection of the next frame overlaps the matching of the pairs
     before it, so
     ``detect_ms`` and ``match_ms`` are wall times of each, per frame and per pair.
+    ``config`` is first scaled to the camera (:meth:`FeatureConfig.for_camera`).
     """
+    config = config.for_camera(camera)
     count = len(frames)
     if count < 2:
         raise ValueError(f"need at least 2 frames, got {count}")
