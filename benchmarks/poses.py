@@ -148,7 +148,8 @@ def main(argv: list[str] | None = None) -> None:
             results[variant][name] = accuracy(folder, overrides, out)
     for variant, rows in results.items():
         print_table(variant, rows)
-    summary = {"panel": {name: panel_entry(name) for name in args.only}, "targets": TARGETS,
+    summary = {"panel": {name: panel_entry(name) for name in args.only}, "size_px": args.size,
+               "targets": TARGETS,
                "variants": {name: {"overrides": variants[name], "inspections": rows,
                                    "paper_mean_lateral_mm": mean_of_paper(rows, "lateral_mm_median"),
                                    "paper_mean_rotation_deg": mean_of_paper(rows,

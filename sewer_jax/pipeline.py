@@ -134,8 +134,10 @@ def estimate_and_report(inspection: io.Inspection, config: Config, out_dir: str 
             "flags": {reason: np.flatnonzero(frames).tolist()
                       for reason, frames in estimate.flags.items()},
             "flag_reasons": FLAG_REASONS,
-            "detection_cols": estimate.features.cols,
             "resolution_scale": resolution_scale(inspection.camera),
+            "scale_to_camera": config.tracking.scale_to_camera,
+            "detection_cols": estimate.features.cols,
+            "detection_blur_px": estimate.features.blur_px,
             "pair_matches": estimate.matches.counts.tolist(),
             "pair_inliers": estimate.pair_inliers.tolist(),
             "frame_rms_mm": _finite_or_none(estimate.chain.rms_mm),

@@ -39,7 +39,8 @@ def test_cli_unroll_with_estimated_poses_beats_the_axis_assumption(inspection, t
     assert report["flagged_frames"] == [2] and report["flags"]["odometry"] == [2]
     assert set(report["flag_reasons"]) == set(report["flags"])
     # 640-px frames: the detection unroll follows the camera (scale_to_camera, 0.625 x 600)
-    assert report["resolution_scale"] == 0.625 and report["detection_cols"] == 375
+    assert report["resolution_scale"] == 0.625 and report["scale_to_camera"] is True
+    assert report["detection_cols"] == 375 and report["detection_blur_px"] == 0.9375
     truth = io.read_poses_csv(inspection / "truth" / "poses.csv")
     estimated = pose_errors(io.read_poses_csv(out / "poses.csv"), truth).summary()
     axis = pose_errors(axis_poses(6, 0.05), truth).summary()
@@ -222,3 +223,14 @@ def test_pair_second_opinion_margin_comes_from_the_config():
         PairConfig().second_opinion_margin)
     eager = dataclasses.replace(tracking, pair_second_opinion_margin=0.0)
     assert stage_configs(eager, 50.0)[1].second_opinion_margin == 0.0
+
+
+def test_scale_to_camera_comes_from_the_config():
+    from sewer_jax.config import load_config
+    from sewer_jax.synth.analytic import default_camera
+    from sewer_jax.tracking.estimate import stage_configs
+
+    camera = default_camera(640)
+    on = stage_configs(load_config(None, []).tracking, 50.0)[0]
+    off = stage_configs(load_config(None, ["tracking.scale_to_camera=false"]).tracking, 50.0)[0]
+    assert on.for_camera(camera).cols == 375 and off.for_camera(camera).cols == 600

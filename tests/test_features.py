@@ -141,6 +141,9 @@ def test_a_small_camera_finds_more_correct_matches_on_a_coarser_unroll(tmp_path)
 
     scaled, fixed = correct(F.FeatureConfig()), correct(CONFIG)
     assert scaled.sum() > 2 * fixed.sum() and scaled.min() >= 50, (scaled, fixed)
+    features, _ = F.detect_all([ins.frames[0], ins.frames[1]], ins.camera, ins.diameter_mm, CONFIG)
+    with pytest.raises(ValueError, match="detected on a 600-column unroll, .* on 375 columns"):
+        F.match_features(features, ins.camera, ins.diameter_mm, F.FeatureConfig())
 
 
 def test_frames_other_than_8_bit_are_refused_not_clipped():

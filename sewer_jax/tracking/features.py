@@ -166,7 +166,9 @@ class FeatureConfig:
             moves between frames. Keep it well below the frame spacing, and below a wheel
             slip's few millimetres (3 px ≈ 4.7 mm at the default DN300 / 600 columns, against
             a 50 mm spacing): a slip whose motion is filtered out has no matches, and the
-            odometer, which kept counting, bridges it centimetres wrong.
+            odometer, which kept counting, bridges it centimetres wrong. In pixels, so it
+            grows in millimetres on a smaller camera (``scale_to_camera``: 7.5 mm at 640 px,
+            where the fixed patterns are as many columns wide as at 1024).
         forward: the seeds' vote only counts motions towards smaller rows: the camera travels
             along +z (SPEC §1), so the wall ahead comes closer between frames. This halves the
             space wrong candidates can vote in and rules out the fixed patterns.
@@ -542,7 +544,9 @@ def unroll_to_camera(rc: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
 
 def detect(frame: np.ndarray, camera: FisheyeCamera, diameter_mm: float,
            config: FeatureConfig = FeatureConfig()) -> Features:
-    """Keypoints of one fisheye frame, detected on its axis-assumption unroll."""
+    """Keypoints of one fisheye frame, detected on its axis-assumption unroll, with ``config``
+    as given (not scaled to the camera: :meth:`FeatureConfig.for_camera` first, as
+    :func:`detect_all` does, for the settings the tracker uses)."""
     grey = grey_frame(frame, config.blur_px)
     image, mask = _remap_axis(grey, camera, diameter_mm, config, 1)
     padded = _enhance(_pad_circular(image), config)
@@ -1376,6 +1380,11 @@ def match_features(features: Sequence[Features], camera: FisheyeCamera, diameter
     config = config.for_camera(camera)
     if len(features) < 2:
         raise ValueError(f"need at least 2 frames, got {len(features)}")
+    other = [f.cols for f in features if f.cols != config.cols]
+    if other:  # the rays would be placed on another unroll grid than they were found on
+        raise ValueError(f"the features were detected on a {other[0]}-column unroll, these "
+                         f"settings match on {config.cols} columns for this camera: detect "
+                         f"them with the same settings (detect_all scales them alike)")
     pairs, _, match_seconds = _match_pairs(features.__getitem__, len(features), camera,
                                            diameter_mm, config, progress, guide, prior)
     return _stack_pairs(pairs, 0.0, 1000.0 * match_seconds / len(pairs))
