@@ -87,8 +87,8 @@ detection unroll's ``cols`` were chosen on the synthetic lens at 1024 px (a 1000
 fewer pixels on the wall (a 640-px circle, PAL-era video) unrolled at 600 columns is
 upsampled: its keypoints and descriptors come from interpolation and JPEG blocks more than
 from the wall, few seeds survive and the pose is a few times worse than its pixels allow.
-:meth:`FeatureConfig.for_camera` (applied by :func:`match_sequence` and :func:`detect_all`
-unless ``scale_to_camera`` is off) therefore scales ``cols`` and the blurs by the camera's
+:meth:`FeatureConfig.for_camera` (applied by :func:`match_sequence`, :func:`match_features`
+and :func:`detect_all` unless ``scale_to_camera`` is off) therefore scales ``cols`` and the blurs by the camera's
 pixels per radian against that lens (:func:`resolution_scale`), so every unroll column and
 every patch spans the same fisheye pixels as on the reference; the sizes in unroll pixels
 (patches, windows, radii) then keep their meaning in fisheye pixels. A camera with more pixels
@@ -246,9 +246,10 @@ class FeatureConfig:
             a sharper patch locates it better (panel 0.59 mm at 1.5, 0.54 at 1.0;
             benchmarks/RESULTS.md, session 18). 0: not blurred.
         scale_to_camera: ``cols``, ``blur_px`` and ``polish_blur_px`` are the reference
-            lens's (:data:`REFERENCE_PX_PER_RADIAN`); :func:`match_sequence` and
-            :func:`detect_all` scale them to the camera first (:meth:`for_camera`, module
-            doc). False: use them as given (what :meth:`for_camera` returns).
+            lens's (:data:`REFERENCE_PX_PER_RADIAN`); :func:`match_sequence`,
+            :func:`match_features` and :func:`detect_all` scale them to the camera first
+            (:meth:`for_camera`, module doc). False: use them as given (what
+            :meth:`for_camera` returns).
     """
 
     detector: str = "orb"
