@@ -415,8 +415,10 @@ def cmd_model_info(args) -> int:
 
 def cmd_info(args) -> int:
     from sewer_jax import io
+    from sewer_jax.tracking.estimate import stage_configs
+    from sewer_jax.tracking.features import resolution_scale
 
-    _config(args)  # a bad --config or --set is found now, not an hour into a run
+    config = _config(args)  # a bad --config or --set is found now, not an hour into a run
     inspection = io.load_inspection(args.inspection)
     # Decoding every frame would take as long as reading the run; the first and (unless it
     # is the end of a long video, whose frames are counted instead) the last find a folder of
@@ -433,6 +435,9 @@ def cmd_info(args) -> int:
           + (f", {inspection.material}" if inspection.material else ""))
     print(f"frames      {inspection.frame_count} every {inspection.spacing_mm:g} mm "
           f"(~{(inspection.frame_count - 1) * inspection.spacing_mm / 1000:.2f} m driven)")
+    features = stage_configs(config.tracking, inspection.spacing_mm)[0].for_camera(camera)
+    print(f"tracking    {resolution_scale(camera):.2f} x the pixels per radian it was tuned "
+          f"on: detection unroll of {features.cols} columns, blur {features.blur_px:.2f} px")
     if inspection.truth_dir is not None:
         print(f"truth       {inspection.truth_dir}")
     return 0

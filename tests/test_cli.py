@@ -94,6 +94,8 @@ def test_config_command_prints_effective_yaml(capsys):
 def test_info_summarises(inspection, capsys):
     code, out, _ = run(capsys, "info", inspection)
     assert code == 0 and "DN300" in out and "6 every 50 mm (~0.25 m driven)" in out
+    # 160-px frames: the tracker's unroll follows them down to its floor (scale_to_camera)
+    assert "0.16 x the pixels per radian it was tuned on: detection unroll of 96 columns" in out
 
 
 def one_line_error(code, err, *needles):
