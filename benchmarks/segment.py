@@ -7,7 +7,7 @@ Section ``train``: one optimiser step (forward, bootstrapped cross-entropy, back
 256x512 on random data, for each batch size, in JAX (jitted :func:`make_train_step`, with and
 without the YNNPACK kernels, each in its own process because XLA reads its flags once) and in
 PyTorch (an equivalent FRRN: same layers, widths, wrap padding and loss), both on this CPU.
-More sections (inference throughput) can be added to ``SECTIONS``.
+Section ``infer``: segmentation inference throughput (benchmarks/segment_infer.py).
 
     python benchmarks/segment.py [--sections train conv infer] [--batch 1 2] [--repeat N] [--json FILE]
 

@@ -4,6 +4,22 @@
 #   sewer-jax train configs/train_synthetic.yaml          (run again to resume)
 # The shipped model is a CPU budget (1501 steps, see README "Segmentation"); on a GPU raise
 # train.steps (the data order does not depend on it, so a longer run continues this one).
+#
+# The whole chain that made the shipped model, each stage from the one before (every
+# config's header has its own commands and budget; stage 6 was trained and not kept). The
+# later configs ask for more steps than were run: each stage was stopped at its checkpoint
+# and exported with `sewer-jax train CONFIG --set train.steps=N`, N as listed:
+#   1  train_synthetic.yaml           data/synthetic (10 walls, seed 0)   1501 steps, batch 1
+#   2  train_synthetic_finetune.yaml  data/synthetic-b (30 walls, seed 1)  300 steps, batch 2
+#   3  train_synthetic_stage3.yaml    data/synthetic-b                     100 (the wrap arm)
+#   4  train_synthetic_stage4.yaml    data/synthetic-b                     325, per-image stats
+#   5  train_synthetic_stage5.yaml    data/synthetic-b                     925, repeat factors
+#   7  train_synthetic_stage7.yaml    data/synthetic-b                     850, fresh moments
+#   8  train_synthetic_stage8.yaml    data/synthetic-b + -c (60, seed 2)   900, fresh moments
+#   then: sewer-jax calibrate-segmentation data/synthetic data/synthetic-b data/synthetic-c \
+#             --checkpoint runs/stage8/model.frrn --out frrn-synthetic.frrn
+# A run that does not outlive its machine loses its Adam moments, so stages 6-9 start from
+# the previous stage's shipped file (git show COMMIT:sewer_jax/segment/models/...).
 train:
   dataset: data/synthetic
   out: runs/frrn-synthetic

@@ -1,6 +1,6 @@
 # Stage 8 of the segmentation model: more walls. Session 23 found the val/test gap (0.69
 # against 0.52-0.67) to be too few training walls, not too few steps at this budget, so the
-# shipped stage-7 weights (their calibrated class priors are not read) train on with the 21
+# shipped stage-7 weights (their calibrated class priors are not read) train on with the 22
 # train walls of data/synthetic-b and the 42 of a third seed, data/synthetic-c — walls
 # neither training nor calibration has seen. Fresh Adam moments, ramped like stage 7.
 #   mkdir -p runs/stage7-850 && git show 37543f2:sewer_jax/segment/models/frrn-synthetic.frrn \
@@ -13,7 +13,7 @@
 # the three datasets' val splits:
 #   sewer-jax calibrate-segmentation data/synthetic data/synthetic-b data/synthetic-c \
 #       --checkpoint runs/stage8/model.frrn --out frrn-synthetic.frrn
-# Its loss had not begun to fall on these 63 walls: resume it, or on a GPU raise train.steps.
+# Its loss had not begun to fall on these 64 walls: resume it, or on a GPU raise train.steps.
 train:
   dataset: [data/synthetic-b, data/synthetic-c]
   out: runs/stage8

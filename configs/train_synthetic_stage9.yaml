@@ -1,8 +1,8 @@
 # Stage 9 of the segmentation model: more walls again. Stage 8's loss had not begun to fall
-# on its 63 walls and its run's checkpoints (runs/stage8) did not outlive session 25's work
+# on its 64 walls and its run's checkpoints (runs/stage8) did not outlive session 25's work
 # area, so the shipped stage-8 weights (their calibrated class priors are not read) train on
 # with fresh Adam moments, ramped like stages 7 and 8, on the train walls of data/synthetic-b,
-# data/synthetic-c and a fourth seed, data/synthetic-d: 105 walls.
+# data/synthetic-c and a fourth seed, data/synthetic-d: 106 walls.
 #   mkdir -p runs/stage8-900 && git show 8ca7dda:sewer_jax/segment/models/frrn-synthetic.frrn \
 #       > runs/stage8-900/model.frrn
 #   sewer-jax synth-dataset data/synthetic-b --walls 30 --seed 1 --length-m 12
