@@ -46,6 +46,10 @@ def test_cli_unroll_with_estimated_poses_beats_the_axis_assumption(inspection, t
     axis = pose_errors(axis_poses(6, 0.05), truth).summary()
     assert estimated["lateral_mm_median"] < 0.5 * axis["lateral_mm_median"]
     assert estimated["rotation_deg_median"] < 0.5 * axis["rotation_deg_median"]
+    # and in absolute terms (world axis; measured 2.4 mm, 0.93 deg, 0.5 mm on 6 frames of
+    # 640 px: a short drive through displaced pipe sections, not the presets' benchmark)
+    assert estimated["lateral_mm_median"] < 4.0 and estimated["rotation_deg_median"] < 1.5
+    assert estimated["axial_mm_max"] < 2.0
     assert float(io.read_poses_csv(out / "poses.csv").t[0, 2]) == 0.0  # SPEC gauge
 
 
@@ -87,13 +91,15 @@ def _subset(poses: Pose, keep) -> Pose:
     return Pose(np.asarray(poses.R)[keep], np.asarray(poses.t)[keep])
 
 
-def _assert_sane(estimate, truth, keep, *, axial_mm: float, rotation_factor: float = 0.7):
+def _assert_sane(estimate, truth, keep, *, axial_mm: float, lateral_mm: float,
+                 rotation_factor: float = 0.7):
     """Poses of the frames ``keep`` (indices into the estimate) against ``truth``: lateral
-    error well below the axis assumption's, rotation below ``rotation_factor`` times its,
-    axial below ``axial_mm``."""
+    error well below the axis assumption's and below ``lateral_mm`` (median), rotation below
+    ``rotation_factor`` times its, axial below ``axial_mm``."""
     errors = pose_errors(_subset(estimate.poses, keep), truth).summary()
     axis = pose_errors(axis_poses(len(truth.t), 0.05), truth).summary()
     assert errors["lateral_mm_median"] < 0.5 * axis["lateral_mm_median"], (errors, axis)
+    assert errors["lateral_mm_median"] < lateral_mm, errors
     assert errors["rotation_deg_median"] < rotation_factor * axis["rotation_deg_median"], (
         errors, axis)
     assert errors["axial_mm_max"] < axial_mm, errors
@@ -109,7 +115,7 @@ def test_duplicated_frame_is_still_flagged_and_does_not_move(drive):
     t, R = np.asarray(estimate.poses.t), np.asarray(estimate.poses.R)
     assert np.abs(t[3] - t[2]).max() < 1e-5 and np.abs(R[3] - R[2]).max() < 1e-4  # one pose
     _assert_sane(estimate, _subset(truth, [0, 1, 2, 3, 4]), [0, 1, 2, 4, 5],
-                 axial_mm=5.0)
+                 axial_mm=5.0, lateral_mm=2.0)  # measured 0.70 mm
 
 
 def test_dark_frame_is_bridged_and_flagged(drive):
@@ -121,7 +127,8 @@ def test_dark_frame_is_bridged_and_flagged(drive):
     assert not estimate.flagged[0]
     # Frame 3's pose comes from its neighbours; every pose stays within a step's odometry
     # error of the truth.
-    _assert_sane(estimate, _subset(truth, range(6)), range(6), axial_mm=25.0)
+    _assert_sane(estimate, _subset(truth, range(6)), range(6), axial_mm=25.0,
+                 lateral_mm=3.0)  # measured 1.38 mm
     # The solvers alone on the same matches (bridged pairs included) give the same path:
     # benchmarks/pose_limits.py re-solves edited matches this way.
     _, _, alone, again = solve_matches(estimate.matches, ins.radius_m, ins.spacing_mm / 1000.0)
@@ -138,7 +145,8 @@ def test_two_dark_frames_in_a_row_are_bridged_not_a_stop(drive):
     estimate = _estimate(ins, frames[:3] + dark + frames[5:6])
     assert not estimate.matches.still.any() and not estimate.flags["still"].any()
     assert estimate.flags["bridged"][3:5].all()
-    _assert_sane(estimate, _subset(truth, range(6)), range(6), axial_mm=25.0)
+    _assert_sane(estimate, _subset(truth, range(6)), range(6), axial_mm=25.0,
+                 lateral_mm=6.0)  # measured 3.36 mm: two poses from the odometer alone
 
 
 def test_missing_frame_is_flagged_by_the_odometer(drive):
@@ -154,7 +162,7 @@ def test_missing_frame_is_flagged_by_the_odometer(drive):
     # 3.3 with the default 1, against the axis assumption's 3.6; over the whole 7-frame drive
     # the polish takes it from 0.62 to 0.57 deg (benchmarks/RESULTS.md, session 17).
     _assert_sane(estimate, _subset(truth, [0, 1, 2, 3]), [0, 1, 2, 3], axial_mm=5.0,
-                 rotation_factor=0.95)
+                 lateral_mm=2.0, rotation_factor=0.95)  # measured 0.56 mm
 
 
 def test_connections_and_roots_in_view_do_not_break_the_estimate(tmp_path, monkeypatch):
@@ -179,6 +187,9 @@ def test_connections_and_roots_in_view_do_not_break_the_estimate(tmp_path, monke
     errors = pose_errors(estimate.poses, truth).summary()
     assert errors["lateral_mm_median"] < 0.5 * axis["lateral_mm_median"], (errors, axis)
     assert errors["rotation_deg_median"] < 0.5 * axis["rotation_deg_median"], (errors, axis)
+    # measured 1.23 mm, 0.74 deg, 0.9 mm: as good as the plain wall's drives
+    assert errors["lateral_mm_median"] < 2.5 and errors["rotation_deg_median"] < 1.5, errors
+    assert errors["axial_mm_max"] < 2.0, errors
 
 
 def test_motion_prior_follows_the_frame_spacing():
