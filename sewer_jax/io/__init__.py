@@ -9,7 +9,10 @@ from sewer_jax.io.atomic import (atomic_write_bytes, atomic_write_json, atomic_w
                                  json_text, make_folder)
 from sewer_jax.io.frames import FrameSource, PatternFrames, VideoFrames
 from sewer_jax.io.images import (
+    MosaicLayout,
+    MosaicWriter,
     encode_image,
+    mosaic_layout,
     mosaic_digest,
     mosaic_files,
     mosaic_is_whole,
@@ -33,7 +36,7 @@ from sewer_jax.io.poses import POSES_HEADER, read_poses_csv, read_truth_sections
 __all__ = [
     "FORMAT", "INSPECTION_JSON", "POSES_HEADER", "FrameSource", "Inspection", "PatternFrames",
     "VideoFrames", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "json_text",
-    "make_folder",
+    "make_folder", "MosaicLayout", "MosaicWriter", "mosaic_layout",
     "encode_image", "load_inspection", "mosaic_digest", "mosaic_files", "mosaic_is_whole",
     "read_image", "read_mosaic",
     "read_poses_csv", "read_sidecar", "read_truth_sections", "rows_per_section", "sidecar_path",

@@ -7,6 +7,7 @@ sidecar (same stem) is written *after* its image, so a sidecar marks a finished 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import re
@@ -155,6 +156,75 @@ def _section_grid(grid: WallGrid, row0: int, rows: int) -> WallGrid:
                     z0_m=float(grid.z0_m) + row0 * grid.m_per_px, theta0_deg=grid.theta0_deg)
 
 
+class MosaicWriter:
+    """Writes a map on a mosaic's grid (the mosaic itself, labels, an overlay) piece by piece
+    in the SPEC §4 layout, so a caller that makes it row by row holds one section at a time.
+
+    The pieces are ``section_rows``'s (see :func:`write_mosaic`); :meth:`write` takes them in
+    order, :meth:`finish` writes the ``stem.json`` index last. Made, it removes the files of
+    the other layout with the same stem and the old index: while the pieces are written no
+    index points to a half-replaced set. In the single-image layout the image and its sidecar
+    (which is the index) are written by :meth:`finish`.
+    """
+
+    def __init__(self, out_dir: str | PathLike, grid: WallGrid, diameter_mm: float, *,
+                 stem: str = "mosaic", section_rows: int | Sequence[int] | None = None,
+                 extra: Mapping[str, Any] | None = None):
+        self.out_dir, self.grid, self.stem = Path(out_dir), grid, stem
+        self.diameter_mm = diameter_mm
+        self.extra = dict(extra or {})
+        if clash := _RESERVED_SIDECAR_KEYS & self.extra.keys():
+            raise ValueError(f"extra must not set {', '.join(sorted(clash))}")
+        counts = _section_counts(section_rows, grid.rows)
+        self.sectioned = counts is not None
+        counts = counts or [grid.rows]
+        self.pieces = list(zip(np.cumsum([0, *counts[:-1]]).tolist(), counts))  # (row0, rows)
+        self.written: list[Path] = []
+        self._sections: list[dict] = []
+        self._single: np.ndarray | None = None
+        _remove_stale(self.out_dir, stem, keep_single=not self.sectioned,
+                      keep_sections=len(counts) if self.sectioned else 0)
+
+    @property
+    def done(self) -> int:
+        """How many pieces have been written."""
+        return len(self._sections) + (self._single is not None)
+
+    def write(self, array: np.ndarray, **own: Any) -> None:
+        """The next piece's rows; ``own`` goes to its sidecar only (over ``extra``)."""
+        if self.done == len(self.pieces):
+            raise ValueError(f"all {len(self.pieces)} pieces of {self.stem} are written")
+        row0, rows = self.pieces[self.done]
+        array = np.asarray(array)
+        _check_array(array, ".png")
+        if array.shape[:2] != (rows, self.grid.cols):
+            raise ValueError(f"piece {self.done} of {self.stem} must be {rows} x "
+                             f"{self.grid.cols}, got {array.shape}")
+        if not self.sectioned:
+            self._single = array
+            return
+        k = len(self._sections)
+        part = _section_grid(self.grid, row0, rows)
+        image = self.out_dir / _section_name(self.stem, k)
+        meta = part.to_sidecar(self.diameter_mm, **{**self.extra, **own}, section=k, row0=row0)
+        self.written += [write_image(image, array, sidecar=meta), sidecar_path(image)]
+        self._sections.append({"file": image.name, "z0_m": float(part.z0_m), "rows": rows})
+
+    def finish(self, **index_extra: Any) -> list[Path]:
+        """Write the index (with ``index_extra`` too) → every file written, the index last."""
+        if self.done != len(self.pieces):
+            raise ValueError(f"{self.stem}: {self.done} of {len(self.pieces)} pieces written")
+        index = self.grid.to_sidecar(self.diameter_mm, **self.extra, **index_extra)
+        single = self.out_dir / f"{self.stem}.png"
+        if self.sectioned:
+            self.written.append(atomic_write_json(sidecar_path(single),
+                                                  {**index, "sections": self._sections}))
+        else:
+            self.written += [write_image(single, self._single, sidecar=index),
+                             sidecar_path(single)]
+        return self.written
+
+
 def write_mosaic(out_dir: str | PathLike, array: np.ndarray, grid: WallGrid, diameter_mm: float,
                  *, stem: str = "mosaic", section_rows: int | Sequence[int] | None = None,
                  extra: Mapping[str, Any] | None = None) -> list[Path]:
@@ -166,36 +236,19 @@ def write_mosaic(out_dir: str | PathLike, array: np.ndarray, grid: WallGrid, dia
     ``stem.json`` lists them under ``"sections"``. ``section_rows`` may also list every
     section's rows (another mosaic's sections, followed exactly). Files of the other layout
     with the same stem are removed first, and the ``stem.json`` index is written last.
-    Returns every file written, in order (the index last).
+    Returns every file written, in order (the index last). (:class:`MosaicWriter` writes
+    one section at a time.)
     """
-    out_dir = Path(out_dir)
     array = np.asarray(array)
     _check_array(array, ".png")  # before any old file is removed
     if array.shape[:2] != (grid.rows, grid.cols):
         raise ValueError(f"array of shape {array.shape} does not match the grid "
                          f"({grid.rows} rows x {grid.cols} cols)")
-    extra = dict(extra or {})
-    if clash := _RESERVED_SIDECAR_KEYS & extra.keys():
-        raise ValueError(f"extra must not set {', '.join(sorted(clash))}")
-    counts = _section_counts(section_rows, grid.rows)
-    index = grid.to_sidecar(diameter_mm, **extra)
-    single = out_dir / f"{stem}.png"
-    if counts is None:
-        _remove_stale(out_dir, stem, keep_single=True, keep_sections=0)
-        return [write_image(single, array, sidecar=index), sidecar_path(single)]
-
-    _remove_stale(out_dir, stem, keep_single=False, keep_sections=len(counts))
-    written: list[Path] = []
-    sections = []
-    for k, row0 in enumerate(np.cumsum([0, *counts[:-1]]).tolist()):
-        part = _section_grid(grid, row0, counts[k])
-        image = out_dir / _section_name(stem, k)
-        meta = part.to_sidecar(diameter_mm, **extra, section=k, row0=row0)
-        written += [write_image(image, array[row0:row0 + part.rows], sidecar=meta),
-                    sidecar_path(image)]
-        sections.append({"file": image.name, "z0_m": float(part.z0_m), "rows": part.rows})
-    written.append(atomic_write_json(sidecar_path(single), {**index, "sections": sections}))
-    return written
+    writer = MosaicWriter(out_dir, grid, diameter_mm, stem=stem, section_rows=section_rows,
+                          extra=extra)
+    for row0, rows in writer.pieces:
+        writer.write(array[row0:row0 + rows])
+    return writer.finish()
 
 
 def _section_counts(section_rows: int | Sequence[int] | None, rows: int) -> list[int] | None:
@@ -237,36 +290,69 @@ def _check_shape(image: np.ndarray, grid: WallGrid, *, file: Path, meta_file: Pa
                              file=file, key=key)
 
 
-def _read_sections(index_file: Path, meta: Mapping[str, Any], grid: WallGrid, *,
-                   unchanged: bool) -> np.ndarray:
+@dataclasses.dataclass(frozen=True)
+class MosaicLayout:
+    """Where a stored mosaic's pixels are, checked but not decoded (:func:`mosaic_layout`):
+    its grid and index, and per stored image (one, or each section) the file and the rows."""
+
+    index_file: Path
+    grid: WallGrid
+    meta: dict
+    files: tuple[Path, ...]
+    pieces: tuple[tuple[int, int], ...]  # (row0, rows) of each file in the whole mosaic
+    sectioned: bool
+
+    @property
+    def section_rows(self) -> list[int] | None:
+        """Each section's rows (what maps made from it follow), or None: one image."""
+        return [rows for _, rows in self.pieces] if self.sectioned else None
+
+    def read(self, k: int, *, unchanged: bool = False) -> np.ndarray:
+        """The rows of stored image ``k`` (see :func:`read_mosaic` for ``unchanged``)."""
+        row0, rows = self.pieces[k]
+        image = read_image(self.files[k], unchanged=unchanged)
+        _check_shape(image, _section_grid(self.grid, row0, rows), file=self.files[k],
+                     meta_file=self.index_file)
+        return image
+
+
+def mosaic_layout(path_or_dir: str | PathLike, stem: str = "mosaic") -> MosaicLayout:
+    """The layout of a mosaic written by :func:`write_mosaic` (either), its index checked;
+    InputError naming the file and key where it is malformed. Nothing is decoded."""
+    index_file = _index_path(path_or_dir, stem)
+    meta = read_json_object(index_file)
+    grid = WallGrid.from_sidecar(meta, file=index_file)
+    require_number(meta, "diameter_mm", file=index_file)
+    if "sections" not in meta:
+        return MosaicLayout(index_file, grid, meta, (index_file.with_suffix(".png"),),
+                            ((0, grid.rows),), False)
     sections = meta["sections"]
     if not isinstance(sections, list) or not sections:
         raise InputError("expected a non-empty list of sections", file=index_file,
                          key="sections")
-    parts = []
+    files, pieces = [], []
     row0 = 0
     for k, entry in enumerate(sections):
         key = f"sections[{k}]"
         if not isinstance(entry, Mapping) or not isinstance(entry.get("file"), str):
             raise InputError('expected an object with a "file" name', file=index_file, key=key)
-        image_file = index_file.parent / entry["file"]
         rows = require_int(entry, "rows", file=index_file, prefix=key, positive=False)
         z0_m = require_number(entry, "z0_m", file=index_file, prefix=key, positive=False)
-        part_grid = WallGrid(rows=rows, cols=grid.cols, mm_per_px=grid.mm_per_px, z0_m=z0_m,
-                             theta0_deg=grid.theta0_deg)
         expected_z0 = float(grid.z0_m) + row0 * grid.m_per_px
-        if not math.isclose(part_grid.z0_m, expected_z0, rel_tol=0.0, abs_tol=1e-6):
-            raise InputError(f"section starts at z0_m={part_grid.z0_m!r}, but the sections "
+        if not math.isclose(z0_m, expected_z0, rel_tol=0.0, abs_tol=1e-6):
+            if files:  # the section before may hold other rows than listed: name its file
+                _check_shape(read_image(files[-1]), _section_grid(grid, *pieces[-1]),
+                             file=files[-1], meta_file=index_file)
+            raise InputError(f"section starts at z0_m={z0_m!r}, but the sections "
                              f"before it end at {expected_z0!r}", file=index_file,
                              key=f"{key}.z0_m")
-        part = read_image(image_file, unchanged=unchanged)
-        _check_shape(part, part_grid, file=image_file, meta_file=index_file)
-        parts.append(part)
-        row0 += part_grid.rows
+        files.append(index_file.parent / entry["file"])
+        pieces.append((row0, rows))
+        row0 += rows
     if row0 != grid.rows:
         raise InputError(f"sections have {row0} rows in all, but rows is {grid.rows}",
                          file=index_file, key="rows")
-    return np.concatenate(parts, axis=0)
+    return MosaicLayout(index_file, grid, meta, tuple(files), tuple(pieces), True)
 
 
 def mosaic_files(out_dir: str | PathLike, stem: str = "mosaic") -> list[Path] | None:
@@ -320,17 +406,11 @@ def read_mosaic(path_or_dir: str | PathLike, stem: str = "mosaic", *, unchanged:
     """Read a mosaic written by :func:`write_mosaic` (either layout) → ``(array, grid, meta)``.
 
     ``path_or_dir`` is the output folder (then ``stem`` picks the file), ``stem.png`` or
-    ``stem.json``. Sections are concatenated. ``unchanged=True`` keeps the stored channels
-    (use it for single-channel label maps); otherwise the result is RGB ``H×W×3``.
+    ``stem.json``. Sections are concatenated (:func:`mosaic_layout` reads them one by one).
+    ``unchanged=True`` keeps the stored channels (use it for single-channel label maps);
+    otherwise the result is RGB ``H×W×3``.
     """
-    index_file = _index_path(path_or_dir, stem)
-    meta = read_json_object(index_file)
-    grid = WallGrid.from_sidecar(meta, file=index_file)
-    require_number(meta, "diameter_mm", file=index_file)
-    if "sections" in meta:
-        array = _read_sections(index_file, meta, grid, unchanged=unchanged)
-    else:
-        image_file = index_file.with_suffix(".png")
-        array = read_image(image_file, unchanged=unchanged)
-        _check_shape(array, grid, file=image_file, meta_file=index_file)
-    return array, grid, meta
+    layout = mosaic_layout(path_or_dir, stem)
+    parts = [layout.read(k, unchanged=unchanged) for k in range(len(layout.files))]
+    array = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0)
+    return array, layout.grid, layout.meta

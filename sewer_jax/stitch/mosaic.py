@@ -331,17 +331,6 @@ def stitched_mosaic(frames: Sequence[np.ndarray], camera: FisheyeCamera, poses: 
     return mosaic, seen, plan, seams
 
 
-def _remove_other_layout(out_dir: Path, stem: str, sections: int) -> None:
-    """Before a sectioned mosaic is written: the index first (no index may point to a
-    half-replaced set), then the single image and the sections beyond ``sections``."""
-    (out_dir / f"{stem}.json").unlink(missing_ok=True)
-    (out_dir / f"{stem}.png").unlink(missing_ok=True)
-    for path in out_dir.glob(f"{stem}-*"):
-        number = path.stem[len(stem) + 1:]
-        if number.isdigit() and int(number) >= sections and path.suffix in (".png", ".json"):
-            path.unlink(missing_ok=True)
-
-
 def write_mosaic_stream(blocks: Iterable[MosaicBlock], out_dir: str | Path, grid: WallGrid,
                         diameter_mm: float, *, section_rows: int, stem: str = "mosaic",
                         extra: Mapping[str, Any] | None = None,
@@ -362,58 +351,43 @@ def write_mosaic_stream(blocks: Iterable[MosaicBlock], out_dir: str | Path, grid
     if hand_overs is not None:
         extra["frame_rows"] = hand_overs.tolist()
     rows, cols = grid.rows, grid.cols
+    writer = io.MosaicWriter(out_dir, grid, diameter_mm, stem=stem, section_rows=section_rows,
+                             extra=extra)
     seen_pixels = 0
-    if rows <= section_rows:
+    if not writer.sectioned:
         mosaic = np.zeros((rows, cols, 3), np.uint8)
         for block in blocks:
             mosaic[block.row0:block.row0 + block.rgb.shape[0]] = block.rgb
             seen_pixels += int(block.seen.sum())
         seen = seen_pixels / (rows * cols)
-        return io.write_mosaic(out_dir, mosaic, grid, diameter_mm, stem=stem,
-                               extra={**extra, "seen_fraction": seen}), seen
+        writer.write(mosaic)
+        return writer.finish(seen_fraction=seen), seen
 
-    count = math.ceil(rows / section_rows)
-    _remove_other_layout(out_dir, stem, count)
-    written: list[Path] = []
-    sections = []
     buffer = np.zeros((section_rows, cols, 3), np.uint8)
 
-    def flush(k: int) -> None:
-        row0 = k * section_rows
-        part = WallGrid(rows=min(section_rows, rows - row0), cols=cols,
-                        mm_per_px=grid.mm_per_px, z0_m=float(grid.z0_m) + row0 * grid.m_per_px,
-                        theta0_deg=grid.theta0_deg)
-        image = out_dir / f"{stem}-{k:03d}.png"
-        own = dict(extra)
+    def flush() -> None:
+        row0, part_rows = writer.pieces[writer.done]
+        own = {}
         if hand_overs is not None:  # this section's, counted from its first row
-            inside = (hand_overs >= row0) & (hand_overs < row0 + part.rows)
+            inside = (hand_overs >= row0) & (hand_overs < row0 + part_rows)
             own["frame_rows"] = (hand_overs[inside] - row0).tolist()
-        io.write_image(image, buffer[:part.rows],
-                       sidecar=part.to_sidecar(diameter_mm, **own, section=k, row0=row0))
-        written.extend([image, io.sidecar_path(image)])
-        sections.append({"file": image.name, "z0_m": float(part.z0_m), "rows": part.rows})
+        writer.write(buffer[:part_rows], **own)
         buffer[:] = 0
 
-    current = 0
     for block in blocks:
         seen_pixels += int(block.seen.sum())
         row, data = block.row0, block.rgb
         while data.shape[0]:
             k = row // section_rows
-            while current < k:  # sections the stream passed without rows (none in practice)
-                flush(current)
-                current += 1
+            while writer.done < k:  # sections the stream passed without rows (none in practice)
+                flush()
             offset = row - k * section_rows
             take = min(data.shape[0], section_rows - offset)
             buffer[offset:offset + take] = data[:take]
             row, data = row + take, data[take:]
             if offset + take == section_rows:
-                flush(current)
-                current += 1
-    while current < count:
-        flush(current)
-        current += 1
+                flush()
+    while writer.done < len(writer.pieces):
+        flush()
     seen = seen_pixels / (rows * cols)
-    index = grid.to_sidecar(diameter_mm, **extra, seen_fraction=seen, sections=sections)
-    written.append(io.atomic_write_json(out_dir / f"{stem}.json", index))
-    return written, seen
+    return writer.finish(seen_fraction=seen), seen
