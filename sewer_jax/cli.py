@@ -244,9 +244,8 @@ def cmd_segment(args) -> int:
                          progress=_progress("segment", "tiles"))
     for path in result.files:
         print(f"wrote {path}")
-    rows, cols = result.labels.shape
-    print(f"labels {rows} x {cols} px in {result.seconds:.1f} s ({result.checkpoint.name}); "
-          f"mean confidence {float(result.confidence.mean()):.3f}")
+    print(f"labels {result.grid.rows} x {result.grid.cols} px in {result.seconds:.1f} s "
+          f"({result.checkpoint.name}); mean confidence {result.mean_confidence:.3f}")
     return 0
 
 

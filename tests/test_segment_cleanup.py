@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from sewer_jax.config import ConfigError, load_config
-from sewer_jax.segment.cleanup import OpeningCleanup, absorb_into_openings, row_bands
+from sewer_jax.segment.cleanup import (OpeningCleanup, StreamedCleanup, absorb_into_openings,
+                                      row_bands)
 from sewer_jax.synth.wall.spec import CLASS_NAMES
 
 BACKGROUND, JOINT, CONNECTION, RESIDUE, CRACK, ROOT, OBSTACLE, SPALLING, SHAFT = range(9)
@@ -96,3 +97,41 @@ def test_row_bands_cover_occupied_rows_with_margin():
     assert row_bands(present, 3) == [(7, 16), (37, 44), (96, 100)]
     assert row_bands(present, 15) == [(0, 56), (84, 100)]
     assert row_bands(np.zeros(5, bool), 3) == []
+
+
+def busy_map(rows, cols, seed):
+    """Openings, patches in and beside them, speckle and long strands along the pipe (regions
+    that cross any cut), some across the seam."""
+    rng = np.random.default_rng(seed)
+    labels = np.zeros((rows, cols), np.uint8)
+    for _ in range(rows // 25):
+        centre = (int(rng.integers(0, rows)), int(rng.integers(0, cols)))
+        disc(labels, centre, int(rng.integers(5, 20)), int(rng.choice([CONNECTION, SHAFT])))
+        disc(labels, centre, int(rng.integers(2, 8)), int(rng.choice([OBSTACLE, ROOT])))
+    speckle = rng.random((rows, cols)) < 0.01
+    labels[speckle] = rng.choice([RESIDUE, CRACK, SPALLING], int(speckle.sum()))
+    for _ in range(3):  # strands along the pipe, some inside openings
+        col, top = int(rng.integers(0, cols)), int(rng.integers(0, rows // 2))
+        labels[top:top + int(rng.integers(20, rows)), col:col + 2] = RESIDUE
+    return labels
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_streamed_clean_up_is_the_whole_maps_cut_into_pieces(seed):
+    labels = busy_map(400, 90, seed)
+    cleanup = OpeningCleanup()
+    whole = cleanup(labels)
+    assert not np.array_equal(whole, labels)  # something was absorbed: a test, not a copy
+    rng = np.random.default_rng(100 + seed)
+    cuts = np.unique(rng.integers(1, 400, 12))
+    stream = StreamedCleanup(cleanup)
+    blocks = np.split(labels, cuts)
+    pieces = [stream.push(block) for block in blocks]
+    handed, pushed = (np.cumsum([len(part) for part in parts]) for parts in (pieces, blocks))
+    assert (handed < pushed).any()  # rows were held back for regions still open
+    np.testing.assert_array_equal(np.concatenate(pieces + [stream.finish()]), whole)
+    # the settled rows are final: more rows below never change them
+    settled = cleanup.settled_rows(labels[:200])
+    np.testing.assert_array_equal(cleanup(labels[:200])[:settled], whole[:settled])
+    off = StreamedCleanup(OpeningCleanup(border_fraction=0.0))
+    assert off.push(labels[:10]) is not None and len(off.push(labels[10:])) == 390

@@ -142,24 +142,53 @@ def test_segment_run_follows_the_mosaic_sections(tmp_path, segmenter):
     grid = WallGrid.for_pipe(300.0, rows=700, z0_m=1.25)
     io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=300)
     result = infer.segment_run(tmp_path, model=segmenter, batch=2)
-    assert result.labels.shape == (700, 1200) and result.checkpoint is None
+    assert result.grid == grid and result.checkpoint is None
+    expected, expected_confidence = infer.segment_mosaic(segmenter, mosaic, batch=2)
     labels, label_grid, meta = io.read_mosaic(tmp_path, "labels", unchanged=True)
-    np.testing.assert_array_equal(labels, result.labels)
+    np.testing.assert_array_equal(labels, expected)
     assert label_grid == grid and [s["rows"] for s in meta["sections"]] == [300, 300, 100]
     assert meta["classes"][4] == "crack" and (tmp_path / "labels-002.png").is_file()
+    assert result.class_pixels.tolist() == np.bincount(expected.ravel(), minlength=9).tolist()
+    assert result.mean_confidence == pytest.approx(float(expected_confidence.mean()), rel=1e-5)
     painted, _, _ = io.read_mosaic(tmp_path, "overlay")
-    np.testing.assert_array_equal(painted, infer.overlay(mosaic, result.labels))
+    np.testing.assert_array_equal(painted, infer.overlay(mosaic, expected))
     confidence, _, meta = io.read_mosaic(tmp_path, "confidence", unchanged=True)
-    np.testing.assert_allclose(confidence / 255, result.confidence, atol=0.5 / 255 + 1e-6)
+    np.testing.assert_array_equal(confidence, np.round(expected_confidence * 255))
     assert "value / 255" in meta["confidence"]
-    # A mosaic cut elsewhere, in sections of its own lengths: the maps follow them.
-    io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=[120, 300, 280])
-    infer.segment_run(tmp_path, model=segmenter, batch=2)
-    for stem in infer.OUTPUT_STEMS:
-        _, _, meta = io.read_mosaic(tmp_path, stem, unchanged=True)
-        assert [s["rows"] for s in meta["sections"]] == [120, 300, 280], stem
     with pytest.raises(ValueError, match="add up to the mosaic's 700"):
         io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=[120, 300])
+
+
+def test_segment_run_streams_sections_as_the_whole_mosaic_would_be(tmp_path, segmenter):
+    """One section in memory at a time gives the whole mosaic's maps bit for bit: sections
+    shorter than a tile's kept rows (450 here), and a clean-up whose regions cross them."""
+    mosaic = textured_mosaic(1400, seed=9)
+    grid = WallGrid.for_pipe(300.0, rows=1400)
+    cleanup = OpeningCleanup()
+    expected, expected_confidence = infer.segment_mosaic(segmenter, mosaic, batch=2)
+    cleaned = cleanup(expected)
+    # the planted test: residue patches inside connections, some across a section boundary
+    boundaries = [120, 420, 580, 1000]
+    residue, connection = 3, 2
+    crossing = [b for b in boundaries
+                if (expected[b - 3:b + 3] == residue).any() and not np.array_equal(
+                    expected[b - 40:b + 40], cleaned[b - 40:b + 40])]
+    assert crossing, "no clean-up across a section boundary: the test would prove nothing"
+    assert (expected == connection).any()
+    io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=np.diff(
+        [0, *boundaries, 1400]).tolist())
+    calls = []
+    result = infer.segment_run(tmp_path, model=segmenter, batch=2, cleanup=cleanup,
+                               progress=lambda done, total: calls.append((done, total)))
+    labels, _, meta = io.read_mosaic(tmp_path, "labels", unchanged=True)
+    np.testing.assert_array_equal(labels, cleaned)
+    assert [s["rows"] for s in meta["sections"]] == [120, 300, 160, 420, 400]
+    painted, _, _ = io.read_mosaic(tmp_path, "overlay")
+    np.testing.assert_array_equal(painted, infer.overlay(mosaic, cleaned))
+    confidence, _, _ = io.read_mosaic(tmp_path, "confidence", unchanged=True)
+    np.testing.assert_array_equal(confidence, np.round(expected_confidence * 255))
+    assert calls[-1] == (4, 4)  # every tile once, though five sections share them
+    assert meta["model"]["segmentation_s"] == round(result.seconds, 1)
 
 
 def test_a_report_refuses_labels_of_another_mosaic(tmp_path, segmenter):
@@ -179,22 +208,32 @@ def test_a_report_refuses_labels_of_another_mosaic(tmp_path, segmenter):
     assert io.mosaic_digest(tmp_path) is None
 
 
-def test_a_run_cut_short_leaves_no_outputs_of_the_last_one(tmp_path, segmenter, monkeypatch):
+@pytest.mark.parametrize("section_rows", [None, 80])
+def test_a_run_cut_short_leaves_no_outputs_of_the_last_one(tmp_path, segmenter, monkeypatch,
+                                                           section_rows):
     mosaic = textured_mosaic(200, seed=6)
-    io.write_mosaic(tmp_path, mosaic, WallGrid.for_pipe(300.0, rows=200), 300.0)
+    io.write_mosaic(tmp_path, mosaic, WallGrid.for_pipe(300.0, rows=200), 300.0,
+                    section_rows=section_rows)
     infer.segment_run(tmp_path, model=segmenter, batch=2)
     assert all((tmp_path / f"{stem}.json").is_file() for stem in infer.OUTPUT_STEMS)
-    write_mosaic = io.write_mosaic
+    write, finish = io.MosaicWriter.write, io.MosaicWriter.finish
 
-    def stopped_at_the_overlay(out_dir, array, *args, stem="mosaic", **kwargs):
-        if stem == "overlay":
-            raise KeyboardInterrupt
-        return write_mosaic(out_dir, array, *args, stem=stem, **kwargs)
+    def stopped_at_the_overlay(method):
+        def stopped(writer, *args, **kwargs):
+            # in sections: at the second section; one image is written by finish()
+            writing = writer.done == 1 if writer.sectioned else method is finish
+            if writer.stem == "overlay" and writing:
+                raise KeyboardInterrupt
+            return method(writer, *args, **kwargs)
+        return stopped
 
-    monkeypatch.setattr(io, "write_mosaic", stopped_at_the_overlay)
+    monkeypatch.setattr(io.MosaicWriter, "write", stopped_at_the_overlay(write))
+    monkeypatch.setattr(io.MosaicWriter, "finish", stopped_at_the_overlay(finish))
     with pytest.raises(KeyboardInterrupt):
         infer.segment_run(tmp_path, model=segmenter, batch=2)
-    assert (tmp_path / "labels.json").is_file()
+    # One image each: the labels are whole before the overlay starts. In sections: the
+    # indexes come after every section, so none is there.
+    assert (tmp_path / "labels.json").is_file() == (section_rows is None)
     assert not (tmp_path / "overlay.json").exists() and not (tmp_path / "confidence.json").exists()
 
 

@@ -154,7 +154,69 @@ class OpeningCleanup:
         return absorb_into_openings(labels, border_fraction=self.border_fraction,
                                     openings=self.openings, absorbable=self.absorbable)
 
+    def settled_rows(self, labels: np.ndarray) -> int:
+        """How many leading rows of ``labels`` (a map whose rows go on below) are cleaned up
+        as they will be whatever rows follow: those above the first region that reaches the
+        last row (it may grow), moved up to a row boundary no region crosses (a region is
+        decided on the whole of it). A region's border is never absorbable, so it does not
+        change either."""
+        labels = np.asarray(labels)
+        rows = len(labels)
+        ids, count = connected_objects(np.isin(labels, _class_ids(self.absorbable,
+                                                                  "absorbable")), wrap=True)
+        if count == 0:
+            return rows
+        at_row, at_col = np.nonzero(ids)
+        region = ids[at_row, at_col]
+        top = np.full(count + 1, rows)
+        bottom = np.full(count + 1, -1)
+        np.minimum.at(top, region, at_row)
+        np.maximum.at(bottom, region, at_row)
+        top, bottom = top[1:], bottom[1:]
+        growing = bottom == rows - 1
+        limit = int(top[growing].min()) if growing.any() else rows
+        # boundary b lies between rows b - 1 and b; a region crosses it if top < b <= bottom
+        spans = np.zeros(rows + 2, np.int64)
+        np.add.at(spans, top + 1, 1)
+        np.add.at(spans, bottom + 1, -1)
+        crossed = np.cumsum(spans)[:rows + 1] > 0
+        return int(np.flatnonzero(~crossed[:limit + 1])[-1])
+
     def as_record(self) -> dict:
         """What labels.json records of the step."""
         return {"absorb_border_fraction": self.border_fraction,
                 "absorb_classes": list(self.absorbable), "openings": list(self.openings)}
+
+
+class StreamedCleanup:
+    """A clean-up (:class:`OpeningCleanup`, or None: none) of a label map that arrives in row
+    blocks, handed on in row blocks: rows are held back until
+    :meth:`OpeningCleanup.settled_rows` says no later row can change them, so the pieces put
+    together are the whole map's clean-up. What is held is the rows of the regions still
+    open at the end (and one row above them), not the map."""
+
+    def __init__(self, cleanup: OpeningCleanup | None):
+        self.cleanup = cleanup if cleanup is not None and cleanup.enabled else None
+        self._held: np.ndarray | None = None
+        self._context = 0  # leading held rows already handed on (the border above)
+
+    def push(self, labels: np.ndarray) -> np.ndarray:
+        """The next rows in → the rows now final (maybe none), in order."""
+        labels = np.asarray(labels)
+        if self.cleanup is None:
+            return labels
+        held = labels if self._held is None else np.concatenate([self._held, labels])
+        settled = self.cleanup.settled_rows(held)
+        if settled <= self._context:
+            self._held = held
+            return held[:0]
+        done = self.cleanup(held)[self._context:settled]
+        self._held, self._context = held[settled - 1:], 1
+        return done
+
+    def finish(self) -> np.ndarray:
+        """The rows still held, cleaned (the map has ended)."""
+        held, self._held = self._held, None
+        if held is None:
+            return np.zeros((0, 0), np.uint8)
+        return held[self._context:] if self.cleanup is None else self.cleanup(held)[self._context:]

@@ -32,7 +32,13 @@ whatever else is in its batch).
 **Files** (:func:`segment_run`, SPEC §4–5): ``labels.png`` (class index per mosaic pixel) and
 ``overlay.png`` (the mosaic with the classes in their SPEC §5 colours, ``overlay_alpha`` over
 each labelled pixel; background untouched) and ``confidence.png`` (``round(255 · confidence)``,
-uint8, for the report), each with a SPEC §2 sidecar and in the mosaic's sections.
+uint8, for the report), each with a SPEC §2 sidecar and in the mosaic's sections. A
+sectioned mosaic is segmented **one section at a time** (two decoded at once: a tile at a
+section's edge reaches into the next), each section's maps written once final and the
+indexes last, so a 100 m pipe takes the memory of a 25 m one
+(``benchmarks/segment_memory.py``); the clean-up streams too
+(:class:`~sewer_jax.segment.cleanup.StreamedCleanup`), and the result is the whole mosaic's
+bit for bit.
 """
 
 from __future__ import annotations
@@ -40,10 +46,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
 import time
+from collections import OrderedDict
 from os import PathLike
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -51,7 +59,8 @@ import numpy as np
 
 from sewer_jax import io
 from sewer_jax.errors import InputError
-from sewer_jax.segment.cleanup import OpeningCleanup
+from sewer_jax.geometry import WallGrid
+from sewer_jax.segment.cleanup import OpeningCleanup, StreamedCleanup
 from sewer_jax.segment.data import (DEFAULT_MIN_STD, DEFAULT_WINDOW, NET_SIZE, preprocess,
                                     prefetched, resize_image)
 from sewer_jax.synth.wall.spec import CLASS_COLOURS, CLASS_NAMES
@@ -299,6 +308,34 @@ def plan_tiles(rows: int, tile_rows: int, overlap_rows: int) -> TilePlan:
     return TilePlan(rows, tile_rows, overlap_rows)
 
 
+def _tile_batches(segmenter: Segmenter, rows_of: Callable[[np.ndarray], np.ndarray],
+                  plan: TilePlan, cols: int, tiles: Sequence[int], batch: int
+                  ) -> Iterator[tuple[list[int], np.ndarray, np.ndarray]]:
+    """``(tile numbers, labels [n, stride, cols], confidence [n, stride, cols])`` per batch of
+    the ``tiles`` given, in order: each tile's kept rows. ``rows_of`` gathers mosaic rows (an
+    array's indexing, or a stored mosaic's sections); a background thread cuts and resizes
+    the next batch while the network runs."""
+    net_size = (segmenter.net_rows(plan.tile_rows, cols), segmenter.net_cols)
+    tiles = list(tiles)
+
+    def inputs():
+        for first in range(0, len(tiles), batch):
+            ks = tiles[first:first + batch]
+            cut = [resize_image(rows_of(plan.tile_row_indices(k)), net_size) for k in ks]
+            cut += cut[-1:] * (batch - len(ks))  # one static shape for the last batch too
+            yield ks, np.stack(cut)
+
+    for ks, cut in prefetched(inputs, depth=2):
+        labels, confidence = segmenter.segment_tiles(cut, (plan.tile_rows, cols),
+                                                     keep=(plan.margin, plan.stride))
+        yield ks, labels[:len(ks)], confidence[:len(ks)]
+
+
+def _check_batch(batch: int) -> None:
+    if batch < 1:
+        raise ValueError(f"batch must be at least 1, got {batch}")
+
+
 def segment_mosaic(model, mosaic_rgb: np.ndarray, *, tile_rows: int = DEFAULT_TILE_ROWS,
                    overlap_rows: int = DEFAULT_OVERLAP_ROWS, batch: int = DEFAULT_BATCH,
                    window: int = DEFAULT_WINDOW, min_std: float = DEFAULT_MIN_STD,
@@ -309,30 +346,20 @@ def segment_mosaic(model, mosaic_rgb: np.ndarray, *, tile_rows: int = DEFAULT_TI
     ``model``: a model (see :class:`Segmenter`) or a Segmenter (compiled once, reused).
     ``tile_rows``/``overlap_rows`` are mosaic rows; ``batch`` tiles go through the network at
     once. ``window``/``min_std``/``net_cols`` must be what the model was trained with.
+    (:func:`segment_run` does the same for a stored mosaic, one section in memory at a time.)
     """
     mosaic_rgb = np.asarray(mosaic_rgb)
     if mosaic_rgb.ndim != 3 or mosaic_rgb.shape[2] != 3 or mosaic_rgb.dtype != np.uint8:
         raise ValueError(f"expected a uint8 RGB mosaic [R, C, 3], got {mosaic_rgb.shape} "
                          f"{mosaic_rgb.dtype}")
-    if batch < 1:
-        raise ValueError(f"batch must be at least 1, got {batch}")
+    _check_batch(batch)
     segmenter = as_segmenter(model, window=window, min_std=min_std, net_cols=net_cols)
     rows, cols = mosaic_rgb.shape[:2]
     plan = plan_tiles(rows, tile_rows, overlap_rows)
-    net_size = (segmenter.net_rows(tile_rows, cols), segmenter.net_cols)
     labels = np.empty((plan.count * plan.stride, cols), np.uint8)
     confidence = np.empty((plan.count * plan.stride, cols), np.float32)
-
-    def tile_batches():
-        for first in range(0, plan.count, batch):
-            ks = list(range(first, min(first + batch, plan.count)))
-            tiles = [resize_image(mosaic_rgb[plan.tile_row_indices(k)], net_size) for k in ks]
-            tiles += tiles[-1:] * (batch - len(ks))  # one static shape for the last batch too
-            yield ks, np.stack(tiles)
-
-    for ks, tiles in prefetched(tile_batches, depth=2):
-        tile_labels, tile_confidence = segmenter.segment_tiles(
-            tiles, (tile_rows, cols), keep=(plan.margin, plan.stride))
+    for ks, tile_labels, tile_confidence in _tile_batches(
+            segmenter, mosaic_rgb.__getitem__, plan, cols, range(plan.count), batch):
         for i, k in enumerate(ks):
             labels[k * plan.stride:(k + 1) * plan.stride] = tile_labels[i]
             confidence[k * plan.stride:(k + 1) * plan.stride] = tile_confidence[i]
@@ -358,8 +385,9 @@ def overlay(mosaic_rgb: np.ndarray, labels: np.ndarray, alpha: float = DEFAULT_O
 
 @dataclasses.dataclass(frozen=True)
 class SegmentResult:
-    labels: np.ndarray          # uint8 [R, C]
-    confidence: np.ndarray      # float32 [R, C]
+    grid: WallGrid              # the mosaic's (and the maps') grid
+    class_pixels: np.ndarray    # int64 [classes]: pixels written with each label
+    mean_confidence: float      # the network's, over every pixel
     files: list[Path]
     checkpoint: Path | None     # None: a model was passed in
     seconds: float              # segmentation alone (no file reading or writing)
@@ -375,13 +403,37 @@ def model_summary(checkpoint: Path | None, meta: dict, seconds: float) -> dict:
     return {key: value for key, value in summary.items() if value is not None}
 
 
-def _section_rows(meta: dict) -> list[int] | None:
-    """The mosaic's own sections' rows, which the maps made from it follow (SPEC §4)."""
-    sections = meta.get("sections")
-    return [int(section["rows"]) for section in sections] if sections else None
-
-
 OUTPUT_STEMS = ("labels", "overlay", "confidence")  # what segment_run writes
+
+
+class _SectionRows:
+    """Rows of a stored mosaic by index, its sections decoded when first asked for and the
+    ``keep`` most recent held: a tile at a section's edge reaches into its neighbour, and
+    the overlay of a section is drawn once its labels are final."""
+
+    def __init__(self, layout: io.MosaicLayout, keep: int = 2):
+        self.layout, self.keep = layout, keep
+        self._starts = np.array([row0 for row0, _ in layout.pieces])
+        self._held: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()  # the tile thread and the overlay both read
+
+    def section(self, k: int) -> np.ndarray:
+        with self._lock:
+            if k not in self._held:
+                self._held[k] = self.layout.read(k)
+                while len(self._held) > self.keep:
+                    self._held.popitem(last=False)
+            self._held.move_to_end(k)
+            return self._held[k]
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        rows = np.asarray(rows)
+        owner = np.searchsorted(self._starts, rows, side="right") - 1
+        out = np.empty((rows.size, self.layout.grid.cols, 3), np.uint8)
+        for k in np.unique(owner):
+            here = owner == k
+            out[here] = self.section(int(k))[rows[here] - self._starts[k]]
+        return out
 
 
 def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = None, *,
@@ -396,40 +448,100 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     ``checkpoint``, else the shipped checkpoint. ``cleanup``
     (:class:`~sewer_jax.segment.cleanup.OpeningCleanup`) turns the network's labels into the
     written ones; the confidence stays the network's, for the class it chose.
+
+    A sectioned mosaic is segmented one section at a time, so memory holds two sections, not
+    the pipe: the tiles are :func:`segment_mosaic`'s (a tile across a section boundary is
+    computed once), and so are the labels, overlay and confidence, bit for bit. Each
+    section's maps are written as soon as they are final; the three indexes come last.
     """
     run_dir = Path(run_dir)
+    _check_batch(batch)
     made_from = io.mosaic_digest(run_dir)  # report.html checks its labels are of this mosaic
-    mosaic, grid, meta = io.read_mosaic(run_dir)
+    layout = io.mosaic_layout(run_dir)
+    grid, meta = layout.grid, layout.meta
     if model is None:
         model, model_meta, checkpoint = load_segmenter(checkpoint)
     else:
         model_meta, checkpoint = {}, None
-    started = time.perf_counter()
-    labels, confidence = segment_mosaic(model, mosaic, tile_rows=tile_rows,
-                                        overlap_rows=overlap_rows, batch=batch,
-                                        progress=progress)
-    if cleanup is not None:
-        labels = cleanup(labels)
-    seconds = time.perf_counter() - started
-    diameter_mm = float(meta["diameter_mm"])
-    section_rows = _section_rows(meta)
+    segmenter = as_segmenter(model)
+    plan = plan_tiles(grid.rows, tile_rows, overlap_rows)
+    rows_of = _SectionRows(layout)
     about = {"classes": list(CLASS_NAMES), "colours": CLASS_COLOURS.tolist(),
              "checkpoint": None if checkpoint is None else str(checkpoint),
-             "model": model_summary(checkpoint, model_meta, seconds),
              "cleanup": None if cleanup is None else cleanup.as_record(),
              "mosaic_sha256": made_from}
-
-    def write(stem: str, array: np.ndarray, **extra) -> list[Path]:
-        return io.write_mosaic(run_dir, array, grid, diameter_mm, stem=stem,
-                               section_rows=section_rows, extra={**about, **extra})
-
-    # The three are one result: a run cut short between them must not leave the new labels
-    # beside the last run's confidence, so every old index goes before the first new file.
+    # The three are one result: a run cut short must not leave new maps beside the last run's
+    # others, so every old index goes before the first new file, and the new ones come last.
     for stem in OUTPUT_STEMS:
         (run_dir / f"{stem}.json").unlink(missing_ok=True)
-    files = write("labels", labels)
-    files += write("overlay", overlay(mosaic, labels, overlay_alpha), overlay_alpha=overlay_alpha)
-    files += write("confidence", np.round(confidence * 255).astype(np.uint8),
-                   confidence="softmax probability of the network's own label (before the "
-                              "clean-up; labels.json's cleanup) = value / 255")
-    return SegmentResult(labels, confidence, files, checkpoint, seconds)
+    notes = {"labels": {}, "overlay": {"overlay_alpha": overlay_alpha},
+             "confidence": {"confidence": "softmax probability of the network's own label "
+                                          "(before the clean-up; labels.json's cleanup) = "
+                                          "value / 255"}}
+    writers = {stem: io.MosaicWriter(run_dir, grid, float(meta["diameter_mm"]), stem=stem,
+                                     section_rows=layout.section_rows,
+                                     extra={**about, **notes[stem]})
+               for stem in OUTPUT_STEMS}
+    clean = StreamedCleanup(cleanup)
+    class_pixels = np.zeros(len(CLASS_NAMES), np.int64)
+    final: list[np.ndarray] = []  # cleaned label rows not yet written
+    seconds, confidence_sum, tiles_done = 0.0, 0.0, 0
+    carried: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # a tile shared with the last section
+
+    def write_final(labels: np.ndarray) -> None:
+        if len(labels):
+            final.append(labels)
+        while writers["labels"].done < len(layout.pieces):
+            k = writers["labels"].done
+            rows = layout.pieces[k][1]
+            if sum(len(part) for part in final) < rows:
+                return
+            joined = np.concatenate(final)
+            final[:] = [joined[rows:]]
+            class_pixels[:] += np.bincount(joined[:rows].ravel(),
+                                           minlength=256)[:len(CLASS_NAMES)]
+            writers["labels"].write(joined[:rows])
+            writers["overlay"].write(overlay(rows_of.section(k), joined[:rows], overlay_alpha))
+
+    for row0, rows in layout.pieces:
+        started = time.perf_counter()
+        labels = np.empty((rows, grid.cols), np.uint8)
+        confidence = np.empty((rows, grid.cols), np.uint8)
+        first, last = row0 // plan.stride, (row0 + rows - 1) // plan.stride
+
+        def place(k: int, tile_labels: np.ndarray, tile_confidence: np.ndarray) -> None:
+            nonlocal confidence_sum
+            start, stop = max(k * plan.stride, row0), min((k + 1) * plan.stride, row0 + rows)
+            own = slice(start - k * plan.stride, stop - k * plan.stride)
+            labels[start - row0:stop - row0] = tile_labels[own]
+            confidence[start - row0:stop - row0] = np.round(tile_confidence[own] * 255)
+            confidence_sum += float(tile_confidence[own].sum(dtype=np.float64))
+
+        for k, (tile_labels, tile_confidence) in carried.items():
+            place(k, tile_labels, tile_confidence)
+        todo = [k for k in range(first, last + 1) if k not in carried]
+        # a section shorter than a tile's kept rows: the tile reaches past it too
+        carried = {k: tile for k, tile in carried.items()
+                   if (k + 1) * plan.stride > row0 + rows}
+        for ks, tile_labels, tile_confidence in _tile_batches(segmenter, rows_of, plan,
+                                                              grid.cols, todo, batch):
+            for i, k in enumerate(ks):
+                place(k, tile_labels[i], tile_confidence[i])
+                if k == last and (k + 1) * plan.stride > row0 + rows:  # reaches the next
+                    carried[k] = (tile_labels[i], tile_confidence[i])
+            tiles_done += len(ks)
+            if progress is not None:
+                progress(tiles_done, plan.count)
+        done = clean.push(labels)
+        seconds += time.perf_counter() - started
+        writers["confidence"].write(confidence)
+        write_final(done)
+    started = time.perf_counter()
+    rest = clean.finish()
+    seconds += time.perf_counter() - started
+    write_final(rest)
+    files = []
+    for stem in OUTPUT_STEMS:
+        files += writers[stem].finish(model=model_summary(checkpoint, model_meta, seconds))
+    return SegmentResult(grid, class_pixels, confidence_sum / (grid.rows * grid.cols), files,
+                         checkpoint, seconds)
