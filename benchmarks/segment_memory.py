@@ -5,6 +5,8 @@ array (:func:`sewer_jax.segment.infer.segment_mosaic`), clean it up and write th
 (what ``segment_run`` did before session 30). Here both run on the same stored DN300 mosaics
 (1200 columns, 25 m sections as ``sewer-jax unroll`` writes them, a smooth random texture),
 each length and method in its own process, so its peak memory (VmHWM) is that run's alone.
+A third process then runs ``report`` on the maps (observations and report.html), the stage
+after segmentation, which reads the whole mosaic, labels and confidence.
 
 The network is a per-pixel linear map (9 classes, about 3 % of the pixels not background),
 not the FRRN: the pipeline around it (tiles, resize, normalisation, logits interpolated
@@ -32,7 +34,7 @@ from common import run_child, write_results
 DIAMETER_MM = 300.0
 COLS = 1200
 SECTION_M = 25.0
-METHODS = ("streamed", "whole")
+METHODS = ("streamed", "whole", "report")
 BACKGROUND_BIAS = 3.5
 
 
@@ -115,8 +117,11 @@ def measure(run_dir: str, method: str) -> dict:
     started = time.perf_counter()
     if method == "streamed":
         infer.segment_run(run_dir, model=segmenter, cleanup=cleanup)
-    else:
+    elif method == "whole":
         segment_whole(run_dir, segmenter, cleanup)
+    else:  # the next stage, on those maps: observations and report.html
+        from sewer_jax.report.run import report_run
+        report_run(run_dir)
     seconds = time.perf_counter() - started
     layout = io.mosaic_layout(run_dir)
     return {"method": method, "rows": layout.grid.rows, "sections": len(layout.files),

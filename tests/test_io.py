@@ -382,6 +382,9 @@ class TestMosaic:
         raises_input(edited(lambda m: m["sections"][0].pop("file")), "mosaic.json",
                      "sections[0]")
         index.write_text(original)
+        cv2.imwrite(str(tmp_path / "mosaic-001.png"), image[10:20, :, 0])  # grey, not RGB
+        raises_input(lambda: sio.read_mosaic(tmp_path, unchanged=True), "mosaic-001.png",
+                     "section holds")
         (tmp_path / "mosaic-002.png").unlink()
         raises_input(lambda: sio.read_mosaic(tmp_path), "mosaic-002.png", "file not found")
 

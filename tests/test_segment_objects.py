@@ -187,3 +187,19 @@ def test_each_chunk_has_its_walls_scale(tmp_path):
     with pytest.raises(InputError) as err:
         broken.mm_per_px(0)
     assert err.value.key == "walls.val[0].mm_per_px"
+
+
+@pytest.mark.parametrize("threshold", [0.53, 0.56])
+def test_long_maps_are_cleaned_in_row_blocks_as_in_one_piece(monkeypatch, threshold):
+    """The morphology runs on blocks of rows with their reach of context (bounded memory on
+    a 100 m map): the objects are those of the map in one piece, across the seam too."""
+    from sewer_jax.segment import objects
+
+    rng = np.random.default_rng(0)
+    mask = cv2.GaussianBlur(rng.random((1500, 200)).astype(np.float32), (0, 0), 3) > threshold
+    rule = ObjectRule(opening_px=3, closing_px=5, group_px=6, min_area_px=10)
+    whole, count = class_objects(mask, rule)
+    monkeypatch.setattr(objects, "_BLOCK_ROWS", 97)
+    blocked, blocked_count = class_objects(mask, rule)
+    assert count > 20 and blocked_count == count
+    np.testing.assert_array_equal(blocked, whole)

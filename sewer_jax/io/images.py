@@ -411,6 +411,18 @@ def read_mosaic(path_or_dir: str | PathLike, stem: str = "mosaic", *, unchanged:
     otherwise the result is RGB ``H×W×3``.
     """
     layout = mosaic_layout(path_or_dir, stem)
-    parts = [layout.read(k, unchanged=unchanged) for k in range(len(layout.files))]
-    array = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0)
+    array = layout.read(0, unchanged=unchanged)
+    if len(layout.files) > 1:  # filled section by section: one whole copy, not two
+        first = array
+        array = np.empty((layout.grid.rows, *first.shape[1:]), first.dtype)
+        array[:len(first)] = first
+        del first
+        for k in range(1, len(layout.files)):
+            part = layout.read(k, unchanged=unchanged)
+            if part.shape[1:] != array.shape[1:] or part.dtype != array.dtype:
+                raise InputError(f"section holds {part.dtype} {part.shape[1:]} pixels, the "
+                                 f"first {array.dtype} {array.shape[1:]}",
+                                 file=layout.files[k])
+            row0, rows = layout.pieces[k]
+            array[row0:row0 + rows] = part
     return array, layout.grid, layout.meta

@@ -43,7 +43,11 @@ problem with no good array formulation); everything per pixel is vectorised. Eac
 processed only in the row bands it occupies (a long pipe is mostly background for every
 class; bands further apart than the clean-up and grouping reach are independent), so Python
 loops run over bands and objects, never over pixels. A crack's width is its area over its
-skeleton length (``skimage.morphology.skeletonize``).
+skeleton length (``skimage.morphology.skeletonize``). A band can be the whole pipe (specks of
+a class everywhere), so the morphology runs in blocks of rows with their reach of context, the
+component ids are relabelled and counted block by block, and a stored confidence map stays
+8-bit until an object's pixels are gathered: whole-map int64 and float copies of a 100 m map
+are gigabytes (``benchmarks/segment_memory.py``).
 """
 
 from __future__ import annotations
@@ -214,7 +218,7 @@ def _objects_of_class(class_index: int, labels: np.ndarray, confidence: np.ndarr
         order = np.argsort(object_of, kind="stable")
         rows, cols_, object_of = rows[order] + r0, cols_[order], object_of[order]
         bounds = np.searchsorted(object_of, np.arange(1, count + 2))
-        conf = None if confidence is None else confidence[rows, cols_]
+        conf = None if confidence is None else as_probability(confidence[rows, cols_])
         for k in range(count):
             lo, hi = bounds[k], bounds[k + 1]
             object_conf = None if conf is None else conf[lo:hi]
@@ -233,6 +237,15 @@ def report_config(config: Config | ReportConfig | None) -> ReportConfig:
     return config.report if isinstance(config, Config) else config
 
 
+def as_probability(confidence: np.ndarray) -> np.ndarray:
+    """Float32 confidence in [0, 1]: a stored map's integers (``confidence.png``: value over
+    the type's largest) scaled, floats as they are."""
+    confidence = np.asarray(confidence)
+    if np.issubdtype(confidence.dtype, np.integer):
+        return confidence.astype(np.float32) / np.float32(np.iinfo(confidence.dtype).max)
+    return confidence.astype(np.float32, copy=False)
+
+
 def _check_inputs(labels: np.ndarray, confidence: np.ndarray | None, grid: WallGrid) -> None:
     if labels.ndim != 2 or labels.dtype != np.uint8:
         raise ValueError(f"labels must be a uint8 [rows, cols] map, got {labels.dtype} "
@@ -243,6 +256,8 @@ def _check_inputs(labels: np.ndarray, confidence: np.ndarray | None, grid: WallG
     if confidence is not None and confidence.shape != labels.shape:
         raise ValueError(f"confidence of shape {confidence.shape} does not match the labels "
                          f"{labels.shape}")
+    if confidence is not None and np.issubdtype(confidence.dtype, np.unsignedinteger):
+        return  # a stored map: in range by its type
     if confidence is not None and not np.all((confidence >= 0.0) & (confidence <= 1.0)):
         raise ValueError("confidence must be a probability in [0, 1] at every pixel (no NaN); "
                          f"got values from {np.nanmin(confidence)!r} to "
@@ -290,7 +305,8 @@ def extract_observations(labels: np.ndarray, confidence: np.ndarray | None, grid
 
     Args:
         labels: ``uint8 [rows, cols]`` class per pixel on ``grid`` (255 = not annotated).
-        confidence: ``float [rows, cols]`` segmentation confidence in ``[0, 1]``, or None.
+        confidence: ``float [rows, cols]`` segmentation confidence in ``[0, 1]``, or the
+            stored ``uint8``/``uint16`` map (value over the type's largest), or None.
         grid: the label map's wall grid (e.g. from :func:`sewer_jax.io.read_mosaic`).
         config: the ``report`` section (or the whole :class:`~sewer_jax.config.Config`).
 
@@ -315,7 +331,10 @@ def split_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: 
     the pipe. Without ``confidence`` nothing is unsure. Flags such as ``at_joint`` are read
     against every object, the unsure ones included."""
     labels = np.asarray(labels)
-    confidence = None if confidence is None else np.asarray(confidence, np.float32)
+    if confidence is not None:
+        confidence = np.asarray(confidence)
+        if not np.issubdtype(confidence.dtype, np.unsignedinteger):
+            confidence = confidence.astype(np.float32, copy=False)
     _check_inputs(labels, confidence, grid)
     cfg = report_config(config)
     measured = [m for index in range(1, len(CLASS_NAMES))

@@ -77,11 +77,12 @@ def read_labels(run_dir: Path, grid: WallGrid) -> np.ndarray:
 
 
 def read_confidence(run_dir: Path, grid: WallGrid) -> np.ndarray | None:
-    """``confidence.png`` scaled to ``[0, 1]``, or None when the run has none."""
+    """``confidence.png`` as stored (8- or 16-bit, value over the type's largest), which the
+    observations take as it is (a float copy of a 100 m map would be 0.6 GB), or None when
+    the run has none."""
     if not (run_dir / "confidence.json").is_file():
         return None
-    raw = _read_map(run_dir, "confidence", grid)
-    return raw.astype(np.float32) / float(np.iinfo(raw.dtype).max)
+    return _read_map(run_dir, "confidence", grid)
 
 
 def _summary(run_dir: Path, grid: WallGrid, meta: Mapping[str, Any],

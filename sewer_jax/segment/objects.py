@@ -93,13 +93,25 @@ def _square(size: int) -> np.ndarray:
     return np.ones((size, size), np.uint8)
 
 
+_BLOCK_ROWS = 8192  # rows a morphology step takes at once (plus its reach above and below)
+
+
 def _wrap_padded(mask: np.ndarray, pad: int,
                  operation: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
     """``operation`` on ``mask`` padded by ``pad`` columns of wrap-around and ``pad`` rows of
-    background (nothing lies beyond the map's ends), cropped back."""
-    padded = np.pad(mask.astype(np.uint8), ((0, 0), (pad, pad)), mode="wrap")
-    padded = np.pad(padded, ((pad, pad), (0, 0)))
-    return operation(padded)[pad:-pad, pad:-pad].astype(bool)
+    background (nothing lies beyond the map's ends), cropped back. ``operation`` reaches at
+    most ``pad`` rows, so it runs on blocks of rows with that much real context (a 100 m map
+    in one piece would take several whole-map copies)."""
+    rows = len(mask)
+    out = np.empty(mask.shape, bool)
+    for row0 in range(0, rows, _BLOCK_ROWS):
+        row1 = min(rows, row0 + _BLOCK_ROWS)
+        above, below = min(pad, row0), min(pad, rows - row1)
+        block = mask[row0 - above:row1 + below].astype(np.uint8)
+        block = np.pad(block, ((0, 0), (pad, pad)), mode="wrap")
+        block = np.pad(block, ((pad - above, pad - below), (0, 0)))
+        out[row0:row1] = operation(block)[pad:pad + row1 - row0, pad:-pad]
+    return out
 
 
 def clean_mask(mask: np.ndarray, *, opening_px: int, closing_px: int) -> np.ndarray:
@@ -126,6 +138,31 @@ def grouping_mask(mask: np.ndarray, group_px: int) -> np.ndarray:
         return mask.astype(bool)
     element = _square(2 * group_px + 1)
     return _wrap_padded(mask, group_px + 1, lambda image: cv2.dilate(image, element))
+
+
+_RELABEL_ROWS = 4096
+
+
+def relabel(ids: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """``table[ids]`` written into ``ids`` (int32) block by block: on a 100 m map one gather
+    would make an int64 copy of 1.2 GB."""
+    table = np.asarray(table).astype(np.int32)
+    for row0 in range(0, len(ids), _RELABEL_ROWS):
+        block = ids[row0:row0 + _RELABEL_ROWS]
+        block[...] = table[block]
+    return ids
+
+
+def object_areas(ids: np.ndarray, count: int, weights: np.ndarray | None = None) -> np.ndarray:
+    """``bincount`` of ``ids`` (``[0..count]``), block by block: NumPy's takes an int64 copy
+    of its input, 1.2 GB for a 100 m map. With ``weights`` (same shape), their sums."""
+    total = np.zeros(count + 1, np.int64 if weights is None else np.float64)
+    for row0 in range(0, len(ids), _RELABEL_ROWS):
+        block = ids[row0:row0 + _RELABEL_ROWS].ravel()
+        extra = None if weights is None else np.asarray(
+            weights[row0:row0 + _RELABEL_ROWS], np.float64).ravel()
+        total += np.bincount(block, weights=extra, minlength=count + 1)
+    return total
 
 
 def connected_objects(mask: np.ndarray, *, wrap: bool = True) -> tuple[np.ndarray, int]:
@@ -160,7 +197,7 @@ def connected_objects(mask: np.ndarray, *, wrap: bool = True) -> tuple[np.ndarra
             parent[max(ra, rb)] = min(ra, rb)
     roots = np.array([root(i) for i in range(count + 1)])
     _, compact = np.unique(roots, return_inverse=True)  # root 0 (none) stays 0
-    return compact[ids].astype(np.int32), int(compact.max())
+    return relabel(ids, compact), int(compact.max())
 
 
 def sure_enough(total, area, minimum: float):
@@ -177,13 +214,12 @@ def class_objects(mask: np.ndarray, rule: ObjectRule, confidence: np.ndarray | N
     ``rule.min_confidence`` to each object's mean; without it no object is too unsure."""
     kept = clean_mask(mask, opening_px=rule.opening_px, closing_px=rule.closing_px)
     ids, count = connected_objects(grouping_mask(kept, rule.group_px), wrap=True)
-    ids = np.where(kept, ids, 0)
-    area = np.bincount(ids.ravel(), minlength=count + 1)
+    ids[~kept] = 0  # the grouping's dilation is not the object
+    area = object_areas(ids, count)
     chosen = (area >= max(rule.min_area_px, 1)) & (np.arange(count + 1) > 0)
     if confidence is not None and rule.min_confidence > 0:
-        total = np.bincount(ids.ravel(), weights=np.asarray(confidence, np.float64).ravel(),
-                            minlength=count + 1)
+        total = object_areas(ids, count, weights=confidence)
         chosen &= sure_enough(total, area, rule.min_confidence)
     renumber = np.zeros(count + 1, np.int32)
     renumber[chosen] = np.arange(1, int(chosen.sum()) + 1)
-    return renumber[ids], int(chosen.sum())
+    return relabel(ids, renumber), int(chosen.sum())
