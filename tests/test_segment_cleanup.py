@@ -125,6 +125,7 @@ def test_the_streamed_clean_up_is_the_whole_maps_cut_into_pieces(seed):
     rng = np.random.default_rng(100 + seed)
     cuts = np.unique(rng.integers(1, 400, 12))
     stream = StreamedCleanup(cleanup)
+    assert stream.push(labels[:0]).shape == (0, 90)  # nothing in, nothing out
     blocks = np.split(labels, cuts)
     pieces = [stream.push(block) for block in blocks]
     handed, pushed = (np.cumsum([len(part) for part in parts]) for parts in (pieces, blocks))
@@ -134,4 +135,6 @@ def test_the_streamed_clean_up_is_the_whole_maps_cut_into_pieces(seed):
     settled = cleanup.settled_rows(labels[:200])
     np.testing.assert_array_equal(cleanup(labels[:200])[:settled], whole[:settled])
     off = StreamedCleanup(OpeningCleanup(border_fraction=0.0))
-    assert off.push(labels[:10]) is not None and len(off.push(labels[10:])) == 390
+    pieces = [off.push(labels[:10]), off.push(labels[10:]), off.finish()]
+    np.testing.assert_array_equal(np.concatenate(pieces), labels)
+    assert StreamedCleanup(None).finish().shape[0] == 0

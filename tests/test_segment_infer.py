@@ -177,9 +177,22 @@ def test_segment_run_streams_sections_as_the_whole_mosaic_would_be(tmp_path, seg
     assert (expected == connection).any()
     io.write_mosaic(tmp_path, mosaic, grid, 300.0, section_rows=np.diff(
         [0, *boundaries, 1400]).tolist())
-    calls = []
-    result = infer.segment_run(tmp_path, model=segmenter, batch=2, cleanup=cleanup,
-                               progress=lambda done, total: calls.append((done, total)))
+    calls, batches = [], []
+    segment_tiles = segmenter.segment_tiles
+
+    def recorded(tiles, *args, **kwargs):
+        batches.append(tiles.sum(axis=(1, 2, 3)).tolist())
+        return segment_tiles(tiles, *args, **kwargs)
+
+    segmenter.segment_tiles = recorded
+    try:
+        infer.segment_mosaic(segmenter, mosaic, batch=2)
+        whole_batches, batches[:] = batches[:], []
+        result = infer.segment_run(tmp_path, model=segmenter, batch=2, cleanup=cleanup,
+                                   progress=lambda done, total: calls.append((done, total)))
+    finally:
+        del segmenter.segment_tiles
+    assert batches == whole_batches  # the same tiles in the same batches, each once
     labels, _, meta = io.read_mosaic(tmp_path, "labels", unchanged=True)
     np.testing.assert_array_equal(labels, cleaned)
     assert [s["rows"] for s in meta["sections"]] == [120, 300, 160, 420, 400]
@@ -189,6 +202,26 @@ def test_segment_run_streams_sections_as_the_whole_mosaic_would_be(tmp_path, seg
     np.testing.assert_array_equal(confidence, np.round(expected_confidence * 255))
     assert calls[-1] == (4, 4)  # every tile once, though five sections share them
     assert meta["model"]["segmentation_s"] == round(result.seconds, 1)
+
+
+def test_a_bad_section_is_found_before_the_last_maps_are_replaced(tmp_path, segmenter):
+    mosaic = textured_mosaic(300, seed=3)
+    io.write_mosaic(tmp_path, mosaic, WallGrid.for_pipe(300.0, rows=300), 300.0,
+                    section_rows=100)
+    infer.segment_run(tmp_path, model=segmenter, batch=2)
+    before = {path.name: path.read_bytes() for path in tmp_path.iterdir()}
+    (tmp_path / "mosaic-002.png").write_bytes(b"not an image")
+    with pytest.raises(InputError, match="mosaic-002.png"):
+        infer.segment_run(tmp_path, model=segmenter, batch=2)
+    (tmp_path / "mosaic-002.png").unlink()
+    with pytest.raises(InputError, match="mosaic-002.png.*file not found"):
+        infer.segment_run(tmp_path, model=segmenter, batch=2)
+    cv2.imwrite(str(tmp_path / "mosaic-002.png"), mosaic[:90, :, ::-1])  # rows missing
+    with pytest.raises(InputError, match="mosaic-002.png.*90 rows"):
+        infer.segment_run(tmp_path, model=segmenter, batch=2)
+    after = {path.name: path.read_bytes() for path in tmp_path.iterdir()}
+    assert {name: data for name, data in after.items() if not name.startswith("mosaic-002")} \
+        == {name: data for name, data in before.items() if not name.startswith("mosaic-002")}
 
 
 def test_a_report_refuses_labels_of_another_mosaic(tmp_path, segmenter):

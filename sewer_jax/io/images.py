@@ -307,6 +307,21 @@ class MosaicLayout:
         """Each section's rows (what maps made from it follow), or None: one image."""
         return [rows for _, rows in self.pieces] if self.sectioned else None
 
+    def check_files(self) -> None:
+        """Every stored image is there with the rows and columns the index gives (a PNG's
+        header is read, any other format decoded); InputError naming the file otherwise. A
+        caller about to replace what was made from the mosaic finds a bad section first."""
+        for k, (file, (row0, rows)) in enumerate(zip(self.files, self.pieces)):
+            size = _png_size(file)
+            if size is None:
+                self.read(k)
+                continue
+            for key, actual, expected in (("rows", size[1], rows), ("cols", size[0],
+                                                                    self.grid.cols)):
+                if actual != expected:
+                    raise InputError(f"image has {actual} {key} but {self.index_file.name} "
+                                     f"says {expected}", file=file, key=key)
+
     def read(self, k: int, *, unchanged: bool = False) -> np.ndarray:
         """The rows of stored image ``k`` (see :func:`read_mosaic` for ``unchanged``)."""
         row0, rows = self.pieces[k]
@@ -314,6 +329,23 @@ class MosaicLayout:
         _check_shape(image, _section_grid(self.grid, row0, rows), file=self.files[k],
                      meta_file=self.index_file)
         return image
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG's header, None if the file is no PNG."""
+    try:
+        with open(path, "rb") as file:
+            head = file.read(24)
+    except FileNotFoundError:
+        raise InputError("file not found", file=path) from None
+    except OSError as err:
+        raise InputError(f"cannot read: {err.strerror or err}", file=path) from None
+    if head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
 def mosaic_layout(path_or_dir: str | PathLike, stem: str = "mosaic") -> MosaicLayout:
@@ -336,7 +368,7 @@ def mosaic_layout(path_or_dir: str | PathLike, stem: str = "mosaic") -> MosaicLa
         key = f"sections[{k}]"
         if not isinstance(entry, Mapping) or not isinstance(entry.get("file"), str):
             raise InputError('expected an object with a "file" name', file=index_file, key=key)
-        rows = require_int(entry, "rows", file=index_file, prefix=key, positive=False)
+        rows = require_int(entry, "rows", file=index_file, prefix=key)
         z0_m = require_number(entry, "z0_m", file=index_file, prefix=key, positive=False)
         expected_z0 = float(grid.z0_m) + row0 * grid.m_per_px
         if not math.isclose(z0_m, expected_z0, rel_tol=0.0, abs_tol=1e-6):

@@ -199,11 +199,17 @@ class StreamedCleanup:
         self.cleanup = cleanup if cleanup is not None and cleanup.enabled else None
         self._held: np.ndarray | None = None
         self._context = 0  # leading held rows already handed on (the border above)
+        self._cols = 0
+
+    def _nothing(self) -> np.ndarray:
+        return np.zeros((0, self._cols), np.uint8)
 
     def push(self, labels: np.ndarray) -> np.ndarray:
         """The next rows in → the rows now final (maybe none), in order."""
         labels = np.asarray(labels)
-        if self.cleanup is None:
+        if labels.ndim == 2:
+            self._cols = labels.shape[1]
+        if self.cleanup is None or len(labels) == 0:
             return labels
         held = labels if self._held is None else np.concatenate([self._held, labels])
         settled = self.cleanup.settled_rows(held)
@@ -218,5 +224,5 @@ class StreamedCleanup:
         """The rows still held, cleaned (the map has ended)."""
         held, self._held = self._held, None
         if held is None:
-            return np.zeros((0, 0), np.uint8)
-        return held[self._context:] if self.cleanup is None else self.cleanup(held)[self._context:]
+            return self._nothing()
+        return self.cleanup(held)[self._context:]

@@ -37,8 +37,9 @@ sectioned mosaic is segmented **one section at a time** (two decoded at once: a 
 section's edge reaches into the next), each section's maps written once final and the
 indexes last, so a 100 m pipe takes the memory of a 25 m one
 (``benchmarks/segment_memory.py``); the clean-up streams too
-(:class:`~sewer_jax.segment.cleanup.StreamedCleanup`), and the result is the whole mosaic's
-bit for bit.
+(:class:`~sewer_jax.segment.cleanup.StreamedCleanup`; only a region of absorbable classes
+still open at a section's end holds its rows back, so a defect running the whole pipe's
+length is held whole), and the result is the whole mosaic's bit for bit.
 """
 
 from __future__ import annotations
@@ -390,7 +391,7 @@ class SegmentResult:
     mean_confidence: float      # the network's, over every pixel
     files: list[Path]
     checkpoint: Path | None     # None: a model was passed in
-    seconds: float              # segmentation alone (no file reading or writing)
+    seconds: float              # segmentation, the sections' decoding included (no writing)
 
 
 def model_summary(checkpoint: Path | None, meta: dict, seconds: float) -> dict:
@@ -404,6 +405,36 @@ def model_summary(checkpoint: Path | None, meta: dict, seconds: float) -> dict:
 
 
 OUTPUT_STEMS = ("labels", "overlay", "confidence")  # what segment_run writes
+
+
+class _RowQueue:
+    """Row blocks in, blocks of any row count out, in order, without copying what stays."""
+
+    def __init__(self):
+        self._blocks: list[np.ndarray] = []
+        self._rows = 0
+
+    def put(self, block: np.ndarray) -> None:
+        if len(block):
+            self._blocks.append(block)
+            self._rows += len(block)
+
+    def take(self, rows: int) -> np.ndarray | None:
+        """The next ``rows`` rows, or None while fewer are queued."""
+        if self._rows < rows:
+            return None
+        parts = []
+        while rows:
+            block = self._blocks[0]
+            part, rest = block[:rows], block[rows:]
+            parts.append(part)
+            rows -= len(part)
+            self._rows -= len(part)
+            if len(rest):
+                self._blocks[0] = rest
+            else:
+                self._blocks.pop(0)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 class _SectionRows:
@@ -450,14 +481,17 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
     written ones; the confidence stays the network's, for the class it chose.
 
     A sectioned mosaic is segmented one section at a time, so memory holds two sections, not
-    the pipe: the tiles are :func:`segment_mosaic`'s (a tile across a section boundary is
-    computed once), and so are the labels, overlay and confidence, bit for bit. Each
-    section's maps are written as soon as they are final; the three indexes come last.
+    the pipe: the tiles and their batches are :func:`segment_mosaic`'s (a tile across a
+    section boundary is computed once), and so are the labels, overlay and confidence, bit
+    for bit. Each section's maps are written as soon as they are final; the three indexes
+    come last. (The clean-up holds back the rows of a region that is still open: a defect
+    running along the whole pipe holds its rows until it ends.)
     """
     run_dir = Path(run_dir)
     _check_batch(batch)
-    made_from = io.mosaic_digest(run_dir)  # report.html checks its labels are of this mosaic
     layout = io.mosaic_layout(run_dir)
+    layout.check_files()  # a bad section is found before the last run's maps are replaced
+    made_from = io.mosaic_digest(run_dir)  # report.html checks its labels are of this mosaic
     grid, meta = layout.grid, layout.meta
     if model is None:
         model, model_meta, checkpoint = load_segmenter(checkpoint)
@@ -484,62 +518,52 @@ def segment_run(run_dir: str | PathLike, checkpoint: str | PathLike | None = Non
                for stem in OUTPUT_STEMS}
     clean = StreamedCleanup(cleanup)
     class_pixels = np.zeros(len(CLASS_NAMES), np.int64)
-    final: list[np.ndarray] = []  # cleaned label rows not yet written
+    waiting = _RowQueue()  # cleaned label rows not yet written
     seconds, confidence_sum, tiles_done = 0.0, 0.0, 0
-    carried: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # a tile shared with the last section
+    computed: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tiles a later section needs too
 
-    def write_final(labels: np.ndarray) -> None:
-        if len(labels):
-            final.append(labels)
+    def write_ready() -> None:
         while writers["labels"].done < len(layout.pieces):
             k = writers["labels"].done
-            rows = layout.pieces[k][1]
-            if sum(len(part) for part in final) < rows:
+            labels = waiting.take(layout.pieces[k][1])
+            if labels is None:
                 return
-            joined = np.concatenate(final)
-            final[:] = [joined[rows:]]
-            class_pixels[:] += np.bincount(joined[:rows].ravel(),
-                                           minlength=256)[:len(CLASS_NAMES)]
-            writers["labels"].write(joined[:rows])
-            writers["overlay"].write(overlay(rows_of.section(k), joined[:rows], overlay_alpha))
+            class_pixels[:] += np.bincount(labels.ravel(), minlength=256)[:len(CLASS_NAMES)]
+            writers["labels"].write(labels)
+            writers["overlay"].write(overlay(rows_of.section(k), labels, overlay_alpha))
 
     for row0, rows in layout.pieces:
         started = time.perf_counter()
+        first, last = row0 // plan.stride, (row0 + rows - 1) // plan.stride
+        # Whole batches of segment_mosaic's (tile k in batch k // batch, at the same place in
+        # it), so every tile is computed exactly as there, however the sections fall.
+        batches = sorted({k // batch for k in range(first, last + 1) if k not in computed})
+        todo = [k for b in batches for k in range(b * batch, min((b + 1) * batch, plan.count))]
+        for ks, tile_labels, tile_confidence in _tile_batches(segmenter, rows_of, plan,
+                                                              grid.cols, todo, batch):
+            computed.update({k: (tile_labels[i], tile_confidence[i]) for i, k in enumerate(ks)})
+            tiles_done += len(ks)
+            if progress is not None:
+                progress(tiles_done, plan.count)
         labels = np.empty((rows, grid.cols), np.uint8)
         confidence = np.empty((rows, grid.cols), np.uint8)
-        first, last = row0 // plan.stride, (row0 + rows - 1) // plan.stride
-
-        def place(k: int, tile_labels: np.ndarray, tile_confidence: np.ndarray) -> None:
-            nonlocal confidence_sum
+        for k in range(first, last + 1):
+            tile_labels, tile_confidence = computed[k]
             start, stop = max(k * plan.stride, row0), min((k + 1) * plan.stride, row0 + rows)
             own = slice(start - k * plan.stride, stop - k * plan.stride)
             labels[start - row0:stop - row0] = tile_labels[own]
             confidence[start - row0:stop - row0] = np.round(tile_confidence[own] * 255)
             confidence_sum += float(tile_confidence[own].sum(dtype=np.float64))
-
-        for k, (tile_labels, tile_confidence) in carried.items():
-            place(k, tile_labels, tile_confidence)
-        todo = [k for k in range(first, last + 1) if k not in carried]
-        # a section shorter than a tile's kept rows: the tile reaches past it too
-        carried = {k: tile for k, tile in carried.items()
-                   if (k + 1) * plan.stride > row0 + rows}
-        for ks, tile_labels, tile_confidence in _tile_batches(segmenter, rows_of, plan,
-                                                              grid.cols, todo, batch):
-            for i, k in enumerate(ks):
-                place(k, tile_labels[i], tile_confidence[i])
-                if k == last and (k + 1) * plan.stride > row0 + rows:  # reaches the next
-                    carried[k] = (tile_labels[i], tile_confidence[i])
-            tiles_done += len(ks)
-            if progress is not None:
-                progress(tiles_done, plan.count)
-        done = clean.push(labels)
+        computed = {k: tile for k, tile in computed.items()
+                    if (k + 1) * plan.stride > row0 + rows}  # reaches into the next section
+        waiting.put(clean.push(labels))
         seconds += time.perf_counter() - started
         writers["confidence"].write(confidence)
-        write_final(done)
+        write_ready()
     started = time.perf_counter()
-    rest = clean.finish()
+    waiting.put(clean.finish())
     seconds += time.perf_counter() - started
-    write_final(rest)
+    write_ready()
     files = []
     for stem in OUTPUT_STEMS:
         files += writers[stem].finish(model=model_summary(checkpoint, model_meta, seconds))
