@@ -11,7 +11,8 @@ finished by steps refined towards the exact Newton step: long chains), the robus
 the calibration and without the prior, the generic route (``optx.GaussNewton`` + the lineax
 block solver, Jacobian blocks from 12 coloured JVPs), optimistix's default Gauss-Newton
 (lineax's AutoLinearSolver: a dense QR, K ≤ 100 only: ~29 GB at K = 1000) and scipy
-(K ≤ 1000: it takes minutes beyond). Peak RSS is the process's high-water mark after each case.
+(above K = 1000 its whole solve would take hours, so only its first 5 function evaluations
+run: its time per iteration, ``capped`` in the results). Peak RSS is the process's high-water mark after each case.
 
     python benchmarks/chain.py [--frames K ...] [--out FILE] [--json] [--no-scipy]
                                [--scipy-max-nfev N] [--repeat R]
@@ -26,8 +27,8 @@ iterations (it needs 151 and 15 minutes at K = 1000): its time per iteration is 
 measured on the capped run and its solve time is not a converged one.
 
 ``--json`` prints, as the last line, one JSON object for the last K with at least
-``ms_per_iteration`` and ``scipy_ms_per_iteration`` (null where SciPy did not run: K > 1000
-or ``--no-scipy``).
+``ms_per_iteration`` and ``scipy_ms_per_iteration`` (null with ``--no-scipy``;
+``scipy_capped`` says whether SciPy's solve was cut short).
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ from sewer_jax.tracking.synthetic import perturb, synthetic_chain
 
 MATCHES = 200
 RADIUS = 0.15
-SCIPY_MAX_FRAMES = 1000
+SCIPY_MAX_FRAMES = 1000  # above it SciPy's whole solve takes hours: its iterations are timed
+SCIPY_CAPPED_NFEV = 5    # (a few function evaluations, ``capped`` in the results)
 DENSE_MAX_FRAMES = 100
 # SciPy's objective: the matches alone, one plain round (no robust loss, no motion prior)
 NEWTON = ChainConfig(rounds=1, loss="none", min_inliers=0).without_motion_prior()
@@ -181,8 +183,11 @@ def main(argv: list[str] | None = None) -> None:
         row["rss_after_jax_mb"] = peak_rss_mb()
         if count <= DENSE_MAX_FRAMES:
             row["optx_dense_qr"] = time_optx_dense(initial, rays_a, rays_b, mask)
-        if not args.no_scipy and count <= SCIPY_MAX_FRAMES:
-            row["scipy_trf"] = time_scipy(initial, rays_a, rays_b, mask, args.scipy_max_nfev)
+        if not args.no_scipy:
+            capped = count > SCIPY_MAX_FRAMES and args.scipy_max_nfev is None
+            row["scipy_trf"] = time_scipy(initial, rays_a, rays_b, mask,
+                                          SCIPY_CAPPED_NFEV if capped else args.scipy_max_nfev)
+            row["scipy_trf"]["capped"] = capped or args.scipy_max_nfev is not None
             row["rss_after_scipy_mb"] = peak_rss_mb()
         rows.append(row)
         print_row(row)
@@ -201,6 +206,7 @@ def main(argv: list[str] | None = None) -> None:
             "scipy_ms_per_iteration": last.get("scipy_trf", {}).get("ms_per_iteration"),
             "scipy_solve_ms": last.get("scipy_trf", {}).get("solve_ms"),
             "scipy_converged": last.get("scipy_trf", {}).get("converged"),
+            "scipy_capped": last.get("scipy_trf", {}).get("capped"),
             "optx_dense_ms_per_iteration": last.get("optx_dense_qr", {}).get("ms_per_iteration"),
             "peak_rss_mb": peak_rss_mb()}))
 
