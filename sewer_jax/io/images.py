@@ -282,9 +282,9 @@ def _index_path(path_or_dir: str | PathLike, stem: str) -> Path:
     raise InputError("folder not found", file=path)
 
 
-def _check_shape(image: np.ndarray, grid: WallGrid, *, file: Path, meta_file: Path) -> None:
-    for key, actual, expected in (("rows", image.shape[0], grid.rows),
-                                  ("cols", image.shape[1], grid.cols)):
+def _check_shape(shape: Sequence[int], grid: WallGrid, *, file: Path, meta_file: Path) -> None:
+    """An image of ``shape`` (rows, cols, ...) holds ``grid``; InputError naming it if not."""
+    for key, actual, expected in (("rows", shape[0], grid.rows), ("cols", shape[1], grid.cols)):
         if actual != expected:
             raise InputError(f"image has {actual} {key} but {meta_file.name} says {expected}",
                              file=file, key=key)
@@ -315,18 +315,15 @@ class MosaicLayout:
             size = _png_size(file)
             if size is None:
                 self.read(k)
-                continue
-            for key, actual, expected in (("rows", size[1], rows), ("cols", size[0],
-                                                                    self.grid.cols)):
-                if actual != expected:
-                    raise InputError(f"image has {actual} {key} but {self.index_file.name} "
-                                     f"says {expected}", file=file, key=key)
+            else:
+                _check_shape((size[1], size[0]), _section_grid(self.grid, row0, rows),
+                             file=file, meta_file=self.index_file)
 
     def read(self, k: int, *, unchanged: bool = False) -> np.ndarray:
         """The rows of stored image ``k`` (see :func:`read_mosaic` for ``unchanged``)."""
         row0, rows = self.pieces[k]
         image = read_image(self.files[k], unchanged=unchanged)
-        _check_shape(image, _section_grid(self.grid, row0, rows), file=self.files[k],
+        _check_shape(image.shape, _section_grid(self.grid, row0, rows), file=self.files[k],
                      meta_file=self.index_file)
         return image
 
@@ -373,7 +370,7 @@ def mosaic_layout(path_or_dir: str | PathLike, stem: str = "mosaic") -> MosaicLa
         expected_z0 = float(grid.z0_m) + row0 * grid.m_per_px
         if not math.isclose(z0_m, expected_z0, rel_tol=0.0, abs_tol=1e-6):
             if files:  # the section before may hold other rows than listed: name its file
-                _check_shape(read_image(files[-1]), _section_grid(grid, *pieces[-1]),
+                _check_shape(read_image(files[-1]).shape, _section_grid(grid, *pieces[-1]),
                              file=files[-1], meta_file=index_file)
             raise InputError(f"section starts at z0_m={z0_m!r}, but the sections "
                              f"before it end at {expected_z0!r}", file=index_file,

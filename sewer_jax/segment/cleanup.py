@@ -201,9 +201,6 @@ class StreamedCleanup:
         self._context = 0  # leading held rows already handed on (the border above)
         self._cols = 0
 
-    def _nothing(self) -> np.ndarray:
-        return np.zeros((0, self._cols), np.uint8)
-
     def push(self, labels: np.ndarray) -> np.ndarray:
         """The next rows in → the rows now final (maybe none), in order."""
         labels = np.asarray(labels)
@@ -224,5 +221,5 @@ class StreamedCleanup:
         """The rows still held, cleaned (the map has ended)."""
         held, self._held = self._held, None
         if held is None:
-            return self._nothing()
+            return np.zeros((0, self._cols), np.uint8)
         return self.cleanup(held)[self._context:]

@@ -93,7 +93,9 @@ def _square(size: int) -> np.ndarray:
     return np.ones((size, size), np.uint8)
 
 
-_BLOCK_ROWS = 8192  # rows a morphology step takes at once (plus its reach above and below)
+# Rows a whole-map step takes at once (a morphology step plus its reach above and below):
+# one pass over a 100 m map would make whole-map temporaries of several hundred MB each.
+_BLOCK_ROWS = 8192
 
 
 def _wrap_padded(mask: np.ndarray, pad: int,
@@ -140,15 +142,12 @@ def grouping_mask(mask: np.ndarray, group_px: int) -> np.ndarray:
     return _wrap_padded(mask, group_px + 1, lambda image: cv2.dilate(image, element))
 
 
-_RELABEL_ROWS = 4096
-
-
 def relabel(ids: np.ndarray, table: np.ndarray) -> np.ndarray:
     """``table[ids]`` written into ``ids`` (int32) block by block: on a 100 m map one gather
     would make an int64 copy of 1.2 GB."""
     table = np.asarray(table).astype(np.int32)
-    for row0 in range(0, len(ids), _RELABEL_ROWS):
-        block = ids[row0:row0 + _RELABEL_ROWS]
+    for row0 in range(0, len(ids), _BLOCK_ROWS):
+        block = ids[row0:row0 + _BLOCK_ROWS]
         block[...] = table[block]
     return ids
 
@@ -157,10 +156,10 @@ def object_areas(ids: np.ndarray, count: int, weights: np.ndarray | None = None)
     """``bincount`` of ``ids`` (``[0..count]``), block by block: NumPy's takes an int64 copy
     of its input, 1.2 GB for a 100 m map. With ``weights`` (same shape), their sums."""
     total = np.zeros(count + 1, np.int64 if weights is None else np.float64)
-    for row0 in range(0, len(ids), _RELABEL_ROWS):
-        block = ids[row0:row0 + _RELABEL_ROWS].ravel()
+    for row0 in range(0, len(ids), _BLOCK_ROWS):
+        block = ids[row0:row0 + _BLOCK_ROWS].ravel()
         extra = None if weights is None else np.asarray(
-            weights[row0:row0 + _RELABEL_ROWS], np.float64).ravel()
+            weights[row0:row0 + _BLOCK_ROWS], np.float64).ravel()
         total += np.bincount(block, weights=extra, minlength=count + 1)
     return total
 
