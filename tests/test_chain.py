@@ -27,6 +27,7 @@ from sewer_jax.tracking.chain import (
     hessian_product,
     make_problem,
     marginal_covariance,
+    match_jacobians,
     newton_cg,
     noise_inflation,
     normal_equations,
@@ -247,6 +248,24 @@ def test_closed_form_normal_equations_equal_dense(point, request):
         expected_k = inverse[6 * k:6 * k + 6, 6 * k:6 * k + 6]
         np.testing.assert_allclose(covariance[k], expected_k, rtol=1e-9,
                                    atol=1e-12 * np.abs(expected_k).max())
+
+
+def test_a_ray_along_the_axis_has_no_derivative_rather_than_nan(noisy):
+    """A ray that never meets the wall (along the pipe axis: λ = inf) gets zero Jacobian
+    columns in both tangent components; every other match keeps its own."""
+    _, rays_a, rays_b, mask, initial = noisy
+    with jax.enable_x64(True):
+        problem, _ = make_problem(initial, rays_a, rays_b, mask, RADIUS)
+        axis_ray = np.asarray(initial.R[0]).T @ np.array([0.0, 0.0, 1.0])  # camera frame
+        hit = problem._replace(rays_a=problem.rays_a.at[:, 0, 0].set(axis_ray))
+        y = jnp.zeros((K, 6))
+        before, after = (match_jacobians(y, p)[0] for p in (problem, hit))
+    for old_column, new_column in zip(before.columns, after.columns):
+        for old, new in zip(old_column, new_column):
+            new, old = np.asarray(new), np.asarray(old)
+            assert np.all(np.isfinite(new)) and new[0, 0] == 0.0
+            np.testing.assert_array_equal(new.ravel()[1:], old.ravel()[1:])
+    assert all(np.asarray(a)[0, 0] == 0.0 for a in after.around)
 
 
 @pytest.mark.parametrize("count", [2, 3, 7, 8])

@@ -333,32 +333,56 @@ def pair_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
     return 1000.0 * (jnp.stack(p_a) - jnp.stack(p_b))
 
 
+class TangentColumns(NamedTuple):
+    """``∂p/∂delta`` of wall hits ``p``, in the wall's tangent plane at each hit.
+
+    ``columns[j] = (along, around)``: the derivative's components along the pipe axis
+    ``e_z`` and around it ``e_θ = (−p_y, p_x, 0) / r`` (its component along the wall normal
+    is exactly 0), for the deltas ``j`` = αx, αy, αz, tx, ty, tz; ``around`` = ``e_θ``'s
+    ``(x, y)``. Arrays ``[K, M]``, m per unit delta.
+    """
+
+    columns: list[list[jax.Array]]
+    around: list[jax.Array]
+
+
 def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array,
-                      radius) -> list[list[jax.Array]]:
+                      radius) -> TangentColumns:
     """``∂p/∂delta`` of the wall hits ``p`` of the rays ``[3, K, M]`` of frames
-    ``(R [K, 3, 3], t [K, 3])``, given ``dR[k, j] = ∂R_k/∂α_j``: 6 columns (the deltas
-    αx, αy, αz, tx, ty, tz), each the 3 coordinates of the derivative, arrays ``[K, M]``.
+    ``(R [K, 3, 3], t [K, 3])``, given ``dR[k, j] = ∂R_k/∂α_j`` (:class:`TangentColumns`).
 
     ``p = t + λ d`` with ``d = R·ray`` and ``λ`` such that ``p`` lies on the cylinder; moving
     ``t`` or turning ``d`` slides ``p`` along the wall: ``dp = P (dt + λ dd)`` with the
     oblique projection ``P v = v − d (n·v) / (n·d)`` onto the wall's tangent plane along the
     ray (``n = (p_x, p_y, 0)`` the wall normal), from differentiating ``|p_xy|² = r²``.
+    Two components a column instead of three: a third fewer products in the normal
+    equations' sums over every match (:func:`closed_form_normal` 23.6 → 21.2 ms at K = 1000,
+    medians of interleaved calls; benchmarks/RESULTS.md, session 31).
     """
     d, lam, p = _wall_hits(R, t, rays, radius)
     n_dot_d = p[0] * d[0] + p[1] * d[1]
     # A ray along the axis never meets the wall (λ = inf): no derivative, rather than NaN.
     meets = jnp.isfinite(lam) & (jnp.abs(n_dot_d) > 1e-12)
-    along = [jnp.where(meets, d[a] / jnp.where(meets, n_dot_d, 1.0), 0.0) for a in range(3)]
+    per_n_dot_d = jnp.where(meets, 1.0 / jnp.where(meets, n_dot_d, 1.0), 0.0)
     lam = jnp.where(meets, lam, 0.0)
+    p_xy = [t[:, a, None] + lam * d[a] for a in range(2)]
+    inside = meets.astype(lam.dtype) / radius
+    around = [-p_xy[1] * inside, p_xy[0] * inside]
+    slide_along = d[2] * per_n_dot_d                                   # e_z · d / (n·d)
+    slide_around = (around[0] * d[0] + around[1] * d[1]) * per_n_dot_d  # e_θ · d / (n·d)
 
-    def slide(v):  # P v for v = 3 arrays [K, M]
-        n_dot_v = p[0] * v[0] + p[1] * v[1]
-        return [v[a] - along[a] * n_dot_v for a in range(3)]
+    def slide(n_dot_v, around_dot_v, along_v):  # P v in (e_z, e_θ)
+        return [along_v - slide_along * n_dot_v, around_dot_v - slide_around * n_dot_v]
 
-    zero, one = jnp.zeros_like(lam), jnp.ones_like(lam)
-    columns = [slide([lam * c for c in _rotated(dR[:, j], rays)]) for j in range(3)]
-    columns += [slide([one, zero, zero]), slide([zero, one, zero]), [zero, zero, one]]
-    return [[jnp.where(meets, c, 0.0) for c in column] for column in columns]
+    columns = []
+    for j in range(3):
+        turned = [lam * c for c in _rotated(dR[:, j], rays)]
+        columns.append(slide(p_xy[0] * turned[0] + p_xy[1] * turned[1],
+                             around[0] * turned[0] + around[1] * turned[1], turned[2]))
+    zero = jnp.zeros_like(lam)
+    columns += [slide(p_xy[0], around[0], zero), slide(p_xy[1], around[1], zero),
+                [meets.astype(lam.dtype), zero]]
+    return TangentColumns(columns, around)
 
 
 def _frame_rotation_derivatives(y: jax.Array, initial: Pose) -> jax.Array:
@@ -368,10 +392,10 @@ def _frame_rotation_derivatives(y: jax.Array, initial: Pose) -> jax.Array:
 
 
 def match_jacobians(y: jax.Array, problem: ChainProblem
-                    ) -> tuple[list[list[jax.Array]], list[list[jax.Array]]]:
+                    ) -> tuple[TangentColumns, TangentColumns]:
     """``∂(wall hit)/∂delta`` (m per unit delta) of every match's ray in frame ``k`` and in
     frame ``k+1``, in closed form (gauge slots not yet zeroed), as :func:`_wall_hit_columns`:
-    ``[column j][coordinate c]`` arrays ``[K−1, M]``."""
+    ``[column j][along, around]`` arrays ``[K−1, M]``."""
     poses = gauged_poses(y, problem.initial)
     dR = _frame_rotation_derivatives(y * free_mask(y.shape[0], y.dtype), problem.initial)
     return (_wall_hit_columns(poses.R[:-1], poses.t[:-1], dR[:-1], problem.rays_a, problem.radius),
@@ -475,22 +499,38 @@ def _sum_over_matches_jvp(primals, tangents):
     return _sum_over_matches(*primals), _sum_over_matches(*tangents)
 
 
-def _match_sums(columns: list[list[jax.Array]], residual: list[jax.Array], *, gram: bool = True
-                ) -> tuple[jax.Array | None, jax.Array]:
-    """``Σ_{c,m} u_i[c] u_j[c]`` → ``[K, I, I]`` and ``Σ_{c,m} u_i[c] r[c]`` → ``[K, I]`` for the
-    columns ``u_i[c]`` and residual coordinates ``r[c]`` (arrays ``[K, M]``); with
+def _match_sums(columns_a: list[list[jax.Array]], columns_b: list[list[jax.Array]],
+                around_a: list[jax.Array], around_b: list[jax.Array], residual: list[jax.Array],
+                *, gram: bool = True) -> tuple[jax.Array | None, jax.Array]:
+    """``Σ_m u_i·u_j`` → ``[K, I, I]`` and ``Σ_m u_i·r`` → ``[K, I]`` for the columns ``u_i``,
+    first frame ``k``'s (``columns_a``, in its wall hits' tangent planes, whose ``e_θ`` is
+    ``around_a``), then frame ``k+1``'s (``columns_b``, ``around_b``), each ``(along,
+    around)``, and the residual's coordinates ``r = (x, y, z)`` (arrays ``[K, M]``); with
     ``gram=False`` only the second (the first is ``None``).
 
+    The two frames' hits of a match are different points, so their tangent planes share
+    ``e_z`` but not ``e_θ``: ``u_a·u_b = along_a along_b + around_a around_b (e_θa·e_θb)``
+    and ``u·r = along r_z + around (e_θ·r)``, exactly.
+
     All ``I(I+1)/2 + I`` sums are one variadic reduction: XLA:CPU emits it as a single loop
-    over the matches with every accumulator in it, so each column is read once (and its
-    computation fuses into that loop). Written as separate reductions, every sum re-read two
-    columns from memory (≈ 750 MB a step at K = 1000, 5× slower); stacked into one array for
-    a batched matrix product, the interleaving copy cost more than the product saved.
+    over the matches with every accumulator in it, so each input is read once (and the
+    columns' computation fuses into that loop). Written as separate reductions, every sum
+    re-read two columns from memory (≈ 750 MB a step at K = 1000, 5× slower); stacked into
+    one array for a batched matrix product, the interleaving copy cost more than the
+    product saved.
     """
+    cross = around_a[0] * around_b[0] + around_a[1] * around_b[1]  # e_θa · e_θb
+    seen_from_a = [[along, cross * around] for along, around in columns_b]
+    columns = columns_a + columns_b
+    first = len(columns_a)
     size = len(columns)
-    dot = lambda u, v: sum(u[c] * v[c] for c in range(3))  # noqa: E731
+    projected_residual = [[residual[2], around[0] * residual[0] + around[1] * residual[1]]
+                          for around in (around_a, around_b)]
+    dot = lambda u, v: u[0] * v[0] + u[1] * v[1]  # noqa: E731
+    partner = lambda i, j: seen_from_a[j - first] if i < first <= j else columns[j]  # noqa: E731
     upper = [(i, j) for i in range(size) for j in range(i, size)] if gram else []
-    terms = [dot(columns[i], columns[j]) for i, j in upper] + [dot(u, residual) for u in columns]
+    terms = [dot(columns[i], partner(i, j)) for i, j in upper] \
+        + [dot(u, projected_residual[i >= first]) for i, u in enumerate(columns)]
     sums = _sum_over_matches(tuple(terms))
     projected = jnp.stack(sums[len(upper):], axis=-1)
     if not gram:
@@ -542,13 +582,17 @@ def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
     count = y.shape[0]
     free = free_mask(count, y.dtype)
     scale = _prior_scale(problem.radius)
-    columns_a, columns_b = match_jacobians(y, problem)
+    side_a, side_b = match_jacobians(y, problem)
     weight = 1000.0 * problem.sqrt_weight  # [K−1, M]: m → mm, robust weights
-    columns = [[c * (weight * free[:-1, j, None]) for c in column] for j, column in enumerate(columns_a)] \
-        + [[-c * (weight * free[1:, j, None]) for c in column] for j, column in enumerate(columns_b)]
     pair, frame, *smooth = residuals
     matches = jnp.split(pair[:, :-FREE], 3, axis=1)                                # 3 × [K−1, M]
-    products, projected = _match_sums(columns, matches, gram=gram)  # [K−1, 12, 12], [K−1, 12]
+    products, projected = _match_sums(  # [K−1, 12, 12], [K−1, 12]
+        [[c * weight for c in column] for column in side_a.columns],
+        [[-c * weight for c in column] for column in side_b.columns],
+        side_a.around, side_b.around, matches, gram=gram)
+    # The gauge slots' columns are 0: zeroed on the sums, not on every match's columns.
+    free_pair = jnp.concatenate([free[:-1], free[1:]], axis=1)                   # [K−1, 12]
+    projected = projected * free_pair
     step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
     step_r = problem.step_weight[:, None] * scale * pair[:, -FREE:]  # ∂step/∂y_{k+1} · r
     rhs = problem.tikhonov * scale * free * frame
@@ -559,6 +603,7 @@ def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
         rhs = rhs.at[i:count - 2 + i].add(jnp.einsum("kqj,kq->kj", jac, smooth[0]))
     if not gram:
         return None, None, None, rhs
+    products = products * free_pair[:, :, None] * free_pair[:, None, :]
     tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
     diagonal = jax.vmap(jnp.diag)
     gram_of = lambda a, b: jnp.einsum("kqi,kqj->kij", a, b)  # noqa: E731
@@ -873,12 +918,13 @@ def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array)
     ``χ² = dᵀ C⁻¹ d`` follows a χ² with 4 degrees of freedom when the match noise is
     white with standard deviation ``noise_mm``.
     """
-    columns_a, columns_b = match_jacobians(y, problem)
+    side_a, side_b = match_jacobians(y, problem)
     weight = 1000.0 * problem.sqrt_weight  # m → mm, robust weights
-    columns = [[c * weight for c in columns_a[j]] for j in _PAIR_FIRST] \
-        + [[-c * weight for c in column] for column in columns_b]
     residual = [r * problem.sqrt_weight for r in pair_residuals(y, problem)]
-    normal, projected = _match_sums(columns, residual)             # [K−1, 10, 10], [K−1, 10]
+    normal, projected = _match_sums(                                # [K−1, 10, 10], [K−1, 10]
+        [[c * weight for c in side_a.columns[j]] for j in _PAIR_FIRST],
+        [[-c * weight for c in column] for column in side_b.columns],
+        side_a.around, side_b.around, residual)
     size = normal.shape[-1]
     # A pair without matches has no information: a tiny ridge keeps its inverse finite.
     ridge = 1e-9 * (jnp.trace(normal, axis1=-2, axis2=-1)[:, None, None] / size + 1.0)
