@@ -18,7 +18,9 @@ run: its time per iteration, ``capped`` in the results). Peak RSS is the process
                                [--scipy-max-nfev N] [--repeat R]
 
 Times are the median of ``--repeat`` warm runs, except for the generic route and the dense
-QR, one warm run each (they are slow). SciPy runs with OpenBLAS on one thread (unless
+QR, one warm run each (they are slow); the fastest run is reported beside the median
+(``best_*``): on a shared machine the median swings by 1.5× from one run to the next, the
+best run much less. SciPy runs with OpenBLAS on one thread (unless
 ``OPENBLAS_NUM_THREADS`` says otherwise): its LSMR iterations work on vectors of 10⁴–10⁶
 elements, which OpenBLAS splits over threads that fight for the two cores whenever anything
 else runs (K = 100 took 17.5 s against 6.0 s on one thread under load; 3.6 s against 3.5 s
@@ -85,8 +87,10 @@ def time_jax(initial, rays_a, rays_b, mask, config: ChainConfig, repeat: int) ->
         result = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=config)
         times.append((time.perf_counter() - start) * 1000.0)
     total = float(np.median(times))
+    iterations = max(result.iterations, 1)
     return {"solve_ms": total, "iterations": result.iterations, "converged": result.converged,
-            "ms_per_iteration": total / max(result.iterations, 1), "cost": result.cost}
+            "ms_per_iteration": total / iterations, "best_solve_ms": float(np.min(times)),
+            "best_ms_per_iteration": float(np.min(times)) / iterations, "cost": result.cost}
 
 
 def chain_sparsity(count: int, rows_per_pair: int) -> scipy.sparse.csr_matrix:
@@ -197,6 +201,7 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({
             "frames": last["frames"], "matches_per_pair": MATCHES,
             "ms_per_iteration": last["jax_plain"]["ms_per_iteration"],
+            "best_ms_per_iteration": last["jax_plain"]["best_ms_per_iteration"],
             "solve_ms": last["jax_plain"]["solve_ms"],
             "converged": last["jax_plain"]["converged"],
             "newton_solve_ms": last["jax_newton"]["solve_ms"],
@@ -217,7 +222,9 @@ def print_row(row: dict) -> None:
         if r is None:
             return "—"
         done = "" if r.get("converged", True) else ", not converged"
-        return f"{r['ms_per_iteration']:9.1f} ms/it {r['solve_ms']:9.0f} ms ({r['iterations']} it{done})"
+        best = f", best {r['best_ms_per_iteration']:.1f} ms/it" if "best_ms_per_iteration" in r else ""
+        return (f"{r['ms_per_iteration']:9.1f} ms/it {r['solve_ms']:9.0f} ms ({r['iterations']} "
+                f"it{done}{best})")
     print(f"K={row['frames']:5d}  jax GN plain: {cell('jax_plain')} | with Newton-CG: "
           f"{cell('jax_newton')} | generic (JVP blocks): "
           f"{cell('jax_generic')} | jax robust (4 rounds): {cell('jax_robust_default')} | "

@@ -356,8 +356,9 @@ def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array
     oblique projection ``P v = v − d (n·v) / (n·d)`` onto the wall's tangent plane along the
     ray (``n = (p_x, p_y, 0)`` the wall normal), from differentiating ``|p_xy|² = r²``.
     Two components a column instead of three: a third fewer products in the normal
-    equations' sums over every match (:func:`closed_form_normal` 23.6 → 21.2 ms at K = 1000,
-    medians of interleaved calls; benchmarks/RESULTS.md, session 31).
+    equations' sums over every match (:func:`closed_form_normal` takes 14–16 % less CPU time
+    at K = 1000, interleaved with the three-coordinate version; benchmarks/RESULTS.md,
+    session 31).
     """
     d, lam, p = _wall_hits(R, t, rays, radius)
     n_dot_d = p[0] * d[0] + p[1] * d[1]
