@@ -257,9 +257,9 @@ def test_a_ray_along_the_axis_has_no_derivative_rather_than_nan(noisy):
     with jax.enable_x64(True):
         problem, _ = make_problem(initial, rays_a, rays_b, mask, RADIUS)
         axis_ray = np.asarray(initial.R[0]).T @ np.array([0.0, 0.0, 1.0])  # camera frame
-        hit = problem._replace(rays_a=problem.rays_a.at[:, 0, 0].set(axis_ray))
+        missing = problem._replace(rays_a=problem.rays_a.at[:, 0, 0].set(axis_ray))
         y = jnp.zeros((K, 6))
-        before, after = (match_jacobians(y, p)[0] for p in (problem, hit))
+        before, after = (match_jacobians(y, p)[0] for p in (problem, missing))
     for old_column, new_column in zip(before.columns, after.columns):
         for old, new in zip(old_column, new_column):
             new, old = np.asarray(new), np.asarray(old)

@@ -338,8 +338,9 @@ class TangentColumns(NamedTuple):
 
     ``columns[j] = (along, around)``: the derivative's components along the pipe axis
     ``e_z`` and around it ``e_θ = (−p_y, p_x, 0) / r`` (its component along the wall normal
-    is exactly 0), for the deltas ``j`` = αx, αy, αz, tx, ty, tz; ``around`` = ``e_θ``'s
-    ``(x, y)``. Arrays ``[K, M]``, m per unit delta.
+    is exactly 0), for the deltas ``j`` = αx, αy, αz, tx, ty, tz, m per unit delta;
+    ``around``: the tangent ``e_θ`` itself, its ``(x, y)`` (0 where the ray misses the wall).
+    Arrays ``[K, M]``.
     """
 
     columns: list[list[jax.Array]]
