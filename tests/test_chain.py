@@ -462,6 +462,37 @@ def test_a_still_pair_holds_its_frames_together(noisy):
         solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN, still=still[:-1])
 
 
+def test_early_rounds_stop_sooner_and_the_last_one_lands_in_the_same_place(monkeypatch):
+    """The rounds before the last only set the next round's weights: at ten times the
+    tolerance they take fewer steps, and the last round, at full tolerance, ends where
+    solving every round to full tolerance ends (15 % outliers, so the weights matter)."""
+    from sewer_jax.tracking import chain as chain_module
+
+    truth, rays_a, rays_b, mask = synthetic_chain(K, M, seed=3, pixel_noise_px=0.3,
+                                                  outlier_fraction=0.15)
+    initial = perturb(truth, seed=4)
+    real = chain_module._gauss_newton
+    steps = []
+
+    def counted(*args, **options):
+        y, taken, ok = real(*args, **options)
+        steps.append((options.get("final", True), int(taken)))
+        return y, taken, ok
+    monkeypatch.setattr(chain_module, "_gauss_newton", counted)
+    results, early_steps = [], []
+    for factor in (1.0, 10.0):
+        steps.clear()
+        results.append(solve_chain(initial, rays_a, rays_b, mask, RADIUS,
+                                   config=dataclasses.replace(PLAIN, early_tolerance=factor)))
+        assert [final for final, _ in steps] == [False] * (PLAIN.rounds - 1) + [True]
+        early_steps.append(sum(taken for final, taken in steps if not final))
+    full, early = results
+    assert early.converged and early_steps[1] < early_steps[0], early_steps  # measured 21, 26
+    np.testing.assert_allclose(np.asarray(early.poses.t), np.asarray(full.poses.t), atol=1e-6)
+    with pytest.raises(ValueError, match="early_tolerance"):
+        dataclasses.replace(PLAIN, early_tolerance=0.5).validate()
+
+
 def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
     """Whatever a Gauss-Newton round returns, the chain never hands back NaN poses: a round
     that diverges leaves the one before it."""
@@ -473,9 +504,9 @@ def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
 
     first_round = []
 
-    def diverging(y, problem, config):
+    def diverging(y, problem, config, **options):
         calls.append(1)
-        y, steps, ok = real(y, problem, config)
+        y, steps, ok = real(y, problem, config, **options)
         if len(calls) == 1:
             first_round.append(to_spec_gauge(gauged_poses(y, problem.initial)))
         return (y * jnp.nan if len(calls) == 2 else y), steps, ok

@@ -32,8 +32,8 @@ matches' residual noise (re-estimated every round), so that matches in mm and th
 ``σ`` add up to a posterior. It leaves the path's distance along the pipe alone: the
 odometer-triggered steps vary by a few per cent, more than the matches' error.
 
-Long chains: where a Gauss–Newton solve does not converge within ``max_steps``, a second
-solve finishes it with every step refined towards the exact Newton step (``JᵀJ`` plus the
+Long chains: where the last round's Gauss–Newton solve (see the robust loss below) does
+not converge within ``max_steps``, a second solve finishes it with every step refined towards the exact Newton step (``JᵀJ`` plus the
 residuals' second-order term) by a few conjugate-gradient iterations preconditioned by the
 block Cholesky factor, with exact Hessian-vector products from forward-mode autodiff of the
 closed-form gradient (:func:`hessian_product`).
@@ -43,7 +43,9 @@ per-match weights from the residual norms at the current solution (Cauchy, or Hu
 scale annealed geometrically from ``initial_scale_mm`` to ``robust_scale_mm``) and runs one
 optimistix Gauss-Newton solve with them. Fixed weights inside a solve keep it a plain
 least-squares problem (quadratic convergence, a clean termination test); the annealing
-lets the first round accept inliers that are still millimetres off from a rough start.
+lets the first round accept inliers that are still millimetres off from a rough start. Only
+the last round is solved to full tolerance: the earlier ones merely set the next round's
+weights (``early_tolerance``).
 
 Weak pairs (fewer than ``min_inliers`` inliers: a dark, blurred or missing frame) would leave
 the relative pose of their two frames (at least its z shift and roll) undetermined. A
@@ -131,8 +133,9 @@ class ChainConfig:
             :class:`BlockTridiagonalNormalCholesky`, which recovers them from 12 JVPs of any
             residual function of the chain's layout; slower, kept as the generic reference).
         newton_iterations: conjugate-gradient iterations refining each step towards the
-            exact Newton step (:func:`newton_cg`) in the solves that finish a round whose
-            Gauss–Newton solve did not converge within ``max_steps``; 0: Gauss–Newton only.
+            exact Newton step (:func:`newton_cg`) in the solve that finishes the last round
+            when its Gauss–Newton solve did not converge within ``max_steps``; 0:
+            Gauss–Newton only.
             On long chains the residuals' second-order term, which Gauss–Newton drops, is
             not small against the weakest modes (the drifts of roll and distance): at
             K = 5000 Gauss–Newton alone still moved 2–4 % a step after 20 steps and stopped
@@ -159,6 +162,13 @@ class ChainConfig:
             variance inflation ``λ ≥ 1`` (:func:`noise_inflation`). The motion prior is then
             weighed against matches of noise ``σ̂·√λ`` and the covariances scaled by ``λ``;
             with the prior off the poses are unchanged. White match noise gives ``λ ≈ 1``.
+        early_tolerance: the factor on ``rtol`` and ``atol`` in the rounds before the last.
+            Their solution only sets the next round's robust weights, so they stop sooner
+            and Newton–CG does not finish them. At 10 (200 matches a pair, 0.5 px noise): at
+            K = 1000 the robust default takes 18 steps instead of 26, 0.04 µm from solving
+            every round to full tolerance; with 10 % outliers 27 instead of 62 (2.9 µm); at
+            K = 5000 38 instead of 83 (14 µm), where the poses' σ is 60–80 µm. 1: every
+            round to full tolerance.
     """
 
     max_steps: int = 20
@@ -183,6 +193,7 @@ class ChainConfig:
     smooth_roll_deg: float = 0.02
     smooth_outlier_sigma: float = 3.0
     calibrate_noise: bool = True
+    early_tolerance: float = 10.0
 
     def validate(self) -> None:
         if self.jacobian not in ("closed-form", "coloured-jvp"):
@@ -195,6 +206,9 @@ class ChainConfig:
             raise ValueError("rounds and max_steps must be at least 1")
         if not (self.robust_scale_mm > 0 and self.initial_scale_mm > 0):
             raise ValueError("robust_scale_mm and initial_scale_mm must be positive")
+        if not self.early_tolerance >= 1.0:
+            raise ValueError(f"early_tolerance must be at least 1 (a factor on rtol and atol), "
+                             f"got {self.early_tolerance}")
         if self.newton_iterations < 0:
             raise ValueError(f"newton_iterations must be at least 0, got {self.newton_iterations}")
         if min(self.step_prior_weight, self.weak_prior_weight, self.still_prior_weight,
@@ -257,7 +271,9 @@ class ChainResult:
             leans on the prior).
         iterations: Gauss-Newton steps over all rounds.
         cost: the final objective ``½‖r‖²`` (weighted residuals and priors, mm²).
-        converged: whether every round's solve met its tolerance within ``max_steps``.
+        converged: whether the last round's solve met its tolerance (the earlier rounds,
+            which set its weights, stop at ``early_tolerance`` times it and are not asked
+            to).
     """
 
     poses: Pose
@@ -1006,10 +1022,13 @@ class _Solver(NamedTuple):
     jacobian: str
 
 
-def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig, newton: bool = False):
+def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig, newton: bool = False,
+                  final: bool = True):
     """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed; with
-    ``newton``, every step refined by ``config.newton_iterations`` CG iterations."""
-    solver = _Solver(config.rtol, config.atol, config.norm, config.max_steps,
+    ``newton``, every step refined by ``config.newton_iterations`` CG iterations; unless
+    ``final``, to ``config.early_tolerance`` times the tolerances."""
+    loose = 1.0 if final else config.early_tolerance
+    solver = _Solver(config.rtol * loose, config.atol * loose, config.norm, config.max_steps,
                      config.newton_iterations if newton else 0, config.jacobian)
     return _solve_round(y0, problem, solver)
 
@@ -1154,12 +1173,14 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
                 smooth_weight=jnp.ones(problem.initial.t.shape[0] - 2, jnp.float64))
         y = jnp.zeros((problem.initial.t.shape[0], FREE), jnp.float64)
         steps, converged = 0, True
-        for scale in config.scales_mm():
+        scales = config.scales_mm()
+        for round_, scale in enumerate(scales):
+            final = round_ == len(scales) - 1
             reweighted = _reweight(y, problem, mask, jnp.asarray(scale), config)
-            solved_y, num_steps, ok = _gauss_newton(y, reweighted, config)
+            solved_y, num_steps, ok = _gauss_newton(y, reweighted, config, final=final)
             steps += int(num_steps)
             finite = bool(jnp.all(jnp.isfinite(solved_y)))
-            if finite and not bool(ok) and _refines(config):
+            if finite and not bool(ok) and _refines(config) and final:
                 # Gauss–Newton crawled (a long chain's weak modes): finish with Newton–CG.
                 solved_y, num_steps, ok = _gauss_newton(solved_y, reweighted, config, True)
                 steps += int(num_steps)
@@ -1170,7 +1191,7 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
                 converged = False
                 break
             y, problem = solved_y, reweighted
-            converged &= bool(ok)
+            converged &= bool(ok) or not final
         summary = jax.device_get(_finish(y, problem, mask, config))
         return ChainResult(
             poses=Pose(np.asarray(summary["poses"].R), np.asarray(summary["poses"].t)),
