@@ -222,7 +222,8 @@ def print_row(row: dict) -> None:
         if r is None:
             return "—"
         done = "" if r.get("converged", True) else ", not converged"
-        best = f", best {r['best_ms_per_iteration']:.1f} ms/it" if "best_ms_per_iteration" in r else ""
+        best = r.get("best_ms_per_iteration")
+        best = "" if best is None else f", best {best:.1f} ms/it"
         return (f"{r['ms_per_iteration']:9.1f} ms/it {r['solve_ms']:9.0f} ms ({r['iterations']} "
                 f"it{done}{best})")
     print(f"K={row['frames']:5d}  jax GN plain: {cell('jax_plain')} | with Newton-CG: "

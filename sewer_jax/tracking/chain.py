@@ -33,10 +33,11 @@ matches' residual noise (re-estimated every round), so that matches in mm and th
 odometer-triggered steps vary by a few per cent, more than the matches' error.
 
 Long chains: where the last round's Gauss–Newton solve (see the robust loss below) does
-not converge within ``max_steps``, a second solve finishes it with every step refined towards the exact Newton step (``JᵀJ`` plus the
-residuals' second-order term) by a few conjugate-gradient iterations preconditioned by the
-block Cholesky factor, with exact Hessian-vector products from forward-mode autodiff of the
-closed-form gradient (:func:`hessian_product`).
+not converge within ``max_steps``, a second solve finishes it with every step refined
+towards the exact Newton step (``JᵀJ`` plus the residuals' second-order term) by a few
+conjugate-gradient iterations preconditioned by the block Cholesky factor, with exact
+Hessian-vector products from forward-mode autodiff of the closed-form gradient
+(:func:`hessian_product`).
 
 Robust loss: iteratively reweighted least squares in an outer loop. Each round fixes the
 per-match weights from the residual norms at the current solution (Cauchy, or Huber, at a
