@@ -237,11 +237,17 @@ def report_config(config: Config | ReportConfig | None) -> ReportConfig:
     return config.report if isinstance(config, Config) else config
 
 
+def is_stored_map(confidence: np.ndarray) -> bool:
+    """Whether ``confidence`` is a stored map (``confidence.png``: unsigned integers, value
+    over the type's largest) rather than probabilities."""
+    return np.issubdtype(np.asarray(confidence).dtype, np.unsignedinteger)
+
+
 def as_probability(confidence: np.ndarray) -> np.ndarray:
-    """Float32 confidence in [0, 1]: a stored map's integers (``confidence.png``: value over
-    the type's largest) scaled, floats as they are."""
+    """Float32 confidence in [0, 1]: a stored map's integers (:func:`is_stored_map`) scaled,
+    anything else as float32."""
     confidence = np.asarray(confidence)
-    if np.issubdtype(confidence.dtype, np.integer):
+    if is_stored_map(confidence):
         return confidence.astype(np.float32) / np.float32(np.iinfo(confidence.dtype).max)
     return confidence.astype(np.float32, copy=False)
 
@@ -256,8 +262,8 @@ def _check_inputs(labels: np.ndarray, confidence: np.ndarray | None, grid: WallG
     if confidence is not None and confidence.shape != labels.shape:
         raise ValueError(f"confidence of shape {confidence.shape} does not match the labels "
                          f"{labels.shape}")
-    if confidence is not None and np.issubdtype(confidence.dtype, np.unsignedinteger):
-        return  # a stored map: in range by its type
+    if confidence is not None and is_stored_map(confidence):
+        return  # in range by its type
     if confidence is not None and not np.all((confidence >= 0.0) & (confidence <= 1.0)):
         raise ValueError("confidence must be a probability in [0, 1] at every pixel (no NaN); "
                          f"got values from {np.nanmin(confidence)!r} to "
@@ -333,7 +339,7 @@ def split_observations(labels: np.ndarray, confidence: np.ndarray | None, grid: 
     labels = np.asarray(labels)
     if confidence is not None:
         confidence = np.asarray(confidence)
-        if not np.issubdtype(confidence.dtype, np.unsignedinteger):
+        if not is_stored_map(confidence):
             confidence = confidence.astype(np.float32, copy=False)
     _check_inputs(labels, confidence, grid)
     cfg = report_config(config)
