@@ -14,6 +14,7 @@ import pytest
 from sewer_jax.geometry import Pose
 from sewer_jax.geometry.cylinder import ray_cylinder, wall_coords, wall_point
 from sewer_jax.tracking.chain import (
+    _covariance,
     BlockTridiagonalNormalCholesky,
     ChainConfig,
     block_cholesky,
@@ -589,6 +590,28 @@ def test_motion_prior_needs_the_closed_form_route():
     assert ChainConfig().smoothed and not PLAIN.smoothed
     np.testing.assert_allclose(dataclasses.replace(PLAIN, smooth_tilt_deg=0.5).smooth_scale(),
                                [0, 0, 2, 2, 0])
+
+
+def test_a_degenerate_normal_matrix_still_gets_a_finite_covariance():
+    """Grazing rays make JᵀJ conditioned beyond 10¹⁶ and rounding leaves it a slightly
+    negative eigenvalue: the covariance is taken with a relative ridge instead of NaN. A
+    positive definite one is the plain block-Cholesky covariance, untouched."""
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=6)
+    lifted = 1e14 * np.outer(v, v) - 1e-3 * np.eye(6)  # the rounding's negative eigenvalue
+    upper = jnp.asarray(rng.normal(size=(1, 6, 6)))
+    with jax.enable_x64(True):
+        plain = np.asarray(chain_covariance(factor_chain(jnp.asarray(np.stack([lifted] * 2)),
+                                                         upper)))
+        guarded = np.asarray(_covariance(jnp.asarray(np.stack([lifted] * 2)), upper, None))
+        a = rng.normal(size=(12, 12))
+        h = a @ a.T + 12 * np.eye(12)
+        diag = jnp.asarray(np.stack([h[:6, :6], h[6:, 6:]]))
+        well = jnp.asarray(h[None, :6, 6:])
+        untouched = np.asarray(_covariance(diag, well, None))
+        expected = np.asarray(chain_covariance(factor_chain(diag, well)))
+    assert not np.isfinite(plain).all() and np.isfinite(guarded).all()
+    np.testing.assert_array_equal(untouched, expected)
 
 
 def test_a_chain_of_failed_pairs_from_an_axis_start_stays_finite():

@@ -1075,13 +1075,38 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     bridged = problem._replace(step_weight=jnp.where(
         weak_pair > 0, jnp.sqrt(effective_sq) / config.bridge_sigma_mm, problem.step_weight))
     # (The residuals only enter Jᵀr, which the factor does not take.)
-    factor = factor_chain(*closed_form_normal(y, bridged, residuals)[:3])
     free = free_mask(count, y.dtype)
-    covariance = effective_sq * chain_covariance(factor) * free[:, :, None] * free[:, None, :]
+    covariance = effective_sq * _covariance(*closed_form_normal(y, bridged, residuals)[:3]) \
+        * free[:, :, None] * free[:, None, :]
     cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
     return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
                 weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost,
                 noise_inflation=problem.noise_inflation)
+
+
+#: the ridge, relative to the largest diagonal entry, that a degenerate chain's covariance gets
+_COVARIANCE_RIDGE = 1e-12
+
+
+def _covariance(diag: jax.Array, upper: jax.Array, upper2: jax.Array | None) -> jax.Array:
+    """The marginal covariance blocks ``[K, 6, 6]`` of the block-banded ``JᵀJ`` (in the
+    matches' units: times σ² for metres and radians).
+
+    A degenerate chain (every pair failed, its few matches alike) may end where its rays
+    meet the wall at a grazing angle metres away: ``JᵀJ`` is then conditioned beyond 10¹⁶,
+    rounding leaves it a slightly negative eigenvalue and the block Cholesky a NaN. There
+    the factor is taken again with a ridge of ``_COVARIANCE_RIDGE`` times its largest
+    diagonal entry: finite, and as meaningless as the poses it describes (their pairs are
+    flagged weak).
+    """
+    covariance = chain_covariance(factor_chain(diag, upper, upper2))
+
+    def ridged():
+        ridge = _COVARIANCE_RIDGE * jnp.max(jnp.abs(jnp.diagonal(diag, axis1=-2, axis2=-1)))
+        return chain_covariance(factor_chain(diag + ridge * jnp.eye(FREE, dtype=diag.dtype),
+                                             upper, upper2))
+
+    return jax.lax.cond(jnp.all(jnp.isfinite(covariance)), lambda: covariance, ridged)
 
 
 def _rotate_covariance(covariance: jax.Array, turn: jax.Array) -> jax.Array:
