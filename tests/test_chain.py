@@ -28,7 +28,7 @@ from sewer_jax.tracking.chain import (
     hessian_product,
     make_problem,
     marginal_covariance,
-    match_jacobians,
+    match_basis,
     newton_cg,
     noise_inflation,
     normal_equations,
@@ -260,9 +260,12 @@ def test_a_ray_along_the_axis_has_no_derivative_rather_than_nan(noisy):
         axis_ray = np.asarray(initial.R[0]).T @ np.array([0.0, 0.0, 1.0])  # camera frame
         missing = problem._replace(rays_a=problem.rays_a.at[:, 0, 0].set(axis_ray))
         y = jnp.zeros((K, 6))
-        before, after = (match_jacobians(y, p)[0] for p in (problem, missing))
+        before, after = (match_basis(y, p)[0][0] for p in (problem, missing))
     for old_column, new_column in zip(before.columns, after.columns):
         for old, new in zip(old_column, new_column):
+            if new is None:  # exactly 0 for every match (and so for both)
+                assert old is None
+                continue
             new, old = np.asarray(new), np.asarray(old)
             assert np.all(np.isfinite(new)) and new[0, 0] == 0.0
             np.testing.assert_array_equal(new.ravel()[1:], old.ravel()[1:])

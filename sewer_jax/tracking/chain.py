@@ -79,7 +79,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from sewer_jax.geometry import Pose, ray_cylinder_xy, small_angle_rotation
+from sewer_jax.geometry import Pose, ray_cylinder_xy, skew, small_angle_rotation
 from sewer_jax.tracking.residuals import FREE, GAUGED, apply_delta, gauge_delta, to_spec_gauge
 
 _SAFE_RAY = (1.0, 0.0, 0.0)  # padded rays: sideways meets the wall from anywhere inside (one
@@ -350,33 +350,36 @@ def pair_residuals(y: jax.Array, problem: ChainProblem) -> jax.Array:
     return 1000.0 * (jnp.stack(p_a) - jnp.stack(p_b))
 
 
-class TangentColumns(NamedTuple):
-    """``∂p/∂delta`` of wall hits ``p``, in the wall's tangent plane at each hit.
+class WallBasis(NamedTuple):
+    """A basis of the match Jacobian at one frame's wall hits, weighted, in each hit's
+    tangent plane (:func:`_wall_hit_basis`).
 
-    ``columns[j] = (along, around)``: the derivative's components along the pipe axis
-    ``e_z`` and around it ``e_θ = (−p_y, p_x, 0) / r`` (its component along the wall normal
-    is exactly 0), for the deltas ``j`` = αx, αy, αz, tx, ty, tz, m per unit delta;
-    ``around``: the tangent ``e_θ`` itself, its ``(x, y)`` (0 where the ray misses the wall).
-    Arrays ``[K, M]``.
+    ``columns[c] = (along, around)``: ``w · P v_c`` for the six wall motions ``v_c`` =
+    ``e_x × p̃``, ``e_y × p̃``, ``e_z × p̃`` (turns about the world axes through the pair's
+    reference point on the axis, ``p̃`` the hit relative to it), ``e_x``, ``e_y``, ``e_z``
+    (shifts), as components along the pipe axis ``e_z`` and around it ``e_θ = (−p_y, p_x,
+    0) / r``; ``None`` where a component is exactly 0: ``e_z × p̃ = r e_θ`` and ``e_z`` lie
+    in the tangent plane already. ``around``: ``e_θ``'s ``(x, y)`` (0 where the ray misses
+    the wall). Arrays ``[K, M]``.
     """
 
-    columns: list[list[jax.Array]]
+    columns: list[list[jax.Array | None]]
     around: list[jax.Array]
 
 
-def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array,
-                      radius) -> TangentColumns:
-    """``∂p/∂delta`` of the wall hits ``p`` of the rays ``[3, K, M]`` of frames
-    ``(R [K, 3, 3], t [K, 3])``, given ``dR[k, j] = ∂R_k/∂α_j`` (:class:`TangentColumns`).
+def _wall_hit_basis(R: jax.Array, t: jax.Array, rays: jax.Array, radius, z_ref: jax.Array,
+                    weight: jax.Array) -> WallBasis:
+    """The :class:`WallBasis` of the rays ``[3, K, M]`` of frames ``(R [K, 3, 3], t [K,
+    3])``, relative to the points ``(0, 0, z_ref [K])`` on the axis, weighted by ``weight
+    [K, M]`` (and 0 where a ray misses the wall).
 
     ``p = t + λ d`` with ``d = R·ray`` and ``λ`` such that ``p`` lies on the cylinder; moving
     ``t`` or turning ``d`` slides ``p`` along the wall: ``dp = P (dt + λ dd)`` with the
     oblique projection ``P v = v − d (n·v) / (n·d)`` onto the wall's tangent plane along the
-    ray (``n = (p_x, p_y, 0)`` the wall normal), from differentiating ``|p_xy|² = r²``.
-    Two components a column instead of three: a third fewer products in the normal
-    equations' sums over every match (:func:`closed_form_normal` takes 14–16 % less CPU time
-    at K = 1000, interleaved with the three-coordinate version; benchmarks/RESULTS.md,
-    session 31).
+    ray (``n = (p_x, p_y, 0)`` the wall normal), from differentiating ``|p_xy|² = r²``. A turn
+    ``dd = ω × d`` of the camera moves the hit by ``P(ω × (p − t))``, which is the turn's
+    ``P(ω × p̃)`` less the shift ``P(ω × t̃)``: so six columns per hit, none of them needing
+    the frame's rotation derivatives, span every frame's six (:func:`_basis_to_deltas`).
     """
     d, lam, p = _wall_hits(R, t, rays, radius)
     n_dot_d = p[0] * d[0] + p[1] * d[1]
@@ -384,41 +387,76 @@ def _wall_hit_columns(R: jax.Array, t: jax.Array, dR: jax.Array, rays: jax.Array
     meets = jnp.isfinite(lam) & (jnp.abs(n_dot_d) > 1e-12)
     per_n_dot_d = jnp.where(meets, 1.0 / jnp.where(meets, n_dot_d, 1.0), 0.0)
     lam = jnp.where(meets, lam, 0.0)
-    p_xy = [t[:, a, None] + lam * d[a] for a in range(2)]
+    x, y = (t[:, a, None] + lam * d[a] for a in range(2))
+    z = (t[:, 2] - z_ref)[:, None] + lam * d[2]  # from the reference: centimetres, not metres
+    weight = weight * meets
     inside = meets.astype(lam.dtype) / radius
-    around = [-p_xy[1] * inside, p_xy[0] * inside]
+    around = [-y * inside, x * inside]
     slide_along = d[2] * per_n_dot_d                                   # e_z · d / (n·d)
     slide_around = (around[0] * d[0] + around[1] * d[1]) * per_n_dot_d  # e_θ · d / (n·d)
 
-    def slide(n_dot_v, around_dot_v, along_v):  # P v in (e_z, e_θ)
-        return [along_v - slide_along * n_dot_v, around_dot_v - slide_around * n_dot_v]
+    def slide(n_dot_v, around_dot_v, along_v):  # w · P v in (e_z, e_θ)
+        return [weight * (along_v - slide_along * n_dot_v),
+                weight * (around_dot_v - slide_around * n_dot_v)]
 
-    columns = []
-    for j in range(3):
-        turned = [lam * c for c in _rotated(dR[:, j], rays)]
-        columns.append(slide(p_xy[0] * turned[0] + p_xy[1] * turned[1],
-                             around[0] * turned[0] + around[1] * turned[1], turned[2]))
-    zero = jnp.zeros_like(lam)
-    columns += [slide(p_xy[0], around[0], zero), slide(p_xy[1], around[1], zero),
-                [meets.astype(lam.dtype), zero]]
-    return TangentColumns(columns, around)
+    columns = [slide(-y * z, -around[1] * z, y),   # e_x × p̃ = (0, −p̃_z, p_y)
+               slide(x * z, around[0] * z, -x),    # e_y × p̃ = (p̃_z, 0, −p_x)
+               [None, radius * weight],            # e_z × p̃ = r e_θ
+               slide(x, around[0], 0.0), slide(y, around[1], 0.0),
+               [weight, None]]                     # e_z
+    return WallBasis(columns, around)
 
 
-def _frame_rotation_derivatives(y: jax.Array, initial: Pose) -> jax.Array:
-    """``∂R_k/∂α_j`` ``[K, 3, 3, 3]`` (index j first) of every frame at the deltas ``y``."""
-    d_small = jax.vmap(jax.jacfwd(small_angle_rotation))(y[:, :3])  # [K, 3, 3, j]
-    return jnp.einsum("kabj,kbc->kjac", d_small, initial.R)
+def _rotation_generators(alpha: jax.Array) -> jax.Array:
+    """``[K, 3, 3]``: column ``j`` is the axis ``w_j`` of ``∂S/∂α_j = [w_j]× S`` for the
+    rotation update ``S = small_angle_rotation(α)`` of every frame (a rotation's derivative
+    is a turn of it, so ``∂S/∂α_j Sᵀ`` is skew-symmetric)."""
+    turn = jnp.einsum("kabj,kcb->kjac", jax.vmap(jax.jacfwd(small_angle_rotation))(alpha),
+                      small_angle_rotation(alpha))
+    return 0.5 * jnp.stack([turn[..., 2, 1] - turn[..., 1, 2], turn[..., 0, 2] - turn[..., 2, 0],
+                            turn[..., 1, 0] - turn[..., 0, 1]], axis=-2)
 
 
-def match_jacobians(y: jax.Array, problem: ChainProblem
-                    ) -> tuple[TangentColumns, TangentColumns]:
-    """``∂(wall hit)/∂delta`` (m per unit delta) of every match's ray in frame ``k`` and in
-    frame ``k+1``, in closed form (gauge slots not yet zeroed), as :func:`_wall_hit_columns`:
-    ``[column j][along, around]`` arrays ``[K−1, M]``."""
+def _basis_to_deltas(alpha: jax.Array, t: jax.Array, z_ref: jax.Array) -> jax.Array:
+    """``T [K, 6, 6]`` with a frame's match Jacobian ``∂p/∂delta = B T`` for the
+    :class:`WallBasis` ``B`` relative to ``(0, 0, z_ref)``, at the deltas' rotations
+    ``alpha [K, 3]`` and the frames' positions ``t [K, 3]``.
+
+    With ``∂R/∂α_j = [w_j]× R`` (:func:`_rotation_generators`, ``W = [w_j]``) the hit moves by
+    ``P(w_j × (p̃ − t̃))``, ``t̃ = t − z_ref e_z``: ``Σ_c W_cj`` turn ``c`` plus ``([t̃]× W)_cj``
+    shift ``c``; a shift ``j`` is shift ``j``. So ``T = [[W, 0], [[t̃]× W, I]]``.
+    """
+    generators = _rotation_generators(alpha)
+    shifted = t.at[:, 2].add(-z_ref)
+    top = jnp.concatenate([generators, jnp.zeros_like(generators)], axis=-1)
+    bottom = jnp.concatenate([skew(shifted) @ generators,
+                              jnp.broadcast_to(jnp.eye(3, dtype=t.dtype), generators.shape)],
+                             axis=-1)
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def match_basis(y: jax.Array, problem: ChainProblem
+                ) -> tuple[tuple[WallBasis, WallBasis], jax.Array]:
+    """The :class:`WallBasis` of every match's ray in frame ``k`` and in frame ``k+1``
+    (weighted ``1000 · sqrt_weight``: m → mm; frame ``k+1``'s negated, as its hit enters the
+    residual ``p_k − p_{k+1}``), relative to frame ``k``'s initial position along the axis,
+    and ``T [K−1, 12, 12]``, block-diagonal, turning the basis into the pair's Jacobian
+    columns ``∂(p_k − p_{k+1}) / ∂(delta_k, delta_{k+1})`` (gauge slots not yet zeroed)."""
+    free = free_mask(y.shape[0], y.dtype)
     poses = gauged_poses(y, problem.initial)
-    dR = _frame_rotation_derivatives(y * free_mask(y.shape[0], y.dtype), problem.initial)
-    return (_wall_hit_columns(poses.R[:-1], poses.t[:-1], dR[:-1], problem.rays_a, problem.radius),
-            _wall_hit_columns(poses.R[1:], poses.t[1:], dR[1:], problem.rays_b, problem.radius))
+    alpha = y[:, :3] * free[:, :3]
+    z_ref = problem.initial.t[:-1, 2]
+    weight = 1000.0 * problem.sqrt_weight
+    sides = (_wall_hit_basis(poses.R[:-1], poses.t[:-1], problem.rays_a, problem.radius, z_ref,
+                             weight),
+             _wall_hit_basis(poses.R[1:], poses.t[1:], problem.rays_b, problem.radius, z_ref,
+                             -weight))
+    to_a = _basis_to_deltas(alpha[:-1], poses.t[:-1], z_ref)
+    to_b = _basis_to_deltas(alpha[1:], poses.t[1:], z_ref)
+    zero = jnp.zeros_like(to_a)
+    transform = jnp.concatenate([jnp.concatenate([to_a, zero], axis=-1),
+                                 jnp.concatenate([zero, to_b], axis=-1)], axis=-2)
+    return sides, transform
 
 
 _ROLL = 4  # the smoothed quantities: x, y (mm), view x, view y, roll (degrees)
@@ -518,45 +556,77 @@ def _sum_over_matches_jvp(primals, tangents):
     return _sum_over_matches(*primals), _sum_over_matches(*tangents)
 
 
-def _match_sums(columns_a: list[list[jax.Array]], columns_b: list[list[jax.Array]],
+def _dot(u: list[jax.Array | None], v: list[jax.Array | None]) -> jax.Array | None:
+    """``u·v`` of two ``(along, around)`` pairs whose components may be ``None`` (exactly 0);
+    ``None`` when every product is."""
+    products = [a * b for a, b in zip(u, v) if a is not None and b is not None]
+    return sum(products[1:], products[0]) if products else None
+
+
+def _match_sums(columns_a: list[list[jax.Array | None]], columns_b: list[list[jax.Array | None]],
                 around_a: list[jax.Array], around_b: list[jax.Array], residual: list[jax.Array],
                 *, gram: bool = True) -> tuple[jax.Array | None, jax.Array]:
     """``Σ_m u_i·u_j`` → ``[K, I, I]`` and ``Σ_m u_i·r`` → ``[K, I]`` for the columns ``u_i``,
     first frame ``k``'s (``columns_a``, in its wall hits' tangent planes, whose ``e_θ`` is
     ``around_a``), then frame ``k+1``'s (``columns_b``, ``around_b``), each ``(along,
-    around)``, and the residual's coordinates ``r = (x, y, z)`` (arrays ``[K, M]``); with
-    ``gram=False`` only the second (the first is ``None``).
+    around)`` (a component ``None`` is exactly 0), and the residual's coordinates ``r = (x,
+    y, z)`` (arrays ``[K, M]``); with ``gram=False`` only the second (the first is ``None``).
 
     The two frames' hits of a match are different points, so their tangent planes share
     ``e_z`` but not ``e_θ``: ``u_a·u_b = along_a along_b + around_a around_b (e_θa·e_θb)``
     and ``u·r = along r_z + around (e_θ·r)``, exactly.
 
-    All ``I(I+1)/2 + I`` sums are one variadic reduction: XLA:CPU emits it as a single loop
-    over the matches with every accumulator in it, so each input is read once (and the
-    columns' computation fuses into that loop). Written as separate reductions, every sum
-    re-read two columns from memory (≈ 750 MB a step at K = 1000, 5× slower); stacked into
-    one array for a batched matrix product, the interleaving copy cost more than the
-    product saved.
+    All sums are one variadic reduction: XLA:CPU emits it as a single loop over the matches
+    with every accumulator in it, so each input is read once (and the columns' computation
+    fuses into that loop). Written as separate reductions, every sum re-read two columns
+    from memory (≈ 750 MB a step at K = 1000, 5× slower); stacked into one array for a
+    batched matrix product, the interleaving copy cost more than the product saved. The
+    loop is scalar (XLA:CPU keeps the order of a floating-point sum, so it does not
+    vectorise a reduction), and its time follows its multiplications: products with a
+    component that is exactly 0 are left out, not multiplied by a zero array.
     """
     cross = around_a[0] * around_b[0] + around_a[1] * around_b[1]  # e_θa · e_θb
-    seen_from_a = [[along, cross * around] for along, around in columns_b]
+    seen_from_a = [[along, None if around is None else cross * around]
+                   for along, around in columns_b]
     columns = columns_a + columns_b
     first = len(columns_a)
     size = len(columns)
     projected_residual = [[residual[2], around[0] * residual[0] + around[1] * residual[1]]
                           for around in (around_a, around_b)]
-    dot = lambda u, v: u[0] * v[0] + u[1] * v[1]  # noqa: E731
     partner = lambda i, j: seen_from_a[j - first] if i < first <= j else columns[j]  # noqa: E731
     upper = [(i, j) for i in range(size) for j in range(i, size)] if gram else []
-    terms = [dot(columns[i], partner(i, j)) for i, j in upper] \
-        + [dot(u, projected_residual[i >= first]) for i, u in enumerate(columns)]
+    products = {(i, j): _dot(columns[i], partner(i, j)) for i, j in upper}
+    upper = [key for key in upper if products[key] is not None]
+    terms = [products[key] for key in upper] \
+        + [_dot(u, projected_residual[i >= first]) for i, u in enumerate(columns)]
     sums = _sum_over_matches(tuple(terms))
     projected = jnp.stack(sums[len(upper):], axis=-1)
     if not gram:
         return None, projected
     entries = dict(zip(upper, sums))
-    return jnp.stack([jnp.stack([entries[min(i, j), max(i, j)] for j in range(size)], axis=-1)
-                      for i in range(size)], axis=-2), projected
+    zero = jnp.zeros_like(projected[..., 0])
+    return jnp.stack([jnp.stack([entries.get((min(i, j), max(i, j)), zero) for j in range(size)],
+                                axis=-1) for i in range(size)], axis=-2), projected
+
+
+def pair_normal(y: jax.Array, problem: ChainProblem, residual: list[jax.Array], *,
+                gram: bool = True) -> tuple[jax.Array | None, jax.Array]:
+    """Every pair's ``JᵀJ`` ``[K−1, 12, 12]`` and ``Jᵀr`` ``[K−1, 12]`` over its weighted
+    matches (frame ``k``'s deltas, then frame ``k+1``'s; gauge slots not zeroed), for the
+    weighted residual coordinates ``residual`` (3 × ``[K−1, M]``); with ``gram=False`` the
+    first is ``None``.
+
+    The sums run over the matches' basis (:func:`match_basis`) and become the deltas' after
+    it, ``Tᵀ (Σ b bᵀ) T`` and ``Tᵀ Σ b r``: per match, two of the twelve columns are
+    constant in the tangent plane, and none needs the frames' rotation derivatives.
+    """
+    (side_a, side_b), transform = match_basis(y, problem)
+    products, projected = _match_sums(side_a.columns, side_b.columns, side_a.around,
+                                      side_b.around, residual, gram=gram)
+    projected = jnp.einsum("kbi,kb->ki", transform, projected)
+    if not gram:
+        return None, projected
+    return jnp.einsum("kbi,kbc,kcj->kij", transform, products, transform), projected
 
 
 def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
@@ -564,10 +634,9 @@ def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
     """``JᵀJ`` — its diagonal ``[K, 6, 6]``, first ``[K−1, 6, 6]`` and second
     ``[K−2, 6, 6]`` super-diagonal blocks (the last from the motion prior; None without it),
     gauge-fixed as by :func:`normal_equations` — and ``Jᵀr`` ``[K, 6]`` of
-    :func:`chain_residuals` at ``y``
-    with residuals ``r``, from the closed-form match Jacobians (:func:`match_jacobians`),
-    never from JVPs (each of the 12 would be a multiply-add pass over every match for one
-    column per pair)."""
+    :func:`chain_residuals` at ``y`` with residuals ``r``, from the closed-form match
+    Jacobians (:func:`pair_normal`), never from JVPs (each of the 12 would be a multiply-add
+    pass over every match for one column per pair)."""
     return _assemble(y, problem, residuals, gram=True)
 
 
@@ -601,14 +670,9 @@ def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
     count = y.shape[0]
     free = free_mask(count, y.dtype)
     scale = _prior_scale(problem.radius)
-    side_a, side_b = match_jacobians(y, problem)
-    weight = 1000.0 * problem.sqrt_weight  # [K−1, M]: m → mm, robust weights
     pair, frame, *smooth = residuals
     matches = jnp.split(pair[:, :-FREE], 3, axis=1)                                # 3 × [K−1, M]
-    products, projected = _match_sums(  # [K−1, 12, 12], [K−1, 12]
-        [[c * weight for c in column] for column in side_a.columns],
-        [[-c * weight for c in column] for column in side_b.columns],
-        side_a.around, side_b.around, matches, gram=gram)
+    products, projected = pair_normal(y, problem, matches, gram=gram)  # [K−1, 12, 12], [K−1, 12]
     # The gauge slots' columns are 0: zeroed on the sums, not on every match's columns.
     free_pair = jnp.concatenate([free[:-1], free[1:]], axis=1)                   # [K−1, 12]
     projected = projected * free_pair
@@ -937,13 +1001,10 @@ def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array)
     ``χ² = dᵀ C⁻¹ d`` follows a χ² with 4 degrees of freedom when the match noise is
     white with standard deviation ``noise_mm``.
     """
-    side_a, side_b = match_jacobians(y, problem)
-    weight = 1000.0 * problem.sqrt_weight  # m → mm, robust weights
     residual = [r * problem.sqrt_weight for r in pair_residuals(y, problem)]
-    normal, projected = _match_sums(                                # [K−1, 10, 10], [K−1, 10]
-        [[c * weight for c in side_a.columns[j]] for j in _PAIR_FIRST],
-        [[-c * weight for c in column] for column in side_b.columns],
-        side_a.around, side_b.around, residual)
+    normal, projected = pair_normal(y, problem, residual)
+    solved_for = np.concatenate([_PAIR_FIRST, FREE + np.arange(FREE)])  # the paper's 10
+    normal, projected = normal[:, solved_for][:, :, solved_for], projected[:, solved_for]
     size = normal.shape[-1]
     # A pair without matches has no information: a tiny ridge keeps its inverse finite.
     ridge = 1e-9 * (jnp.trace(normal, axis1=-2, axis2=-1)[:, None, None] / size + 1.0)
