@@ -479,9 +479,9 @@ def test_early_rounds_stop_sooner_and_the_last_one_lands_in_the_same_place(monke
     steps = []
 
     def counted(*args, **options):
-        y, taken, ok = real(*args, **options)
+        y, taken, ok, normal = real(*args, **options)
         steps.append((options.get("final", True), int(taken)))
-        return y, taken, ok
+        return y, taken, ok, normal
     monkeypatch.setattr(chain_module, "_gauss_newton", counted)
     results, early_steps = [], []
     for factor in (1.0, 10.0):
@@ -497,6 +497,36 @@ def test_early_rounds_stop_sooner_and_the_last_one_lands_in_the_same_place(monke
         dataclasses.replace(PLAIN, early_tolerance=0.5).validate()
 
 
+def test_sums_and_blocks_taken_from_where_they_were_computed_change_nothing(noisy):
+    """The noise calibration's pair sums serve the round's first Gauss–Newton step, and the
+    solve's last JᵀJ (a weak pair's prior swapped for the bridge) the covariance: the same
+    steps, poses and covariance as computing each again."""
+    from sewer_jax.tracking import chain as chain_module
+
+    _, rays_a, rays_b, mask, initial = noisy
+    mask = mask.copy()
+    mask[3, 2:] = False  # a weak pair: bridged in the covariance
+    config = ChainConfig()
+    with jax.enable_x64(True):
+        problem, weights = make_problem(initial, rays_a, rays_b, mask, RADIUS)
+        problem = problem._replace(
+            tikhonov=jnp.asarray(config.tikhonov_weight),
+            smooth_scale=jnp.asarray(config.smooth_scale()), smooth_weight=jnp.ones(K - 2))
+        y = jnp.zeros((K, 6))
+        reweighted, sums = chain_module._reweight(y, problem, weights,
+                                                  jnp.asarray(config.scales_mm()[0]), config)
+        shared = chain_module._gauss_newton(y, reweighted, config, start_sums=sums)
+        again = chain_module._gauss_newton(y, reweighted, config)
+        assert sums is not None and int(shared[1]) == int(again[1])
+        np.testing.assert_allclose(np.asarray(shared[0]), np.asarray(again[0]), atol=1e-12)
+        finished = [chain_module._finish(shared[0], reweighted, weights, config, normal)
+                    for normal in (shared[3], None)]
+    assert np.asarray(finished[0]["weak"]).any()
+    np.testing.assert_allclose(np.asarray(finished[0]["covariance"]),
+                               np.asarray(finished[1]["covariance"]), rtol=1e-9,
+                               atol=1e-12 * np.abs(np.asarray(finished[1]["covariance"])).max())
+
+
 def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
     """Whatever a Gauss-Newton round returns, the chain never hands back NaN poses: a round
     that diverges leaves the one before it."""
@@ -510,10 +540,10 @@ def test_a_diverged_round_keeps_the_last_finite_solution(noisy, monkeypatch):
 
     def diverging(y, problem, config, **options):
         calls.append(1)
-        y, steps, ok = real(y, problem, config, **options)
+        y, steps, ok, normal = real(y, problem, config, **options)
         if len(calls) == 1:
             first_round.append(to_spec_gauge(gauged_poses(y, problem.initial)))
-        return (y * jnp.nan if len(calls) == 2 else y), steps, ok
+        return (y * jnp.nan if len(calls) == 2 else y), steps, ok, normal
     monkeypatch.setattr(chain_module, "_gauss_newton", diverging)
     result = solve_chain(initial, rays_a, rays_b, mask, RADIUS, config=PLAIN)
     assert len(calls) == 2 and not result.converged
@@ -571,9 +601,10 @@ def test_noise_calibration_sees_matches_that_overstate_their_information():
                                rtol=0.5)
     prior_off = [solve(data, c.without_motion_prior()) for c in (ChainConfig(), uncalibrated)]
     np.testing.assert_allclose(prior_off[0].poses.t, prior_off[1].poses.t, atol=1e-12)
+    # (atol: the gauge slots' rounding, 1e-17 of the largest entry, spread by the re-gauging)
     np.testing.assert_allclose(prior_off[0].covariance,
                                prior_off[0].noise_inflation * prior_off[1].covariance,
-                               rtol=1e-9, atol=1e-30)
+                               rtol=1e-9, atol=1e-12 * np.abs(prior_off[1].covariance).max())
 
 
 def test_noise_inflation_is_at_least_one_and_needs_enough_frames():

@@ -629,15 +629,16 @@ def pair_normal(y: jax.Array, problem: ChainProblem, residual: list[jax.Array], 
     return jnp.einsum("kbi,kbc,kcj->kij", transform, products, transform), projected
 
 
-def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals
+def closed_form_normal(y: jax.Array, problem: ChainProblem, residuals, pair_sums=None
                        ) -> tuple[jax.Array, jax.Array, jax.Array | None, jax.Array]:
     """``JᵀJ`` — its diagonal ``[K, 6, 6]``, first ``[K−1, 6, 6]`` and second
     ``[K−2, 6, 6]`` super-diagonal blocks (the last from the motion prior; None without it),
     gauge-fixed as by :func:`normal_equations` — and ``Jᵀr`` ``[K, 6]`` of
     :func:`chain_residuals` at ``y`` with residuals ``r``, from the closed-form match
     Jacobians (:func:`pair_normal`), never from JVPs (each of the 12 would be a multiply-add
-    pass over every match for one column per pair)."""
-    return _assemble(y, problem, residuals, gram=True)
+    pass over every match for one column per pair). ``pair_sums``: :func:`pair_normal`'s
+    output for these ``y``, ``problem`` and residuals, when already at hand."""
+    return _assemble(y, problem, residuals, gram=True, pair_sums=pair_sums)
 
 
 def chain_gradient(y: jax.Array, problem: ChainProblem) -> jax.Array:
@@ -666,17 +667,34 @@ def _smooth_jacobians(y: jax.Array, problem: ChainProblem) -> list[jax.Array]:
     return [c * rows * own[i:count - 2 + i] for i, c in enumerate(_SECOND_DIFFERENCE)]
 
 
-def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
+def weighted_matches(pair: jax.Array) -> list[jax.Array]:
+    """The weighted match residuals' coordinates ``3 × [K−1, M]`` (mm) in the ``pair`` leaf
+    of :func:`chain_residuals`."""
+    return jnp.split(pair[:, :-FREE], 3, axis=1)
+
+
+def _step_prior_normal(step_weight: jax.Array, scale: jax.Array, free: jax.Array
+                       ) -> tuple[jax.Array, jax.Array]:
+    """The first-difference prior's share of ``JᵀJ``: its diagonal ``[K, 6, 6]`` and
+    super-diagonal ``[K−1, 6, 6]`` blocks for the per-pair weights ``step_weight``."""
+    step_sq = (step_weight[:, None] * scale) ** 2                                # [K−1, 6]
+    diagonal = jax.vmap(jnp.diag)
+    diag = jnp.zeros(free.shape + (FREE,), free.dtype)
+    diag = diag.at[:-1].add(diagonal(step_sq * free[:-1])).at[1:].add(diagonal(step_sq * free[1:]))
+    return diag, -diagonal(step_sq * free[:-1] * free[1:])
+
+
+def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool, pair_sums=None):
     count = y.shape[0]
     free = free_mask(count, y.dtype)
     scale = _prior_scale(problem.radius)
     pair, frame, *smooth = residuals
-    matches = jnp.split(pair[:, :-FREE], 3, axis=1)                                # 3 × [K−1, M]
-    products, projected = pair_normal(y, problem, matches, gram=gram)  # [K−1, 12, 12], [K−1, 12]
+    if pair_sums is None:  # [K−1, 12, 12], [K−1, 12]
+        pair_sums = pair_normal(y, problem, weighted_matches(pair), gram=gram)
+    products, projected = pair_sums
     # The gauge slots' columns are 0: zeroed on the sums, not on every match's columns.
     free_pair = jnp.concatenate([free[:-1], free[1:]], axis=1)                   # [K−1, 12]
     projected = projected * free_pair
-    step_sq = (problem.step_weight[:, None] * scale) ** 2                        # [K−1, 6]
     step_r = problem.step_weight[:, None] * scale * pair[:, -FREE:]  # ∂step/∂y_{k+1} · r
     rhs = problem.tikhonov * scale * free * frame
     rhs = rhs.at[:-1].add(projected[:, :FREE] - step_r * free[:-1])
@@ -688,12 +706,11 @@ def _assemble(y: jax.Array, problem: ChainProblem, residuals, *, gram: bool):
         return None, None, None, rhs
     products = products * free_pair[:, :, None] * free_pair[:, None, :]
     tikhonov_sq = (problem.tikhonov * scale) ** 2 * free                         # [K, 6]
-    diagonal = jax.vmap(jnp.diag)
     gram_of = lambda a, b: jnp.einsum("kqi,kqj->kij", a, b)  # noqa: E731
-    diag = diagonal(tikhonov_sq)
-    diag = diag.at[:-1].add(products[:, :FREE, :FREE] + diagonal(step_sq * free[:-1]))
-    diag = diag.at[1:].add(products[:, FREE:, FREE:] + diagonal(step_sq * free[1:]))
-    upper = products[:, :FREE, FREE:] - diagonal(step_sq * free[:-1] * free[1:])
+    prior_diag, prior_upper = _step_prior_normal(problem.step_weight, scale, free)
+    diag = jax.vmap(jnp.diag)(tikhonov_sq) + prior_diag
+    diag = diag.at[:-1].add(products[:, :FREE, :FREE]).at[1:].add(products[:, FREE:, FREE:])
+    upper = products[:, :FREE, FREE:] + prior_upper
     upper2 = None
     if smooth_j:
         for i, jac in enumerate(smooth_j):
@@ -930,6 +947,8 @@ def newton_cg(y: jax.Array, problem: ChainProblem, factor: ChainFactor, gradient
 class _ChainDescentState(eqx.Module):
     newton: jax.Array
     result: optx.RESULTS
+    normal: tuple[jax.Array, ...]  # the last query's JᵀJ blocks (closed_form_normal's first 3)
+    fresh: jax.Array               # no query yet: the first is at the solve's start
 
 
 class ChainNewtonDescent(optx.AbstractDescent):
@@ -940,24 +959,37 @@ class ChainNewtonDescent(optx.AbstractDescent):
 
     optimistix hands a descent the residuals and a matrix-free Jacobian operator; this one
     uses the residuals and, for the Jacobian, the problem it carries: the chain's structure
-    is known, so nothing is recovered from JVPs.
+    is known, so nothing is recovered from JVPs. ``start_sums``: :func:`pair_normal` at the
+    solve's start (the noise calibration has them), taken by the first query instead of
+    summing over every match again. The state keeps the last query's blocks of ``JᵀJ``,
+    which optimistix computed at the point it returns (the covariance needs them there).
     """
 
     problem: ChainProblem
     newton_iterations: int = eqx.field(static=True, default=0)
+    start_sums: tuple[jax.Array, jax.Array] | None = None
 
     def init(self, y, f_info_struct) -> _ChainDescentState:
         del f_info_struct
-        return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful)
+        count = y.shape[0]
+        blocks = lambda n: jnp.zeros((n, FREE, FREE), y.dtype)  # noqa: E731
+        normal = (blocks(count), blocks(count - 1)) \
+            + (() if self.problem.smooth_scale is None else (blocks(count - 2),))
+        return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful, normal,
+                                  jnp.asarray(True))
 
     def query(self, y, f_info, state: _ChainDescentState) -> _ChainDescentState:
-        del state
-        diag, upper, upper2, rhs = closed_form_normal(y, self.problem, f_info.residual)
+        sums = None
+        if self.start_sums is not None:
+            sums = jax.lax.cond(state.fresh, lambda: self.start_sums, lambda: pair_normal(
+                y, self.problem, weighted_matches(f_info.residual[0])))
+        diag, upper, upper2, rhs = closed_form_normal(y, self.problem, f_info.residual, sums)
         factor = factor_chain(diag, upper, upper2)
         step = chain_solve(factor, rhs) * free_mask(y.shape[0], y.dtype)
         if self.newton_iterations:
             step = newton_cg(y, self.problem, factor, rhs, step, self.newton_iterations)
-        return _ChainDescentState(step, optx.RESULTS.successful)
+        normal = (diag, upper) + (() if upper2 is None else (upper2,))
+        return _ChainDescentState(step, optx.RESULTS.successful, normal, jnp.asarray(False))
 
     def step(self, step_size, state: _ChainDescentState):
         return -step_size * state.newton, state.result
@@ -974,9 +1006,10 @@ class ChainGaussNewton(optx.AbstractGaussNewton):
     verbose: Callable[..., None]
 
     def __init__(self, rtol: float, atol: float, problem: ChainProblem,
-                 norm: Callable[[Any], jax.Array] = optx.rms_norm, newton_iterations: int = 0):
+                 norm: Callable[[Any], jax.Array] = optx.rms_norm, newton_iterations: int = 0,
+                 start_sums: tuple[jax.Array, jax.Array] | None = None):
         self.rtol, self.atol, self.norm = rtol, atol, norm
-        self.descent = ChainNewtonDescent(problem, newton_iterations)
+        self.descent = ChainNewtonDescent(problem, newton_iterations, start_sums)
         self.search = optx.LearningRate(1.0)
         self.verbose = lambda **kwargs: None
 
@@ -990,7 +1023,8 @@ _MIN_CALIBRATION_FRAMES = 5   # fewer inner frames with two good pairs: no infla
 _MATCH_COMPONENTS = 2.0
 
 
-def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array) -> jax.Array:
+def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array,
+                       pair_sums: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
     """``χ²`` ``[K−2]`` of how far apart each inner frame's two pairs put it.
 
     Pair ``(k, k+1)`` alone determines the tilts and lateral position ``(αx, αy, Δtx, Δty)``
@@ -999,10 +1033,10 @@ def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array)
     each pair alone from ``y`` (the problem's weights) gives both pairs' estimates of frame
     ``k``'s four; their difference ``d`` has the covariance ``C`` of the two added, and
     ``χ² = dᵀ C⁻¹ d`` follows a χ² with 4 degrees of freedom when the match noise is
-    white with standard deviation ``noise_mm``.
+    white with standard deviation ``noise_mm``. ``pair_sums``: :func:`pair_normal` at ``y``
+    (:func:`start_sums`), when already at hand.
     """
-    residual = [r * problem.sqrt_weight for r in pair_residuals(y, problem)]
-    normal, projected = pair_normal(y, problem, residual)
+    normal, projected = start_sums(y, problem) if pair_sums is None else pair_sums
     solved_for = np.concatenate([_PAIR_FIRST, FREE + np.arange(FREE)])  # the paper's 10
     normal, projected = normal[:, solved_for][:, :, solved_for], projected[:, solved_for]
     size = normal.shape[-1]
@@ -1017,6 +1051,12 @@ def frame_disagreement(y: jax.Array, problem: ChainProblem, noise_mm: jax.Array)
                                   + inverse[1:][:, first][:, :, first])
     solved = jnp.linalg.solve(covariance, difference[..., None])[..., 0]
     return jnp.einsum("ki,ki->k", difference, solved)
+
+
+def start_sums(y: jax.Array, problem: ChainProblem) -> tuple[jax.Array, jax.Array]:
+    """:func:`pair_normal` of the weighted matches at ``y``: what both the noise calibration
+    and the first Gauss–Newton step from ``y`` take."""
+    return pair_normal(y, problem, [r * problem.sqrt_weight for r in pair_residuals(y, problem)])
 
 
 def noise_inflation(chi2: jax.Array, valid: jax.Array) -> jax.Array:
@@ -1039,8 +1079,10 @@ def _robust_weight(norm_mm: jax.Array, scale_mm: jax.Array, loss: str) -> jax.Ar
 
 
 @functools.partial(jax.jit, static_argnames="config")
-def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> ChainProblem:
-    """Fix the robust weights and the priors' weights from the residuals at ``y``."""
+def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig
+              ) -> tuple[ChainProblem, tuple[jax.Array, jax.Array] | None]:
+    """Fix the robust weights and the priors' weights from the residuals at ``y``; with the
+    noise calibration, also its :func:`start_sums` under the new weights (else ``None``)."""
     norm = jnp.linalg.norm(pair_residuals(y, problem), axis=0)
     weight = mask * _robust_weight(norm, scale_mm, config.loss)
     inlier = mask if config.loss == "none" else mask * (norm < config.inlier_factor * scale_mm)
@@ -1050,19 +1092,21 @@ def _reweight(y, problem: ChainProblem, mask, scale_mm, config: ChainConfig) -> 
     problem = problem._replace(sqrt_weight=jnp.sqrt(weight), step_weight=step.astype(y.dtype))
     noise_mm = jnp.sqrt(jnp.sum(weight * norm ** 2)
                         / jnp.maximum(_MATCH_COMPONENTS * jnp.sum(weight), 1.0))
-    inflation = jnp.ones((), y.dtype)
+    inflation, sums = jnp.ones((), y.dtype), None
     if config.calibrate_noise and y.shape[0] >= 3:
         good = inliers >= config.min_inliers
-        inflation = noise_inflation(frame_disagreement(y, problem, noise_mm), good[:-1] & good[1:])
+        sums = start_sums(y, problem)
+        inflation = noise_inflation(frame_disagreement(y, problem, noise_mm, sums),
+                                    good[:-1] & good[1:])
     problem = problem._replace(noise_inflation=inflation)
     if problem.smooth_scale is None:
-        return problem
+        return problem, sums
     unit = problem._replace(smooth_weight=jnp.ones_like(problem.smooth_weight))
     jolt = jnp.linalg.norm(smooth_residuals(y, unit), axis=1)
     smooth = _robust_weight(jolt, jnp.asarray(config.smooth_outlier_sigma, y.dtype), config.loss)
     # Matches weigh 1/mm², the prior 1/σ²: scaling it by the matches' effective noise makes
     # the sum a proper posterior (noise-free matches leave the prior no say).
-    return problem._replace(smooth_weight=noise_mm * jnp.sqrt(inflation * smooth))
+    return problem._replace(smooth_weight=noise_mm * jnp.sqrt(inflation * smooth)), sums
 
 
 _NORMS = {"rms": optx.rms_norm, "max": optx.max_norm}
@@ -1085,32 +1129,39 @@ class _Solver(NamedTuple):
 
 
 def _gauss_newton(y0, problem: ChainProblem, config: ChainConfig, newton: bool = False,
-                  final: bool = True):
+                  final: bool = True, start_sums=None):
     """One optimistix Gauss-Newton solve with the weights in ``problem`` held fixed; with
     ``newton``, every step refined by ``config.newton_iterations`` CG iterations; unless
-    ``final``, to ``config.early_tolerance`` times the tolerances."""
+    ``final``, to ``config.early_tolerance`` times the tolerances. ``start_sums``:
+    :func:`start_sums` at ``y0``, if at hand. Returns the solution, the steps taken, whether
+    it converged, and ``JᵀJ``'s blocks there (closed-form Jacobians; else ``None``)."""
     loose = 1.0 if final else config.early_tolerance
     solver = _Solver(config.rtol * loose, config.atol * loose, config.norm, config.max_steps,
                      config.newton_iterations if newton else 0, config.jacobian)
-    return _solve_round(y0, problem, solver)
+    return _solve_round(y0, problem, solver, start_sums)
 
 
 @functools.partial(jax.jit, static_argnames="settings")
-def _solve_round(y0, problem: ChainProblem, settings: _Solver):
-    if settings.jacobian == "closed-form":
+def _solve_round(y0, problem: ChainProblem, settings: _Solver, start_sums=None):
+    closed_form = settings.jacobian == "closed-form"
+    if closed_form:
         solver = ChainGaussNewton(settings.rtol, settings.atol, problem, _NORMS[settings.norm],
-                                  settings.newton_iterations)
+                                  settings.newton_iterations, start_sums)
     else:
         solver = optx.GaussNewton(rtol=settings.rtol, atol=settings.atol,
                                   norm=_NORMS[settings.norm],
                                   linear_solver=BlockTridiagonalNormalCholesky())
     sol = optx.least_squares(chain_residuals, solver, y0, args=problem,
                              max_steps=settings.max_steps, throw=False)
-    return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    normal = sol.state.descent_state.normal if closed_form else None
+    return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful, normal
 
 
-def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str, jax.Array]:
-    """Quality, weak flags and marginal covariance at the solution (all O(K))."""
+def _summarise(y, problem: ChainProblem, mask, config: ChainConfig, normal=None
+               ) -> dict[str, jax.Array]:
+    """Quality, weak flags and marginal covariance at the solution (all O(K)); ``normal``:
+    the blocks of ``JᵀJ`` at ``y`` under ``problem`` (:func:`_gauss_newton`'s last), if at
+    hand."""
     count = y.shape[0]
     norm = jnp.linalg.norm(pair_residuals(y, problem), axis=0)
     inlier = mask if config.loss == "none" else \
@@ -1135,10 +1186,16 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str,
     # A weak pair's prior counts with the odometer's uncertainty, not the matches' noise.
     bridged = problem._replace(step_weight=jnp.where(
         weak_pair > 0, jnp.sqrt(effective_sq) / config.bridge_sigma_mm, problem.step_weight))
-    # (The residuals only enter Jᵀr, which the factor does not take.)
     free = free_mask(count, y.dtype)
-    covariance = effective_sq * _covariance(*closed_form_normal(y, bridged, residuals)[:3]) \
-        * free[:, :, None] * free[:, None, :]
+    if normal is None:  # (the residuals only enter Jᵀr, which the factor does not take)
+        normal = closed_form_normal(y, bridged, residuals)[:3]
+    else:  # the solve's last JᵀJ, with the bridged pairs' prior swapped in
+        scale = _prior_scale(problem.radius)
+        (solved_diag, solved_upper), (bridged_diag, bridged_upper) = (
+            _step_prior_normal(p.step_weight, scale, free) for p in (problem, bridged))
+        normal = (normal[0] - solved_diag + bridged_diag, normal[1] - solved_upper + bridged_upper,
+                  normal[2] if len(normal) > 2 else None)
+    covariance = effective_sq * _covariance(*normal) * free[:, :, None] * free[:, None, :]
     cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
     return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
                 weak=weak, covariance=covariance, sigma0_mm=jnp.sqrt(sigma0_sq), cost=cost,
@@ -1214,10 +1271,10 @@ def _make_problem(initial: Pose, rays_a, rays_b, mask, radius) -> tuple[ChainPro
 
 
 @functools.partial(jax.jit, static_argnames="config")
-def _finish(y, problem: ChainProblem, mask, config: ChainConfig) -> dict[str, Any]:
+def _finish(y, problem: ChainProblem, mask, config: ChainConfig, normal=None) -> dict[str, Any]:
     """The summary of :func:`_summarise`, with the poses and their covariance in the SPEC
     gauge (one compiled call: done op by op, the re-gauging cost more than the summary)."""
-    summary = _summarise(y, problem, mask, config)
+    summary = _summarise(y, problem, mask, config, normal)
     solved = gauged_poses(y, problem.initial)
     poses = to_spec_gauge(solved)
     summary["covariance"] = _rotate_covariance(summary["covariance"], poses.R[0] @ solved.R[0].T)
@@ -1259,17 +1316,19 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
                 smooth_scale=jnp.asarray(config.smooth_scale(), jnp.float64),
                 smooth_weight=jnp.ones(problem.initial.t.shape[0] - 2, jnp.float64))
         y = jnp.zeros((problem.initial.t.shape[0], FREE), jnp.float64)
-        steps, converged = 0, True
+        steps, converged, normal = 0, True, None
         scales = config.scales_mm()
         for round_, scale in enumerate(scales):
             final = round_ == len(scales) - 1
-            reweighted = _reweight(y, problem, mask, jnp.asarray(scale), config)
-            solved_y, num_steps, ok = _gauss_newton(y, reweighted, config, final=final)
+            reweighted, sums = _reweight(y, problem, mask, jnp.asarray(scale), config)
+            solved_y, num_steps, ok, solved_normal = _gauss_newton(
+                y, reweighted, config, final=final, start_sums=sums)
             steps += int(num_steps)
             finite = bool(jnp.all(jnp.isfinite(solved_y)))
             if finite and not bool(ok) and _refines(config) and final:
                 # Gauss–Newton crawled (a long chain's weak modes): finish with Newton–CG.
-                solved_y, num_steps, ok = _gauss_newton(solved_y, reweighted, config, True)
+                solved_y, num_steps, ok, solved_normal = _gauss_newton(solved_y, reweighted,
+                                                                       config, True)
                 steps += int(num_steps)
                 finite = bool(jnp.all(jnp.isfinite(solved_y)))
             if not finite:
@@ -1277,9 +1336,9 @@ def solve_chain(initial: Pose, rays_a, rays_b, mask, radius, *,
                 # keep the last finite solution, and say it did not converge.
                 converged = False
                 break
-            y, problem = solved_y, reweighted
+            y, problem, normal = solved_y, reweighted, solved_normal
             converged &= bool(ok) or not final
-        summary = jax.device_get(_finish(y, problem, mask, config))
+        summary = jax.device_get(_finish(y, problem, mask, config, normal))
         return ChainResult(
             poses=Pose(np.asarray(summary["poses"].R), np.asarray(summary["poses"].t)),
             inliers=np.asarray(summary["inliers"]).astype(int),
