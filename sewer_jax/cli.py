@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,40 @@ from typing import Sequence
 from sewer_jax import __version__
 
 EXIT_INPUT_ERROR = 2
+#: where compiled programs are kept between runs: a folder, or "off"
+COMPILATION_CACHE_ENV = "SEWER_JAX_COMPILATION_CACHE"
+_CACHE_MIN_COMPILE_S = 0.5  # programs that compile faster than this are not worth a file
+
+
+def compilation_cache_dir(environ=None) -> Path | None:
+    """The folder for XLA's compiled programs: ``$SEWER_JAX_COMPILATION_CACHE`` (``off`` or
+    empty: none), by default ``$XDG_CACHE_HOME/sewer-jax/xla`` (``~/.cache/sewer-jax/xla``)."""
+    environ = os.environ if environ is None else environ
+    chosen = environ.get(COMPILATION_CACHE_ENV)
+    if chosen is not None:
+        return None if chosen.strip().lower() in ("", "off") else Path(chosen).expanduser()
+    base = environ.get("XDG_CACHE_HOME") or Path("~/.cache").expanduser()
+    return Path(base) / "sewer-jax" / "xla"
+
+
+def _enable_compilation_cache() -> None:
+    """Keep compiled programs between runs: every command compiles its programs (the
+    tracking, the stitching, the FRRN) for the inspection's sizes, which took 20 of a 40-frame
+    unroll's 49 s; a later run of the same sizes loads them. A folder that cannot be made
+    (a read-only home) leaves the cache off: it only saves time."""
+    folder = compilation_cache_dir()
+    if folder is None:
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    if not os.access(folder, os.W_OK):
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_S)
 
 
 def _progress(label: str, unit: str = "frames"):
@@ -682,6 +717,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from sewer_jax.errors import SewerJaxError
 
     args = build_parser().parse_args(argv)
+    _enable_compilation_cache()
     try:
         return args.run(args)
     except SewerJaxError as err:

@@ -6,6 +6,8 @@ the chain, the FRRN) for the files it is given; with a compilation cache shared 
 workers, the second to ask for a program loads the first's executable instead. The cache is a
 temporary folder of this run alone, made before the workers start and removed at the end, so
 no run ever loads another's programs. A run without workers (plain `pytest`) uses no cache.
+The command line's own cache (``sewer_jax.cli.compilation_cache_dir``, in the user's home)
+is pointed at the same folder, or off: tests never write to the user's cache.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import shutil
 import tempfile
 
 _CACHE_ENV = "SEWER_JAX_TEST_COMPILATION_CACHE"
+_CLI_CACHE_ENV = "SEWER_JAX_COMPILATION_CACHE"  # sewer_jax.cli.COMPILATION_CACHE_ENV
 
 
 def pytest_configure(config):
@@ -29,6 +32,7 @@ def pytest_configure(config):
         return
     if getattr(config.option, "numprocesses", None):
         os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="sewer-jax-test-jit-")
+    os.environ[_CLI_CACHE_ENV] = os.environ.get(_CACHE_ENV, "off")
 
 
 def pytest_unconfigure(config):

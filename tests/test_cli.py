@@ -219,3 +219,30 @@ def test_console_script_entry_point_runs():
     result = subprocess.run([sys.executable, "-m", "sewer_jax.cli", "--version"],
                             capture_output=True, text=True, check=False)
     assert result.returncode == 0 and "sewer-jax" in result.stdout
+
+
+def test_compiled_programs_are_kept_in_the_users_cache_unless_told_otherwise(tmp_path,
+                                                                               monkeypatch):
+    from sewer_jax import cli
+
+    home = {"XDG_CACHE_HOME": str(tmp_path / "xdg")}
+    assert cli.compilation_cache_dir(home) == tmp_path / "xdg" / "sewer-jax" / "xla"
+    assert cli.compilation_cache_dir({**home, cli.COMPILATION_CACHE_ENV: "OFF"}) is None
+    assert cli.compilation_cache_dir({cli.COMPILATION_CACHE_ENV: ""}) is None
+    assert cli.compilation_cache_dir({cli.COMPILATION_CACHE_ENV: str(tmp_path / "c")}) \
+        == tmp_path / "c"
+    assert cli.compilation_cache_dir({}).parts[-3:] == (".cache", "sewer-jax", "xla")
+    updates = []
+    monkeypatch.setattr("jax.config.update", lambda key, value: updates.append((key, value)))
+    monkeypatch.setenv(cli.COMPILATION_CACHE_ENV, str(tmp_path / "made" / "here"))
+    cli._enable_compilation_cache()
+    assert (tmp_path / "made" / "here").is_dir()
+    assert ("jax_compilation_cache_dir", str(tmp_path / "made" / "here")) in updates
+    updates.clear()
+    blocked = tmp_path / "a-file"
+    blocked.write_text("in the way")
+    monkeypatch.setenv(cli.COMPILATION_CACHE_ENV, str(blocked / "xla"))
+    cli._enable_compilation_cache()  # cannot be made: no cache, no error
+    monkeypatch.setenv(cli.COMPILATION_CACHE_ENV, "off")
+    cli._enable_compilation_cache()
+    assert updates == []
