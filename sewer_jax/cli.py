@@ -47,10 +47,16 @@ def _enable_compilation_cache() -> None:
         return
     if not os.access(folder, os.W_OK):
         return
+    settings = {"jax_compilation_cache_dir": str(folder),
+                "jax_persistent_cache_min_compile_time_secs": _CACHE_MIN_COMPILE_S}
+    if "jax" not in sys.modules:  # JAX reads them when imported: `config` and the like never do
+        for key, value in settings.items():
+            os.environ.setdefault(key.upper(), str(value))
+        return
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_S)
+    for key, value in settings.items():
+        jax.config.update(key, value)
 
 
 def _progress(label: str, unit: str = "frames"):

@@ -947,7 +947,7 @@ def newton_cg(y: jax.Array, problem: ChainProblem, factor: ChainFactor, gradient
 class _ChainDescentState(eqx.Module):
     newton: jax.Array
     result: optx.RESULTS
-    normal: tuple[jax.Array, ...]  # the last query's JᵀJ blocks (closed_form_normal's first 3)
+    normal: tuple  # the last query's JᵀJ blocks (closed_form_normal's first 3; upper2 may be None)
     fresh: jax.Array               # no query yet: the first is at the solve's start
 
 
@@ -973,8 +973,8 @@ class ChainNewtonDescent(optx.AbstractDescent):
         del f_info_struct
         count = y.shape[0]
         blocks = lambda n: jnp.zeros((n, FREE, FREE), y.dtype)  # noqa: E731
-        normal = (blocks(count), blocks(count - 1)) \
-            + (() if self.problem.smooth_scale is None else (blocks(count - 2),))
+        normal = (blocks(count), blocks(count - 1),
+                  None if self.problem.smooth_scale is None else blocks(count - 2))
         return _ChainDescentState(jnp.zeros_like(y), optx.RESULTS.successful, normal,
                                   jnp.asarray(True))
 
@@ -988,8 +988,8 @@ class ChainNewtonDescent(optx.AbstractDescent):
         step = chain_solve(factor, rhs) * free_mask(y.shape[0], y.dtype)
         if self.newton_iterations:
             step = newton_cg(y, self.problem, factor, rhs, step, self.newton_iterations)
-        normal = (diag, upper) + (() if upper2 is None else (upper2,))
-        return _ChainDescentState(step, optx.RESULTS.successful, normal, jnp.asarray(False))
+        return _ChainDescentState(step, optx.RESULTS.successful, (diag, upper, upper2),
+                                  jnp.asarray(False))
 
     def step(self, step_size, state: _ChainDescentState):
         return -step_size * state.newton, state.result
@@ -1194,7 +1194,7 @@ def _summarise(y, problem: ChainProblem, mask, config: ChainConfig, normal=None
         (solved_diag, solved_upper), (bridged_diag, bridged_upper) = (
             _step_prior_normal(p.step_weight, scale, free) for p in (problem, bridged))
         normal = (normal[0] - solved_diag + bridged_diag, normal[1] - solved_upper + bridged_upper,
-                  normal[2] if len(normal) > 2 else None)
+                  normal[2])
     covariance = effective_sq * _covariance(*normal) * free[:, :, None] * free[:, None, :]
     cost = 0.5 * sum(jnp.sum(r ** 2) for r in residuals)
     return dict(inliers=inliers, pair_inliers=pair_inliers, rms_mm=jnp.where(inliers > 0, rms, jnp.nan),
